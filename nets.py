@@ -1,0 +1,252 @@
+"""Networks for GePPO in plain NumPy: a tanh MLP with its backward pass, a
+diagonal Gaussian policy, Adam, and running mean/variance normalisers.
+
+Every network keeps its parameters in one flat vector theta; the layers are
+views into it (`views`). Adam, the global-norm clip, the frozen copy pi_k and
+the checkpoint then each work on a single array, and updating theta in place
+updates every layer. Gradients live in a flat vector of the same layout.
+
+Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
+a single 1-D observation (the rollout's fast path).
+"""
+import numpy as np
+
+LOG_2PI = np.log(2.0 * np.pi)
+
+
+# ----------------------------------------------------------------------------
+# Parameters: one flat vector, layers as views
+# ----------------------------------------------------------------------------
+def layer_shapes(sizes):
+    """[(n0, n1), (n1,), (n1, n2), (n2,), ...] for layer sizes [n0, n1, n2, ...]."""
+    return [s for m, n in zip(sizes[:-1], sizes[1:]) for s in ((m, n), (n,))]
+
+
+def views(flat, shapes):
+    """Split a flat vector into reshaped views (no copies) of the given shapes."""
+    out, i = [], 0
+    for shape in shapes:
+        size = int(np.prod(shape))
+        out.append(flat[i:i + size].reshape(shape))
+        i += size
+    assert i == flat.size, "shapes do not cover the flat vector"
+    return out
+
+
+def orthogonal(shape, gain, rng):
+    """A (rows, cols) matrix with orthonormal columns (rows if wider), times gain.
+
+    Saxe et al. (2014), as in the authors' code and common PPO practice. The
+    sign fix on diag(R) makes Q uniformly distributed (Mezzadri, 2007).
+    """
+    rows, cols = shape
+    q, r = np.linalg.qr(rng.standard_normal((max(rows, cols), min(rows, cols))))
+    q *= np.sign(np.diag(r))
+    return gain * (q if rows >= cols else q.T)
+
+
+def mlp_init(sizes, out_gain, rng):
+    """Flat theta of a tanh MLP: orthogonal weights, gain sqrt(2) for hidden
+    layers and out_gain for the last (0.01 policy mean, 1.0 value), zero biases."""
+    shapes = layer_shapes(sizes)
+    theta = np.zeros(sum(int(np.prod(s)) for s in shapes))
+    Ws = views(theta, shapes)[::2]
+    for l, W in enumerate(Ws):
+        W[...] = orthogonal(W.shape, out_gain if l == len(Ws) - 1 else np.sqrt(2.0), rng)
+    return theta
+
+
+# ----------------------------------------------------------------------------
+# tanh MLP: forward and backward side by side
+# ----------------------------------------------------------------------------
+def mlp_forward(p, x):
+    """y = h_{L-1} W_L + b_L with h_l = tanh(h_{l-1} W_l + b_l), h_0 = x.
+
+    p = [W_1, b_1, ..., W_L, b_L]. Returns y and the list h = [h_0, ..., h_{L-1}]
+    that mlp_backward needs.
+    """
+    h = [x]
+    for W, b in zip(p[0:-2:2], p[1:-2:2]):
+        h.append(np.tanh(h[-1] @ W + b))
+    return h[-1] @ p[-2] + p[-1], h
+
+
+def mlp_backward(p, h, dy, g):
+    """Backward of mlp_forward. Given dy = dL/dy (rows), writes dL/dW_l and
+    dL/db_l into g (views laid out like p) and returns dL/dx.
+
+    dW_l = h_{l-1}^T dz_l, db_l = sum_rows dz_l, dh_{l-1} = dz_l W_l^T and,
+    through the tanh, dz_{l-1} = dh_{l-1} * (1 - h_{l-1}^2).
+    """
+    dz = dy
+    for l in range(len(p) // 2 - 1, -1, -1):
+        np.matmul(h[l].T, dz, out=g[2 * l])
+        np.sum(dz, axis=0, out=g[2 * l + 1])
+        dh = dz @ p[2 * l].T
+        if l > 0:
+            dz = dh * (1.0 - h[l] * h[l])
+    return dh
+
+
+# ----------------------------------------------------------------------------
+# Diagonal Gaussian policy: mean = MLP(s), state-independent log std
+# ----------------------------------------------------------------------------
+def policy_shapes(sizes):
+    """Layout of the policy's theta: the mean MLP, then log_std (one per action)."""
+    return layer_shapes(sizes) + [(sizes[-1],)]
+
+
+def policy_init(sizes, std0, rng):
+    """Policy theta; the log std starts at log(std0), std0 = mult * (high - low) / 2
+    (Table 2, 'initial policy std. deviation multiple')."""
+    return np.concatenate([mlp_init(sizes, 0.01, rng), np.log(std0)])
+
+
+def initial_std(low, high, mult):
+    """mult * (high - low) / 2 per action dimension; mult alone where the action
+    space is unbounded (the paper's rule needs a finite range)."""
+    half = (np.asarray(high, np.float64) - np.asarray(low, np.float64)) / 2.0
+    return mult * np.where(np.isfinite(half), half, 1.0)
+
+
+def gaussian_logp(mu, log_std, a):
+    """log pi(a|s) = -1/2 |z|^2 - sum(log sigma) - d/2 log(2 pi), z = (a - mu) / sigma.
+
+    Returns log pi (one per row) and z, which gaussian_logp_backward needs.
+    """
+    z = (a - mu) * np.exp(-log_std)
+    return -0.5 * (z * z).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * a.shape[-1], z
+
+
+def gaussian_logp_backward(z, log_std, dlogp):
+    """Backward of gaussian_logp: dL/dmu and dL/dlog_std from dL/dlog pi.
+
+    d log pi / d mu = z / sigma and d log pi / d log sigma = z^2 - 1.
+    """
+    dmu = dlogp[:, None] * z * np.exp(-log_std)
+    return dmu, dlogp @ (z * z - 1.0)
+
+
+def policy_logp(p, log_std, s, a):
+    """log pi_theta(a|s) for a batch, and the cache policy_backward needs."""
+    mu, h = mlp_forward(p, s)
+    logp, z = gaussian_logp(mu, log_std, a)
+    return logp, (h, z)
+
+
+def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
+    """Gradient of any loss written in terms of log pi, given dL/dlog pi per row:
+    writes dL/dtheta of the mean network into g and of log std into g_log_std."""
+    h, z = cache
+    dmu, g_log_std[...] = gaussian_logp_backward(z, log_std, dlogp)
+    mlp_backward(p, h, dmu, g)
+
+
+def policy_sample(p, log_std, s, rng):
+    """One action a = mu(s) + sigma * xi, xi ~ N(0, I), and its log pi(a|s).
+
+    The action is not clipped: the caller clips it for the environment and
+    stores it unclipped, so its log-probability stays exact.
+    """
+    mu = mlp_forward(p, s)[0]
+    xi = rng.standard_normal(mu.shape)
+    logp = -0.5 * (xi @ xi) - log_std.sum() - 0.5 * LOG_2PI * xi.size
+    return mu + np.exp(log_std) * xi, logp
+
+
+def policy_mean(p, s):
+    """The mean action mu(s): the deterministic policy used for evaluation."""
+    return mlp_forward(p, s)[0]
+
+
+def entropy(log_std):
+    """Entropy of the diagonal Gaussian: sum(log sigma) + d/2 (1 + log 2 pi)."""
+    return log_std.sum() + 0.5 * log_std.size * (1.0 + LOG_2PI)
+
+
+# ----------------------------------------------------------------------------
+# Value network: an MLP with one output
+# ----------------------------------------------------------------------------
+def value_init(sizes, rng):
+    """Value theta: sizes ends in 1; output gain 1.0."""
+    return mlp_init(sizes, 1.0, rng)
+
+
+def value(p, s):
+    """V(s) for a batch of rows."""
+    return mlp_forward(p, s)[0][:, 0]
+
+
+def value_loss(p, s, target, w, g):
+    """Critic loss 0.5 * mean(w (V_hat - V(s))^2), with its gradient written into g."""
+    v, h = mlp_forward(p, s)
+    err = v[:, 0] - target
+    mlp_backward(p, h, (w * err / err.size)[:, None], g)
+    return 0.5 * np.mean(w * err * err)
+
+
+# ----------------------------------------------------------------------------
+# Adam and the global-norm gradient clip
+# ----------------------------------------------------------------------------
+def adam_init(theta):
+    """Adam state: first and second moment estimates and the step count."""
+    return {"m": np.zeros_like(theta), "v": np.zeros_like(theta), "t": 0}
+
+
+def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
+    """One Adam step (Kingma and Ba, 2015, Algorithm 1), theta updated in place:
+    m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g^2,
+    theta -= lr * m_hat / (sqrt(v_hat) + eps), m_hat = m / (1 - b1^t), v_hat = v / (1 - b2^t).
+    lr may change between calls (the adaptive learning rate)."""
+    state["t"] += 1
+    m, v, t = state["m"], state["v"], state["t"]
+    m *= b1
+    m += (1.0 - b1) * grad
+    v *= b2
+    v += (1.0 - b2) * grad * grad
+    theta -= (lr / (1.0 - b1 ** t)) * m / (np.sqrt(v / (1.0 - b2 ** t)) + eps)
+
+
+def clip_grad_norm(grad, max_norm):
+    """Scale grad in place so that its global L2 norm is at most max_norm;
+    returns the norm before clipping."""
+    norm = np.sqrt(grad @ grad)
+    if norm > max_norm:
+        grad *= max_norm / norm
+    return norm
+
+
+# ----------------------------------------------------------------------------
+# Running mean and variance (observation normaliser, reward scale)
+# ----------------------------------------------------------------------------
+def stats_init(shape=()):
+    """Running statistics of rows of shape `shape`, before any data."""
+    return {"mean": np.zeros(shape), "var": np.ones(shape), "count": 0.0}
+
+
+def stats_update(st, x):
+    """Merge the rows of x into the running mean and variance (Chan, Golub and
+    LeVeque, 1979): with delta = mean_x - mean and N = count + n,
+    mean += delta n / N, var = (var count + var_x n + delta^2 count n / N) / N.
+    Exact for any split of the data into chunks."""
+    n = x.shape[0]
+    if n == 0:
+        return
+    mean_x, var_x = x.mean(axis=0), x.var(axis=0)
+    count = st["count"]
+    total = count + n
+    delta = mean_x - st["mean"]
+    st["mean"] = st["mean"] + delta * (n / total)
+    st["var"] = (st["var"] * count + var_x * n + delta * delta * (count * n / total)) / total
+    st["count"] = total
+
+
+def normalize(st, x, clip=10.0):
+    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser)."""
+    return np.clip((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip, clip)
+
+
+def scale(st, r, clip=10.0):
+    """r / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the
+    running std of the discounted return and does not centre."""
+    return np.clip(r / np.sqrt(st["var"] + 1e-8), -clip, clip)
