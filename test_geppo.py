@@ -1,9 +1,26 @@
 """Tests that pin each piece of GePPO's math: gradients against finite
-differences, Adam against hand-worked steps, running statistics against numpy."""
+differences, Adam against hand-worked steps, running statistics against numpy,
+V-trace against a literal reading of eqs. (41)-(42), the policy weights against
+Theorems 2-5, and whole runs by a fixed seed."""
+import csv
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
+import scipy.optimize
 
+import geppo
 import nets
+import vtrace
+import weights
 
 
 # ----------------------------------------------------------------------------
@@ -197,3 +214,639 @@ def test_running_stats_over_uneven_chunks_equal_numpy():
     r = nets.stats_init()                                            # scalar stats: reward scale
     nets.stats_update(r, np.array([1.0, 3.0]))
     assert np.isclose(nets.scale(r, np.array(2.0)), 2.0 / np.sqrt(1.0 + 1e-8))  # divides, no centring
+
+
+# ----------------------------------------------------------------------------
+# weights.py: Theorems 2-5, Lemma 4, eqs. (36)-(40)
+# ----------------------------------------------------------------------------
+CASES = [(2, 3), (2, 10), (3, 7), (3, 12), (5, 9), (5, 20), (8, 30)]  # (B, M_max)
+
+
+def padded(nu, M_max):
+    return np.pad(nu, (0, M_max - nu.size))
+
+
+def test_table2_theorem5_b2():
+    nu = weights.optimal_weights(2)
+    np.testing.assert_allclose(nu, [0.4, 0.3, 0.2, 0.1], rtol=0, atol=1e-9)
+    assert nu.size == 4
+    assert weights.clip_epsilon(0.2, nu) == pytest.approx(0.1, abs=1e-10)
+    np.testing.assert_array_equal(weights.policy_weights("optimal-ess", 2), nu)
+    raw = weights.optimal_weights(2, prune=0)  # before pruning; round-off (< TOL) counts as 0
+    assert raw.size == 4
+    raw = padded(raw, 10)
+    np.testing.assert_allclose(raw, [0.4, 0.3, 0.2, 0.1] + [0] * 6, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("B", [1, 2, 3, 5, 10])
+def test_uniform_closed_forms(B):
+    eps = 0.2
+    nu2 = weights.policy_weights("uniform-m-b", B)  # Theorem 2, eqs. (32), (33)
+    np.testing.assert_allclose(nu2, np.full(B, 1 / B))
+    assert weights.clip_epsilon(eps, nu2) == pytest.approx(2 / (B + 1) * eps, rel=1e-12)
+    assert weights.tv_change_factor(nu2, B) == pytest.approx(2 * B / (B + 1), rel=1e-12)
+    assert weights.effective_sample_size(nu2) == pytest.approx(B, rel=1e-12)
+    nu3 = weights.policy_weights("uniform-2b-1", B)  # Theorem 3, eqs. (34), (35)
+    assert nu3.size == 2 * B - 1
+    assert weights.clip_epsilon(eps, nu3) == pytest.approx(eps / B, rel=1e-12)
+    assert weights.tv_change_factor(nu3, B) == pytest.approx(1.0, rel=1e-12)
+    assert weights.effective_sample_size(nu3) == pytest.approx(2 * B - 1, rel=1e-12)
+
+
+@pytest.mark.parametrize("objective", ["ess", "tv"])
+@pytest.mark.parametrize("prune", [0.0, 0.01])
+def test_b1_is_ppo(objective, prune):
+    nu = weights.optimal_weights(1, M_max=10, objective=objective, prune=prune)
+    np.testing.assert_array_equal(nu, [1.0])
+    assert weights.clip_epsilon(0.2, nu) == 0.2
+    assert weights.tv_change_factor(nu, 1) == 1.0
+
+
+def kkt_residuals(nu, B, objective):
+    """Stationarity residual, smallest dual variable and complementary slackness of
+    nu for eq. (40) ("ess") or eq. (38) ("tv"), multipliers fitted by least squares
+    over the equality constraints, the ESS constraint and the active bounds nu_i = 0."""
+    M = nu.size
+    c = np.arange(1.0, M + 1)
+    active = np.flatnonzero(nu < 1e-6)
+    bounds = -np.eye(M)[:, active]  # gradient of -nu_i <= 0 is -e_i
+    if objective == "ess":  # grad ||nu||^2 + lam1 * 1 + lam2 * c + kappa . (-e_i) = 0
+        grad, A = 2 * nu, np.column_stack([np.ones(M), c, bounds])
+        duals_start, slack = 2, 0.0  # lam1, lam2 are free (equalities)
+    else:  # grad c.nu + lam * 1 + mu * 2 nu + kappa . (-e_i) = 0, mu >= 0
+        grad, A = c, np.column_stack([np.ones(M), 2 * nu, bounds])
+        duals_start, slack = 1, nu @ nu - 1 / B
+    mult, *_ = np.linalg.lstsq(A, -grad, rcond=None)
+    stationarity = np.abs(grad + A @ mult).max()
+    duals = mult[duals_start:]  # mu (tv only) and kappa must be >= 0
+    comp = abs(mult[1] * slack) if objective == "tv" else 0.0
+    return stationarity, (duals.min() if duals.size else 0.0), comp
+
+
+@pytest.mark.parametrize("B,M_max", CASES)
+def test_theorem5_optimal(B, M_max):
+    nu = padded(weights.optimal_weights(B, M_max, "ess", prune=0), M_max)
+    c = np.arange(1.0, M_max + 1)
+    assert abs(nu.sum() - 1) < 1e-9 and abs(nu @ c - B) < 1e-9 and nu.min() >= 0
+    stat, dual_min, _ = kkt_residuals(nu, B, "ess")
+    assert stat < 1e-7 and dual_min > -1e-7
+    # Random feasible points of eq. (40): a random distribution mixed with e_0 or
+    # e_{M-1} so that E[i+1] = B exactly; none may have a smaller sum nu_i^2.
+    q = np.random.default_rng(B * 100 + M_max).dirichlet(np.full(M_max, 0.5), size=2000)
+    m = q @ c
+    end = np.where(m > B, 0, M_max - 1)
+    t = np.where(m > B, (m - B) / (m - 1), (B - m) / (M_max - m))
+    q = (1 - t)[:, None] * q + t[:, None] * np.eye(M_max)[end]
+    np.testing.assert_allclose(q @ c, B, atol=1e-9)
+    assert np.min(np.sum(q * q, axis=1)) >= nu @ nu - 1e-12
+    # Beats the uniform Theorem 3 weights: ESS >= 2B-1.
+    assert weights.effective_sample_size(nu) >= 2 * B - 1 - 1e-9
+
+
+@pytest.mark.parametrize("B,M_max", CASES + [(2, 2), (4, 4)])
+def test_theorem4_optimal(B, M_max):
+    nu = padded(weights.optimal_weights(B, M_max, "tv", prune=0), M_max)
+    c = np.arange(1.0, M_max + 1)
+    assert abs(nu.sum() - 1) < 1e-9 and nu @ nu <= 1 / B + 1e-9 and nu.min() >= 0
+    if M_max > B:  # at M_max = B the feasible set is one point, no multipliers exist
+        stat, dual_min, comp = kkt_residuals(nu, B, "tv")
+        assert stat < 1e-5 and dual_min > -1e-7 and comp < 1e-7
+    # Random feasible points of eq. (38): a random distribution q mixed with the
+    # uniform u over M_max until ||q||^2 <= 1/B; none may have a smaller E[i+1].
+    q = np.random.default_rng(B * 100 + M_max).dirichlet(np.full(M_max, 0.5), size=2000)
+    sq = np.sum(q * q, axis=1)
+    keep = np.sqrt(np.clip((1 / B - 1 / M_max) / np.maximum(sq - 1 / M_max, 1e-300), 0, 1))
+    q = keep[:, None] * q + (1 - keep)[:, None] / M_max
+    assert np.max(np.sum(q * q, axis=1)) <= 1 / B + 1e-12
+    assert np.min(q @ c) >= nu @ c - 1e-9
+    # Beats the uniform Theorem 2 weights: TV factor >= 2B/(B+1).
+    assert weights.tv_change_factor(nu, B) >= 2 * B / (B + 1) - 1e-9
+
+
+def truncated_linear_ess(B, M_max):
+    """Closed form of eq. (40) from its KKT conditions: nu_i = max(0, a - b i);
+    try every support size K and keep the feasible profile of least sum nu_i^2."""
+    best = None
+    for K in range(1, M_max + 1):
+        i = np.arange(K)
+        A = np.array([[K, -i.sum()], [(i + 1).sum(), -(i * (i + 1)).sum()]], dtype=float)
+        a, b = np.linalg.lstsq(A, [1.0, B], rcond=None)[0]
+        nu = padded(a - b * i, M_max)
+        if nu.min() >= -1e-12 and abs(nu.sum() - 1) < 1e-9 and abs(nu @ np.arange(1, M_max + 1) - B) < 1e-9:
+            if best is None or nu @ nu < best @ best:
+                best = nu
+    return best
+
+
+def truncated_linear_tv(B, M_max):
+    """Closed form of eq. (38) from its KKT conditions: nu_i proportional to
+    max(0, t - i), with t set so that sum nu_i^2 = 1/B (the constraint is active for B > 1)."""
+    i = np.arange(M_max)
+    profile = lambda t: np.maximum(0, t - i) / np.maximum(0, t - i).sum()
+    t = scipy.optimize.brentq(lambda t: profile(t) @ profile(t) - 1 / B, 1.0, 1e8, xtol=1e-13)
+    return profile(t)
+
+
+@pytest.mark.parametrize("B,M_max", CASES)
+def test_weights_closed_form_profiles(B, M_max):
+    ess = padded(weights.optimal_weights(B, M_max, "ess", prune=0), M_max)
+    np.testing.assert_allclose(ess, truncated_linear_ess(B, M_max), rtol=0, atol=1e-8)
+    tv = padded(weights.optimal_weights(B, M_max, "tv", prune=0), M_max)
+    np.testing.assert_allclose(tv, truncated_linear_tv(B, M_max), rtol=0, atol=1e-6)
+
+
+def test_weights_pruning_drops_tail_and_renormalises():
+    raw = weights.optimal_weights(3, 12, "tv", prune=0)
+    nu = weights.optimal_weights(3, 12, "tv", prune=0.06)
+    kept = raw[raw >= 0.06]
+    assert nu.size == kept.size < raw.size
+    np.testing.assert_allclose(nu, kept / kept.sum(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: weights.optimal_weights(0), r"B must be an integer >= 1"),
+    (lambda: weights.optimal_weights(2.5), r"B must be an integer >= 1"),
+    (lambda: weights.optimal_weights(3, M_max=4, objective="ess"), r"M_max >= 2B-1 = 5"),
+    (lambda: weights.optimal_weights(3, M_max=2, objective="tv"), r"M_max >= B = 3"),
+    (lambda: weights.optimal_weights(2, prune=1.0), r"prune must be in \[0, 1\)"),
+    (lambda: weights.optimal_weights(2, prune=-0.1), r"prune must be in \[0, 1\)"),
+    (lambda: weights.optimal_weights(2, prune=0.5), r"prune=0.5 removes every weight"),
+    (lambda: weights.optimal_weights(2, objective="kl"), r"objective must be 'ess'"),
+    (lambda: weights.clip_epsilon(0.0, [1.0]), r"eps_ppo must be > 0"),
+    (lambda: weights.clip_epsilon(-0.2, [1.0]), r"eps_ppo must be > 0"),
+    (lambda: weights.effective_sample_size([0.5, 0.6]), r"sum nu_i = 1"),
+    (lambda: weights.tv_change_factor([1.0], 0), r"B must be an integer >= 1"),
+    (lambda: weights.uniform_weights(0), r"M must be an integer >= 1"),
+    (lambda: weights.policy_weights("optimal", 2),
+     r"uniform-m-b, uniform-2b-1, optimal-tv, optimal-ess"),
+])
+def test_weights_bad_input(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_weights_solver_failure_is_an_error(monkeypatch):
+    fail = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.full(10, 0.1), success=False,
+                                                         message="Iteration limit reached")
+    monkeypatch.setattr(scipy.optimize, "minimize", fail)
+    with pytest.raises(RuntimeError, match="Iteration limit reached"):
+        weights.optimal_weights(2)
+    # "Success" with infeasible weights (E[i+1] = 5.5, not B = 2) is also refused.
+    lie = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.full(10, 0.1), success=True, message="ok")
+    monkeypatch.setattr(scipy.optimize, "minimize", lie)
+    with pytest.raises(RuntimeError, match="violates its constraints by 3.5"):
+        weights.optimal_weights(2)
+
+
+def test_weights_cli_table(capsys):
+    assert weights.main(["--B", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = re.split(r"\s{2,}", lines[1].strip())
+    rows = {r[0]: dict(zip(header, r)) for r in (re.split(r"\s{2,}", ln.strip()) for ln in lines[2:])}
+    assert len(rows) == 4
+    t5 = rows["Theorem 5 (optimal ESS)"]
+    assert float(t5["eps_GePPO"]) == pytest.approx(0.1, abs=1e-4)
+    assert int(t5["M"]) == 4 and float(t5["ESS/n"]) == pytest.approx(10 / 3, abs=1e-3)
+    assert [float(w) for w in t5["nu"].split()] == [0.4, 0.3, 0.2, 0.1]
+    assert float(rows["Theorem 2 (uniform, M=B)"]["TV factor"]) == pytest.approx(4 / 3, abs=1e-4)
+
+
+def test_weights_cli_bad_input_is_an_argparse_error():
+    script = Path(weights.__file__)
+    out = subprocess.run([sys.executable, str(script), "--B", "6"], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "M_max >= 2B-1 = 11" in out.stderr and "Traceback" not in out.stderr
+
+
+# ----------------------------------------------------------------------------
+# vtrace.py: eqs. (41)-(42), GAE
+# ----------------------------------------------------------------------------
+def _random_data(rng, T, p_end=0.2, c_bar=1.0):
+    """Random rewards/values, terminations, truncations, cuts and truncated ratios."""
+    r, v, nv = rng.normal(size=(3, T))
+    u = rng.random(T)
+    terminated = u < p_end / 2
+    ends = u < p_end                      # terminations, truncations and cuts
+    ends[-1] = terminated[-1] or rng.random() < 0.5   # vtrace must ignore ends[-1]
+    ratio = np.exp(rng.normal(scale=0.8, size=T))
+    ratio[rng.random(T) < 0.15] = 0.0     # c = 0 entries
+    return r, v, nv, terminated, ends, np.minimum(c_bar, ratio)
+
+
+def _delta(r, v, nv, terminated, gamma):
+    return [r[t] + (0.0 if terminated[t] else gamma * nv[t]) - v[t] for t in range(len(r))]
+
+
+def _piece_end(ends, t):
+    while t < len(ends) - 1 and not ends[t]:
+        t += 1
+    return t
+
+
+def _literal_reference(r, v, nv, terminated, ends, c, gamma, lam):
+    """Eqs. (41)-(42) as written: K-step estimates, then GAE's lambda-average.
+
+    For a piece with L steps left, the K = 1..L-1 estimates get weight
+    (1 - lam) lam^(K-1) and the full one (K = L) keeps the rest, lam^(L-1).
+    """
+    d = _delta(r, v, nv, terminated, gamma)
+    adv, vt = [], []
+    for t in range(len(r)):
+        L = _piece_end(ends, t) - t + 1
+
+        def a_k(K):   # eq. (42)
+            return d[t] + sum(gamma**j * math.prod(c[t + 1:t + j + 1]) * d[t + j]
+                              for j in range(1, K))
+
+        def v_k(K):   # eq. (41), product from i = 0
+            return v[t] + sum(gamma**j * math.prod(c[t:t + j + 1]) * d[t + j]
+                              for j in range(K))
+
+        w = [(1 - lam) * lam**(K - 1) for K in range(1, L)] + [lam**(L - 1)]
+        adv.append(sum(wk * a_k(K) for K, wk in enumerate(w, 1)))
+        vt.append(sum(wk * v_k(K) for K, wk in enumerate(w, 1)))
+    return np.array(adv), np.array(vt)
+
+
+def _loop_reference(rewards, values, next_values, terminated, ends, c, gamma, lam):
+    """The backward recursion, one sample at a time (ALGORITHM.md step 3)."""
+    T = len(rewards)
+    adv = np.zeros(T)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * (1.0 - terminated[t]) * next_values[t] - values[t]
+        more = t < T - 1 and not ends[t]
+        adv[t] = delta + (gamma * lam * c[t + 1] * adv[t + 1] if more else 0.0)
+    return adv, np.asarray(values) + np.asarray(c) * adv
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.995])
+@pytest.mark.parametrize("lam", [0.0, 0.5, 0.97, 1.0])
+@pytest.mark.parametrize("c_bar", [1.0, 2.5])
+def test_vtrace_matches_literal_eqs_41_42(gamma, lam, c_bar):
+    rng = np.random.default_rng(int(1000 * gamma + 10 * lam + c_bar))
+    for T, p_end in [(1, 0.0), (1, 1.0), (2, 0.0), (2, 1.0), (7, 0.3), (40, 0.15),
+                     (25, 0.0), (12, 1.0)]:
+        data = _random_data(rng, T, p_end, c_bar)
+        adv, vt = vtrace.vtrace(*data, gamma, lam)
+        ref_adv, ref_vt = _literal_reference(*data, gamma, lam)
+        assert np.max(np.abs(adv - ref_adv)) < 1e-10
+        assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+@pytest.mark.parametrize("p_end", [0.0, 0.001, 0.05, 0.5, 1.0])
+def test_vtrace_matches_backward_loop(p_end):
+    rng = np.random.default_rng(7)
+    for gamma, lam, c_bar in [(0.995, 0.97, 1.0), (0.9, 0.5, 2.0), (1.0, 1.0, 1.5)]:
+        data = _random_data(rng, 3000, p_end, c_bar)
+        adv, vt = vtrace.vtrace(*data, gamma, lam)
+        ref_adv, ref_vt = _loop_reference(*data, gamma, lam)
+        assert np.max(np.abs(adv - ref_adv)) < 1e-10
+        assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+def test_vtrace_last_element_is_an_end_and_flags_may_be_float():
+    r, v, nv, term, ends, c = _random_data(np.random.default_rng(3), 50, 0.1)
+    term[-1] = False
+    ends[-1] = False
+    a0, v0 = vtrace.vtrace(r, v, nv, term, ends, c, 0.99, 0.9)
+    ends[-1] = True
+    a1, v1 = vtrace.vtrace(r, v, nv, term.astype(float), ends.astype(float), c, 0.99, 0.9)
+    np.testing.assert_array_equal(a0, a1)
+    np.testing.assert_array_equal(v0, v1)
+    assert a0[-1] == r[-1] + 0.99 * nv[-1] - v[-1]      # the last advantage is delta
+
+
+def _consistent_episodes(rng, T, p_end):
+    """Data as a runner produces it: next_values[t] = values[t + 1] inside a piece."""
+    r, v, nv, term, ends, _ = _random_data(rng, T, p_end)
+    inside = ~ends[:-1]
+    nv[:-1][inside] = v[1:][inside]
+    return r, v, nv, term, ends
+
+
+def _sb3_style_gae(r, v, nv, terminated, ends, gamma, lam):
+    """SB3's reversed GAE loop; a truncation's bootstrap is folded into the reward."""
+    T = len(r)
+    r = r.copy()
+    boot = ends & ~terminated
+    boot[-1] = False
+    r[boot] += gamma * nv[boot]
+    adv = np.zeros(T)
+    last_gae_lam = 0.0
+    for step in reversed(range(T)):
+        if step == T - 1:
+            next_non_terminal = 1.0 - terminated[step]
+            next_value = nv[step]
+        else:
+            next_non_terminal = 1.0 - ends[step]
+            next_value = v[step + 1]
+        delta = r[step] + gamma * next_value * next_non_terminal - v[step]
+        last_gae_lam = delta + gamma * lam * next_non_terminal * last_gae_lam
+        adv[step] = last_gae_lam
+    return adv, adv + v
+
+
+def _td_lambda_return(r, v, nv, terminated, ends, gamma, lam):
+    T = len(r)
+    G = np.zeros(T)
+    for t in reversed(range(T)):
+        boot = 0.0 if terminated[t] else nv[t]
+        if t == T - 1 or ends[t]:
+            G[t] = r[t] + gamma * boot
+        else:
+            G[t] = r[t] + gamma * ((1 - lam) * boot + lam * G[t + 1])
+    return G
+
+
+@pytest.mark.parametrize("gamma, lam", [(0.99, 0.95), (0.995, 0.97), (0.9, 0.0), (1.0, 1.0)])
+def test_gae_is_vtrace_with_c_one_and_textbook_gae(gamma, lam):
+    rng = np.random.default_rng(11)
+    for T, p_end in [(1, 0.0), (2, 1.0), (500, 0.02), (300, 0.4)]:
+        data = _consistent_episodes(rng, T, p_end)
+        adv, vt = vtrace.gae(*data, gamma, lam)
+        a1, v1 = vtrace.vtrace(*data, np.ones(T), gamma, lam)
+        np.testing.assert_array_equal(adv, a1)
+        np.testing.assert_array_equal(vt, v1)
+        sb_adv, sb_ret = _sb3_style_gae(*data, gamma, lam)
+        assert np.max(np.abs(adv - sb_adv)) < 1e-10
+        assert np.max(np.abs(vt - sb_ret)) < 1e-10
+        assert np.max(np.abs(vt - _td_lambda_return(*data, gamma, lam))) < 1e-10
+
+
+def test_time_limit_bootstraps_and_termination_does_not():
+    gamma, T = 0.99, 200
+    v = np.full(T, 1.0 / (1.0 - gamma))
+    r, ones = np.ones(T), np.ones(T)
+    truncated = np.zeros(T, bool)
+    truncated[[49, 99, 100, 150]] = True
+    no_term = np.zeros(T, bool)
+    adv, vt = vtrace.vtrace(r, v, v, no_term, truncated, ones, gamma, 0.97)
+    assert np.max(np.abs(adv)) < 1e-10
+    assert np.max(np.abs(vt - v)) < 1e-10
+    # One episode terminating at T-1, values still 1/(1-gamma): with lam = 1 the
+    # target telescopes to the exact finite-horizon value (1 - gamma^(T-t))/(1 - gamma).
+    term = np.zeros(T, bool)
+    term[-1] = True
+    _, vt = vtrace.vtrace(r, v, v, term, term, ones, gamma, 1.0)
+    exact = (1.0 - gamma ** np.arange(T, 0, -1)) / (1.0 - gamma)
+    assert vt[-1] == 1.0
+    assert np.max(np.abs(vt - exact)) < 1e-10
+    # With the exact finite-horizon values the advantages vanish for any lam.
+    nv = np.append(exact[1:], 0.0)
+    adv, vt = vtrace.vtrace(r, exact, nv, term, term, ones, gamma, 0.97)
+    assert np.max(np.abs(adv)) < 1e-10
+    assert np.max(np.abs(vt - exact)) < 1e-10
+
+
+def test_vtrace_c_placement_hand_computed():
+    # gamma = lam = 0.5, V = 0, so delta = r and gamma lam = 0.25.
+    r, zeros, c = np.array([1.0, 2.0, 3.0]), np.zeros(3), np.array([0.5, 0.25, 2.0])
+    flags = np.zeros(3, bool)
+    adv, vt = vtrace.vtrace(r, zeros, zeros, flags, flags, c, 0.5, 0.5)
+    # adv_2 = 3; adv_1 = 2 + 0.25 * c_2 * 3 = 3.5; adv_0 = 1 + 0.25 * c_1 * 3.5
+    np.testing.assert_array_equal(adv, [1.21875, 3.5, 3.0])
+    np.testing.assert_array_equal(vt, c * adv)          # [0.609375, 0.875, 6.0]
+    # Using c_t instead of c_{t+1} in the recursion gives a different number:
+    # adv_1 = 2 + 0.25 * 0.25 * 3 = 2.1875, adv_0 = 1 + 0.25 * 0.5 * 2.1875.
+    # (Shifting c by one makes vtrace's c_{t+1} the original c_t.)
+    shifted, _ = vtrace.vtrace(r, zeros, zeros, flags, flags, np.r_[9.0, c[:2]], 0.5, 0.5)
+    np.testing.assert_array_equal(shifted, [1.2734375, 2.1875, 3.0])
+    assert shifted[0] != adv[0]
+
+
+@pytest.mark.parametrize("gamma, lam, c_val", [(1.0, 1.0, 1.0), (1.0, 1.0, 1e-300),
+                                               (0.995, 0.97, 1.0)])
+def test_vtrace_long_piece_underflow(gamma, lam, c_val):
+    T = 100_000
+    rng = np.random.default_rng(5)
+    r, v, nv = rng.normal(size=(3, T))
+    flags, c = np.zeros(T, bool), np.full(T, c_val)
+    adv, vt = vtrace.vtrace(r, v, nv, flags, flags, c, gamma, lam)
+    ref_adv, ref_vt = _loop_reference(r, v, nv, flags, flags, c, gamma, lam)
+    assert np.all(np.isfinite(adv)) and np.all(np.isfinite(vt))
+    assert np.max(np.abs(adv - ref_adv)) < 1e-10
+    assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+def test_vtrace_float32_in_float32_out():
+    data = _random_data(np.random.default_rng(9), 4096, 0.001)
+    adv64, vt64 = vtrace.vtrace(*data, 0.995, 0.97)
+    r, v, nv, term, ends, c = data
+    f = np.float32
+    adv32, vt32 = vtrace.vtrace(r.astype(f), v.astype(f), nv.astype(f), term, ends,
+                                c.astype(f), 0.995, 0.97)
+    assert adv32.dtype == np.float32 and vt32.dtype == np.float32
+    scale = np.max(np.abs(adv64))
+    assert np.max(np.abs(adv32 - adv64)) < 1e-5 * scale
+    assert np.max(np.abs(vt32 - vt64)) < 1e-5 * scale
+    g32 = vtrace.gae(r.astype(f), v.astype(f), nv.astype(f), term, ends, 0.995, 0.97)
+    assert g32[0].dtype == np.float32 and g32[1].dtype == np.float32
+
+
+def test_terminal_next_value_is_ignored_and_bad_input_is_rejected():
+    r, v, nv, term, ends, c = _random_data(np.random.default_rng(2), 30, 0.3)
+    term[-1] = ends[-1] = True
+    nv2 = nv.copy()
+    nv2[term] = np.nan
+    a0, _ = vtrace.vtrace(r, v, nv, term, ends, c, 0.99, 0.9)
+    a1, _ = vtrace.vtrace(r, v, nv2, term, ends, c, 0.99, 0.9)
+    np.testing.assert_array_equal(a0, a1)
+    with pytest.raises(ValueError, match="one length"):
+        vtrace.vtrace(r, v[:-1], nv, term, ends, c, 0.99, 0.9)
+    with pytest.raises(ValueError, match="ends"):
+        vtrace.vtrace(r, v, nv, term, np.zeros(30, bool), c, 0.99, 0.9)
+
+
+# ----------------------------------------------------------------------------
+# geppo.py: the objective
+# ----------------------------------------------------------------------------
+
+
+def objective_batch(seed=5, n=12):
+    """A policy, a batch of off-policy samples with r_k != 1, weights and raw advantages."""
+    theta, p, log_std, s, a, rng = small_policy(seed)
+    s, a = rng.standard_normal((n, SIZES[0])), rng.standard_normal((n, SIZES[-1]))
+    logp = nets.policy_logp(p, log_std, s, a)[0]
+    r_k = rng.uniform(0.7, 1.3, n)                      # pi_k / pi_beh, pi_k taken as the current policy
+    logp_beh = logp - np.log(r_k)
+    w = rng.choice([1.6, 1.2, 0.8, 0.4], n)             # M nu_i for ages 0..3 of nu = [0.4, 0.3, 0.2, 0.1]
+    adv = rng.standard_normal(n)
+    return theta, p, log_std, s, a, logp_beh, r_k, w, adv
+
+
+def test_policy_loss_gradient_matches_finite_differences_clipped_and_not():
+    theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch()
+    theta[:-3] += 0.05 * np.random.default_rng(9).standard_normal(theta.size - 3)   # move pi away from pi_k
+    eps = 0.1
+    grad = np.zeros_like(theta)
+    *g, g_log_std = nets.views(grad, nets.policy_shapes(SIZES))
+    geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std)
+    r = np.exp(nets.policy_logp(p, log_std, s, a)[0] - logp_beh)
+    outside = np.abs(r - r_k) > eps
+    assert 0 < outside.sum() < len(r), "the batch must hold both clipped and unclipped samples"
+    *scratch, scratch_log_std = nets.views(np.zeros_like(theta), nets.policy_shapes(SIZES))
+    fd = numeric_grad(lambda: geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, scratch, scratch_log_std),
+                      theta)
+    err = rel_error(grad, fd)
+    print(f"GePPO policy loss: max rel error {err:.2e}, {outside.sum()} of {len(r)} samples outside the clip")
+    assert err < 1e-6
+
+
+def test_objective_with_one_policy_is_ppos_clipped_surrogate():
+    theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch(seed=6, n=40)
+    logp_beh = nets.policy_logp(p, log_std, s, a)[0] + 0.3 * np.random.default_rng(1).standard_normal(40)
+    eps, g = 0.2, nets.views(np.zeros_like(theta), nets.policy_shapes(SIZES))
+    loss = geppo.policy_loss(p, log_std, s, a, logp_beh, np.ones(40), adv, np.ones(40), eps, g[:-1], g[-1])
+    A = (adv - adv.mean()) / (adv.std() + 1e-8)
+    logp = nets.policy_logp(p, log_std, s, a)[0]
+    total = 0.0
+    for j in range(40):                                  # PPO, eq. (7) of Schulman et al. (2017), per sample
+        ratio = np.exp(logp[j] - logp_beh[j])
+        total += min(ratio * A[j], min(max(ratio, 1 - eps), 1 + eps) * A[j])
+    assert np.isclose(loss, -total / 40, rtol=1e-12)
+
+
+def test_standardised_advantage_makes_the_starting_objective_zero():
+    """Eq. (43): r_k w A has mean zero after standardisation, so at theta = theta_k
+    (r = r_k) the objective is exactly zero."""
+    theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch(seed=7, n=30)
+    g = nets.views(np.zeros_like(theta), nets.policy_shapes(SIZES))
+    loss = geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv + 5.0, w, 0.1, g[:-1], g[-1])
+    assert abs(loss) < 1e-12
+
+
+# ----------------------------------------------------------------------------
+# geppo.py: whole runs
+# ----------------------------------------------------------------------------
+SMOKE = ["--env", "Hopper-v4", "--n", "256", "--minibatches", "8", "--epochs", "2", "--seed", "3"]
+
+
+def run(tmp_path, name, *extra):
+    out = str(tmp_path / name)
+    geppo.main(SMOKE + ["--out", out, *extra])
+    return out
+
+
+def read_log(out, drop_time=True):
+    with open(os.path.join(out, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    return [{k: v for k, v in r.items() if not (drop_time and k in geppo.TIME_COLUMNS)} for r in rows]
+
+
+def load(out):
+    with np.load(os.path.join(out, "checkpoint.npz")) as f:
+        return {k: f[k] for k in f.files}
+
+
+@pytest.mark.parametrize("algo", geppo.ALGOS)
+def test_smoke_run_writes_every_file(tmp_path, algo):
+    out = run(tmp_path, algo, "--algo", algo, "--total-steps", "1536", "--eval-every", "512", "--episodes", "2")
+    cfg = json.load(open(os.path.join(out, "config.json")))
+    assert cfg["algo"] == algo and cfg["versions"]["numpy"] == np.__version__
+    assert (cfg["M"], cfg["eps"]) == ((4, 0.1) if algo == "geppo" else (1, 0.2))
+    assert np.allclose(cfg["nu"], [0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])
+    rows = read_log(out, drop_time=False)
+    assert list(rows[0]) == geppo.COLUMNS
+    assert [int(r["steps"]) for r in rows] == [512, 768, 1024, 1280, 1536]      # warm-up batch counted
+    assert all(np.isfinite(float(r["tv"])) for r in rows)
+    assert [r["eval_return"] != "" for r in rows] == [True, False, True, False, True]
+    c = load(out)
+    assert int(c["steps"]) == 1536 and int(c["update"]) == 5
+    lr = [float(r["lr_actor"]) for r in rows]
+    assert (len(set(lr)) == 1) == (algo == "ppo")          # only the adaptive variants move the lr
+
+
+def test_same_seed_gives_identical_runs(tmp_path):
+    a = run(tmp_path, "a", "--total-steps", "1280")
+    b = run(tmp_path, "b", "--total-steps", "1280")
+    assert read_log(a) == read_log(b)
+    ca, cb = load(a), load(b)
+    for key in ("theta", "phi", "adam_pi_m", "obs_mean", "buf_s", "env_sim"):
+        assert np.array_equal(ca[key], cb[key]), key
+    c = run(tmp_path, "c", "--total-steps", "1280", "--seed", "4")
+    assert not np.array_equal(load(c)["theta"], ca["theta"])
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path):
+    whole = run(tmp_path, "whole", "--total-steps", "2048")
+    part = run(tmp_path, "part", "--total-steps", "1024")
+    geppo.main(["--resume", part, "--total-steps", "2048"])
+    assert read_log(part) == read_log(whole)
+    cw, cp = load(whole), load(part)
+    for key in ("theta", "phi", "adam_pi_v", "adam_v_m", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
+        assert np.array_equal(cw[key], cp[key]), key
+
+
+def test_ctrl_c_checkpoints_and_flushes(tmp_path):
+    out = str(tmp_path / "int")
+    proc = subprocess.Popen([sys.executable, "geppo.py", *SMOKE, "--total-steps", "10000000", "--out", out],
+                            cwd=os.path.dirname(os.path.abspath(geppo.__file__)), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    log = os.path.join(out, "progress.csv")
+    deadline = time.time() + 60
+    while time.time() < deadline and not (os.path.exists(log) and len(open(log).readlines()) >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stdout
+    assert "--resume" in stdout
+    assert int(load(out)["update"]) == len(read_log(out))   # the checkpoint and the log agree
+
+
+def test_non_finite_loss_stops_with_a_message(tmp_path, monkeypatch):
+    out = run(tmp_path, "ok", "--total-steps", "1024")
+    before = load(out)["theta"]
+    real = nets.value_loss
+    monkeypatch.setattr(nets, "value_loss", lambda *args: real(*args) * np.nan)
+    with pytest.raises(FloatingPointError, match=r"update 4 \(step 1280\): the critic loss"):
+        geppo.main(["--resume", out, "--total-steps", "2048"])
+    assert np.array_equal(load(out)["theta"], before)     # the last good checkpoint is untouched
+
+
+def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
+    out = run(tmp_path, "ev", "--total-steps", "768")
+    geppo.main(["--evaluate", out, "--episodes", "2"])
+    assert "over 2 episodes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "HalfCheeta-v4"], "HalfCheetah-v4"),
+    (["--env", "CartPole-v1"], "continuous (Box)"),
+    (["--n", "0"], "--n must be positive"),
+    (["--gamma", "1.5"], "--gamma must lie in (0, 1]"),
+    (["--lam", "0"], "--lam must lie in (0, 1]"),
+    (["--eps", "-0.1"], "--eps must be positive"),
+    (["--lr-actor", "0"], "--lr-actor must be positive"),
+    (["--n", "16"], "fewer samples than --minibatches"),
+    (["--B", "3", "--M-max", "4"], "--M-max"),
+    (["--total-steps", "1000"], "--total-steps"),
+])
+def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        geppo.main(argv + ["--out", str(tmp_path / "bad")])
+    text = str(e.value.code) + capsys.readouterr().err
+    assert message in text
+    assert not os.path.exists(tmp_path / "bad")              # nothing written for a run that cannot start
+
+
+def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        geppo.main(["--resume", str(tmp_path)])
+    assert "no config.json" in capsys.readouterr().err
+    out = run(tmp_path, "c", "--total-steps", "768")
+    with open(os.path.join(out, "checkpoint.npz"), "wb") as f:
+        f.write(b"not a checkpoint")
+    for argv in (["--resume", out], ["--evaluate", out]):
+        with pytest.raises(SystemExit, match="corrupt"):
+            geppo.main(argv)
+    os.remove(os.path.join(out, "checkpoint.npz"))
+    with pytest.raises(SystemExit, match="no checkpoint"):
+        geppo.main(["--evaluate", out])
+
+
+def test_geppo_learns_inverted_pendulum(tmp_path):
+    out = str(tmp_path / "ip")
+    geppo.main(["--env", "InvertedPendulum-v4", "--total-steps", "40960", "--seed", "1", "--out", out])
+    returns = [float(r["return_mean"]) for r in read_log(out) if r["return_mean"]]
+    print(f"InvertedPendulum: best iteration mean return {max(returns):.0f}, last {returns[-1]:.0f}")
+    assert max(returns[-5:]) >= 900

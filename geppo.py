@@ -1,0 +1,508 @@
+"""GePPO: Generalized Proximal Policy Optimization with Sample Reuse
+(Queeney, Paschalidis and Cassandras, NeurIPS 2021), in plain NumPy.
+
+    python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults
+    python geppo.py --env Hopper-v4 --algo ppo         # the PPO baseline (ppo-adapt: with the adaptive lr)
+    python geppo.py --resume runs/RUN_DIR              # continue an interrupted run
+    python geppo.py --evaluate runs/RUN_DIR            # mean-action return of a saved agent
+
+Equation numbers are those of the paper's appendix; `train` is the paper's
+algorithm as one loop, read top to bottom. Where the authors' code, the paper and
+common practice differ, the comment says which is followed and why.
+"""
+import argparse
+import csv
+import difflib
+import json
+import os
+import signal
+import sys
+import time
+import zipfile
+
+import numpy as np
+
+import nets
+import vtrace
+import weights
+
+ALGOS = ("geppo", "ppo", "ppo-adapt")
+
+
+def parse_args(argv=None):
+    """Every default of Table 2, named after the paper's symbol where it has one."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("--env", default="HalfCheetah-v4", help="Gymnasium env id with a continuous (Box) action space")
+    a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
+    a("--seed", type=int, default=0, help="seeds env, init, sampling and shuffling through one numpy Generator")
+    a("--total-steps", type=int, default=None, help="environment steps, warm-up included (default 1,000,000)")
+    a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N for PPO (2048)")
+    a("--B", type=int, default=2, help="B = N / n: PPO's batch split into B GePPO batches (Theorems 2-5)")
+    a("--weights", default="optimal-ess", choices=weights.SCHEMES,
+      help="policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)")
+    a("--M-max", type=int, default=10, help="largest number M of prior policies the weight programs consider")
+    a("--prune", type=float, default=0.01, help="weights nu_i below this are dropped and the rest renormalised")
+    a("--eps-ppo", type=float, default=0.2, help="PPO's clipping parameter eps^PPO")
+    a("--eps", type=float, default=None, help="clipping parameter; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31))")
+    a("--gamma", type=float, default=0.995, help="discount rate gamma")
+    a("--lam", type=float, default=0.97, help="GAE / V-trace parameter lambda")
+    a("--c-bar", type=float, default=1.0, help="V-trace truncation c_bar")
+    a("--epochs", type=int, default=10, help="epochs per update")
+    a("--minibatches", type=int, default=32, help="minibatches per epoch (size = samples in buffer / this)")
+    a("--lr-actor", type=float, default=None, help="initial policy learning rate eta (3e-4; Ant 1e-4, Humanoid 3e-5)")
+    a("--lr-critic", type=float, default=3e-4, help="value function learning rate")
+    a("--alpha", type=float, default=0.03, help="adaptive lr factor alpha: lr /= or *= (1 + alpha)")
+    a("--beta", type=float, default=0.5, help="adaptive lr lower threshold factor beta: band [beta eps/2, eps/2]")
+    a("--std-mult", type=float, default=None, help="initial std as a multiple of half the action range (1.0; Ant, Humanoid 0.5)")
+    a("--max-grad-norm", type=float, default=0.5, help="global-norm clip of the actor gradient")
+    a("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes of both networks")
+    a("--out", default=None, help="run directory (default runs/<env>__<algo>__<seed>__<time>)")
+    a("--checkpoint-every", type=int, default=100_000, help="environment steps between checkpoints")
+    a("--eval-every", type=int, default=0, help="environment steps between mean-action evaluations (0: none)")
+    a("--episodes", type=int, default=10, help="episodes per evaluation")
+    a("--resume", metavar="RUN_DIR", help="continue the run saved in RUN_DIR (optionally to a new --total-steps)")
+    a("--evaluate", metavar="RUN_DIR", help="evaluate the agent saved in RUN_DIR and exit")
+    args = p.parse_args(argv)
+    return p, args
+
+
+def configure(p, args):
+    """Resolve the per-algorithm and per-env defaults and reject impossible
+    settings with an argparse error that names the flag."""
+    ppo = args.algo != "geppo"
+    env_name = args.env.split("-")[0]
+    if args.total_steps is None:
+        args.total_steps = 1_000_000
+    if args.n is None:
+        args.n = 2048 if ppo else 1024
+    if args.lr_actor is None:
+        args.lr_actor = {"Ant": 1e-4, "Humanoid": 3e-5}.get(env_name, 3e-4)
+    if args.std_mult is None:
+        args.std_mult = 0.5 if env_name in ("Ant", "Humanoid") else 1.0
+    for flag in ("n", "epochs", "minibatches", "total_steps", "checkpoint_every", "episodes", "B", "M_max"):
+        if getattr(args, flag) <= 0:
+            p.error(f"--{flag.replace('_', '-')} must be positive, got {getattr(args, flag)}")
+    for flag in ("eps_ppo", "lr_actor", "lr_critic", "c_bar", "max_grad_norm", "std_mult"):
+        if getattr(args, flag) <= 0:
+            p.error(f"--{flag.replace('_', '-')} must be positive, got {getattr(args, flag)}")
+    for flag in ("gamma", "lam"):
+        if not 0 < getattr(args, flag) <= 1:
+            p.error(f"--{flag} must lie in (0, 1], got {getattr(args, flag)}")
+    if args.eps is not None and args.eps <= 0:
+        p.error(f"--eps must be positive, got {args.eps}")
+    if args.alpha < 0 or not 0 <= args.beta <= 1:
+        p.error("--alpha must be >= 0 and --beta in [0, 1]")
+    if args.eval_every < 0:
+        p.error("--eval-every must be >= 0")
+    if args.n < args.minibatches:
+        p.error(f"--n {args.n} gives fewer samples than --minibatches {args.minibatches}: raise --n or lower --minibatches")
+    if args.total_steps < 2 * args.n:
+        p.error(f"--total-steps {args.total_steps} must cover the warm-up batch and one update: at least 2 * n = {2 * args.n}")
+    try:
+        nu = np.array([1.0]) if ppo else weights.policy_weights(args.weights, args.B, args.M_max, args.prune)
+    except ValueError as e:
+        p.error(f"--weights {args.weights} with --B {args.B} --M-max {args.M_max} --prune {args.prune}: {e}")
+    args.nu = nu.tolist()
+    args.M = len(nu)
+    if args.eps is None:
+        args.eps = weights.clip_epsilon(args.eps_ppo, nu)      # Lemma 4, eq. (31)
+    args.adaptive_lr = args.algo != "ppo"
+    return args
+
+
+# ----------------------------------------------------------------------------
+# Environment
+# ----------------------------------------------------------------------------
+def make_env(env_id):
+    """gym.make with errors that say what to do, and a check for a Box action space."""
+    import gymnasium as gym
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # a missing simulator, a bad install: say which env and why
+        raise SystemExit(f"error: could not create '{env_id}': {type(e).__name__}: {e}")
+    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        raise SystemExit(f"error: '{env_id}' has a {type(env.action_space).__name__} action space; "
+                         "GePPO here needs continuous (Box) actions and observations")
+    return env
+
+
+def get_env_state(env):
+    """What an env needs to continue exactly where it is: the simulator state
+    (MuJoCo's integration state, or a classic-control `state`), the time-limit
+    counter and the env's random stream."""
+    import gymnasium as gym
+    import mujoco
+    u = env.unwrapped
+    if hasattr(u, "data"):
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        sim = np.empty(mujoco.mj_stateSize(u.model, spec))
+        mujoco.mj_getState(u.model, u.data, sim, spec)
+    else:
+        sim = np.array(u.state, dtype=np.float64)
+    w = env
+    while not isinstance(w, gym.wrappers.TimeLimit):
+        w = w.env
+    return {"sim": sim, "elapsed": w._elapsed_steps, "np_random": json.dumps(u.np_random.bit_generator.state)}
+
+
+def set_env_state(env, st):
+    import gymnasium as gym
+    import mujoco
+    u = env.unwrapped
+    if hasattr(u, "data"):
+        mujoco.mj_setState(u.model, u.data, st["sim"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    else:
+        u.state = st["sim"].copy()
+    w = env
+    while not isinstance(w, gym.wrappers.TimeLimit):
+        w = w.env
+    w._elapsed_steps = int(st["elapsed"])
+    u.np_random.bit_generator.state = json.loads(str(st["np_random"]))
+
+
+# ----------------------------------------------------------------------------
+# The GePPO objective (Theorem 1's surrogate, clipped as in Section 6)
+# ----------------------------------------------------------------------------
+def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
+    """L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ), its gradient written
+    into g and g_log_std. r = pi_theta / pi_beh, r_k = pi_k / pi_beh, w = M nu_age.
+
+    A is first standardised as eq. (43) asks, so that r_k w A has mean zero
+    on the minibatch: mu = mean(r_k w A) / mean(r_k w), sigma = std(r_k w A).
+    The authors' code weights by w and divides by the std of r_k w A (eq. (43)
+    has no w); we follow the code, whose numbers the paper reports.
+    The clip is centred on r_k and additive; with M = 1, r_k = 1 and this is
+    PPO's clipped objective exactly.
+    """
+    rkw = r_k * w
+    A = (adv - np.mean(rkw * adv) / np.mean(rkw)) / (np.std(rkw * adv) + 1e-8)
+    logp, cache = nets.policy_logp(p, log_std, s, a)
+    r = np.exp(logp - logp_beh)
+    clipped = np.clip(r, r_k - eps, r_k + eps)
+    unclipped_min = r * A <= clipped * A        # where the min takes r A, the gradient flows through r
+    loss = -np.mean(w * np.minimum(r * A, clipped * A))
+    nets.policy_backward(p, log_std, cache, -(w * A * r * unclipped_min) / len(r), g, g_log_std)   # dr/dlog pi = r
+    return loss
+
+
+# ----------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------
+def save_checkpoint(path, state):
+    """Write then rename, so an interruption never leaves a half-written file."""
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **state)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    if not os.path.exists(path):
+        raise SystemExit(f"error: no checkpoint at {path}: was the run started with this --out directory?")
+    try:
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise SystemExit(f"error: the checkpoint {path} is corrupt or unreadable ({type(e).__name__}: {e}); "
+                         "delete it and start a new run, or restore a copy")
+
+
+# ----------------------------------------------------------------------------
+# Evaluation: the deterministic (mean-action) policy, frozen normaliser
+# ----------------------------------------------------------------------------
+def evaluate(env, p, obs_stats, episodes, seed):
+    """Mean and std of the undiscounted return of the mean action mu(s), each
+    episode reset with its own seed so evaluations never touch the training stream."""
+    low, high = env.action_space.low, env.action_space.high
+    returns = []
+    for j in range(episodes):
+        o, _ = env.reset(seed=seed + j)
+        total, done = 0.0, False
+        while not done:
+            o, r, term, trunc, _ = env.step(np.clip(nets.policy_mean(p, nets.normalize(obs_stats, o)), low, high))
+            total += r
+            done = term or trunc
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+# ----------------------------------------------------------------------------
+# Training: the paper's algorithm, one iteration per batch of n new samples
+# ----------------------------------------------------------------------------
+COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
+           "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time"]
+TIME_COLUMNS = ("sps", "time")
+
+
+class Interrupt:
+    """The first Ctrl-C asks the loop to stop after the current update (then it
+    checkpoints and exits); a second one stops at once."""
+    requested = False
+
+    @classmethod
+    def handler(cls, signum, frame):
+        cls.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("\ninterrupt: finishing this update, then saving a checkpoint (Ctrl-C again to abort)", flush=True)
+
+
+def train(cfg, out, resume=False):
+    import gymnasium as gym
+    env = make_env(cfg.env)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low, env.action_space.high
+    n, M, nu, eps, gamma = cfg.n, cfg.M, np.array(cfg.nu), cfg.eps, cfg.gamma
+    rng = np.random.default_rng(cfg.seed)
+
+    # Networks: separate policy-mean and value MLPs (Appendix D), flat parameters
+    sizes_pi, sizes_v = [obs_dim, *cfg.hidden, act_dim], [obs_dim, *cfg.hidden, 1]
+    theta = nets.policy_init(sizes_pi, nets.initial_std(low, high, cfg.std_mult), rng)
+    phi = nets.value_init(sizes_v, rng)
+    *p, log_std = nets.views(theta, nets.policy_shapes(sizes_pi))
+    q = nets.views(phi, nets.layer_shapes(sizes_v))
+    grad_theta, grad_phi = np.zeros_like(theta), np.zeros_like(phi)
+    *g, g_log_std = nets.views(grad_theta, nets.policy_shapes(sizes_pi))
+    gq = nets.views(grad_phi, nets.layer_shapes(sizes_v))
+    opt_pi, opt_v = nets.adam_init(theta), nets.adam_init(phi)
+    obs_stats, ret_stats = nets.stats_init(obs_dim), nets.stats_init()
+    lr = cfg.lr_actor
+
+    # The buffer: the newest M batches, oldest first, in time order, inputs raw
+    buf = {"s": np.zeros((M * n, obs_dim)), "s2": np.zeros((M * n, obs_dim)), "a": np.zeros((M * n, act_dim)),
+           "logp": np.zeros(M * n), "r": np.zeros(M * n), "ret": np.zeros(M * n),
+           "term": np.zeros(M * n, bool), "done": np.zeros(M * n, bool)}
+    k = 0                                          # batches in the buffer (< M during warm-up)
+    steps = update = episodes = 0
+    ep = {"ret": 0.0, "len": 0, "G": 0.0}          # running episode return, length, discounted return
+    wall0 = 0.0
+    ckpt_path = os.path.join(out, "checkpoint.npz")
+
+    env.action_space.seed(int(rng.integers(2**31)))
+    o, _ = env.reset(seed=int(rng.integers(2**31)))
+
+    def rollout(n):
+        """Collect n steps with the current policy; episodes continue across calls.
+        The batch is written into the last n rows of buf (raw inputs, unclipped actions)."""
+        nonlocal o, episodes
+        finished = []
+        for t in range(M * n - n, M * n):
+            a, logp = nets.policy_sample(p, log_std, nets.normalize(obs_stats, o), rng)
+            o2, r, term, trunc, _ = env.step(np.clip(a, low, high))
+            ep["ret"] += r
+            ep["len"] += 1
+            ep["G"] = gamma * ep["G"] + r           # discounted return, for the reward scale
+            buf["s"][t], buf["a"][t], buf["logp"][t], buf["r"][t] = o, a, logp, r
+            buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
+            if term or trunc:
+                finished.append(ep["ret"])
+                ep.update(ret=0.0, len=0, G=0.0)
+                o2, _ = env.reset()
+            o = o2
+        episodes += len(finished)
+        return finished
+
+    def checkpoint_state():
+        """Everything needed to continue exactly: parameters, Adam, normalisers,
+        lr, random streams, the last M-1 batches and the env position."""
+        st = {"theta": theta, "phi": phi, "lr": lr, "k": k, "steps": steps, "update": update,
+              "episodes": episodes, "wall": wall0 + time.time() - t0, "o": o,
+              "ep": np.array([ep["ret"], ep["len"], ep["G"]]), "rng": json.dumps(rng.bit_generator.state)}
+        for name, opt in (("pi", opt_pi), ("v", opt_v)):
+            st.update({f"adam_{name}_m": opt["m"], f"adam_{name}_v": opt["v"], f"adam_{name}_t": opt["t"]})
+        for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
+            st.update({f"{name}_{x}": stt[x] for x in ("mean", "var", "count")})
+        st.update({f"buf_{x}": v[n:] for x, v in buf.items()})
+        st.update({f"env_{x}": v for x, v in get_env_state(env).items()})
+        return st
+
+    t0 = time.time()
+    if resume:
+        c = load_checkpoint(ckpt_path)
+        try:
+            theta[...], phi[...] = c["theta"], c["phi"]
+            lr, k, steps, update, episodes, wall0 = float(c["lr"]), int(c["k"]), int(c["steps"]), \
+                int(c["update"]), int(c["episodes"]), float(c["wall"])
+            o = c["o"]
+            ep.update(ret=float(c["ep"][0]), len=int(c["ep"][1]), G=float(c["ep"][2]))
+            rng.bit_generator.state = json.loads(str(c["rng"]))
+            for name, opt in (("pi", opt_pi), ("v", opt_v)):
+                opt["m"][...], opt["v"][...], opt["t"] = c[f"adam_{name}_m"], c[f"adam_{name}_v"], int(c[f"adam_{name}_t"])
+            for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
+                stt.update(mean=c[f"{name}_mean"], var=c[f"{name}_var"], count=float(c[f"{name}_count"]))
+            for x, v in buf.items():
+                v[n:] = c[f"buf_{x}"]
+            set_env_state(env, {x: c[f"env_{x}"] for x in ("sim", "elapsed", "np_random")})
+        except (KeyError, ValueError) as e:
+            raise SystemExit(f"error: the checkpoint {ckpt_path} does not match this run's config.json ({e})")
+    else:
+        # Warm-up: one batch with the initial policy only to start the normalisers
+        # (the authors discard it too); its steps count toward the budget.
+        rollout(n)
+        nets.stats_update(obs_stats, buf["s"][-n:])
+        nets.stats_update(ret_stats, buf["ret"][-n:])
+        steps = n
+
+    eval_env = make_env(cfg.env) if cfg.eval_every else None
+    log_mode = "a" if resume else "w"
+    if resume:   # drop rows logged after the checkpoint, so the log continues where the state does
+        with open(os.path.join(out, "progress.csv")) as f:
+            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
+    logf = open(os.path.join(out, "progress.csv"), "w", newline="")
+    log = csv.DictWriter(logf, fieldnames=COLUMNS)
+    log.writeheader()
+    if resume:
+        log.writerows(rows)
+    logf.flush()
+
+    Interrupt.requested = False
+    old_handler = signal.signal(signal.SIGINT, Interrupt.handler)
+    last_print, last_ckpt = 0.0, steps
+    try:
+        while steps + n <= cfg.total_steps and not Interrupt.requested:
+            t_iter = time.time()
+            # 1. Collect n new samples with pi_k; the oldest batch leaves the buffer
+            for v in buf.values():
+                v[:-n] = v[n:]
+            finished = rollout(n)
+            steps += n
+            k = min(k + 1, M)
+            N = k * n
+            B = {x: v[-N:] for x, v in buf.items()}
+
+            # 2. Policy weights by age i (newest i = 0): w = M nu_i; while k < M
+            #    batches exist, nu is cut to the ages present and renormalised
+            w_age = k * nu[:k] / nu[:k].sum()
+            w = np.repeat(w_age[::-1], n)
+
+            # 3. Inputs normalised with the current statistics, so pi_k and V see
+            #    what the current policy sees (the authors keep stale normalised
+            #    inputs); the behaviour log-prob is the one recorded at sampling.
+            s, s2 = nets.normalize(obs_stats, B["s"]), nets.normalize(obs_stats, B["s2"])
+            rew = nets.scale(ret_stats, B["r"])
+            a, logp_beh = B["a"], B["logp"]
+            logp_k, _ = nets.policy_logp(p, log_std, s, a)
+            r_k = np.exp(logp_k - logp_beh)                                 # pi_k / pi_{k-i}
+            v, v2 = nets.value(q, s), nets.value(q, s2)
+            ends = B["done"].copy()
+            ends[-1] = True                                                 # the buffer's end cuts the recursion
+            adv, v_target = vtrace.vtrace(rew, v, v2, B["term"], ends, np.minimum(cfg.c_bar, r_k),
+                                          gamma, cfg.lam)                   # eqs. (41)-(42)
+
+            # 4. Epochs of minibatch steps: a critic step, then an actor step
+            critic_loss, n_mb = 0.0, 0
+            for epoch in range(cfg.epochs):
+                for mb in np.array_split(rng.permutation(N), cfg.minibatches):
+                    critic_loss += nets.value_loss(q, s[mb], v_target[mb], w[mb], gq)
+                    nets.adam_step(phi, grad_phi, opt_v, cfg.lr_critic)
+                    policy_loss(p, log_std, s[mb], a[mb], logp_beh[mb], r_k[mb], adv[mb], w[mb], eps, g, g_log_std)
+                    nets.clip_grad_norm(grad_theta, cfg.max_grad_norm)
+                    nets.adam_step(theta, grad_theta, opt_pi, lr)
+                    n_mb += 1
+            update += 1
+            for name, x in (("critic loss", critic_loss), ("policy parameters", theta), ("value parameters", phi)):
+                if not np.all(np.isfinite(x)):
+                    raise FloatingPointError(f"update {update} (step {steps}): the {name} became non-finite; "
+                                             f"the last good checkpoint is {ckpt_path}")
+
+            # 5. The TV step of this update, Lemma 3, eq. (27): 1/2 E_nu E[|r - r_k|],
+            #    and the adaptive learning rate that keeps it in [beta eps/2, eps/2]
+            logp_new, _ = nets.policy_logp(p, log_std, s, a)
+            r = np.exp(logp_new - logp_beh)
+            tv = 0.5 * np.mean(w * np.abs(r - r_k))
+            if cfg.adaptive_lr:
+                if tv > eps / 2:
+                    lr /= 1 + cfg.alpha
+                elif tv < cfg.beta * eps / 2:
+                    lr *= 1 + cfg.alpha
+            rho = r / r_k                                                   # pi / pi_k
+            approx_kl = np.mean(w * r_k * (rho - 1 - np.log(rho)))          # KL(pi_k || pi), importance-weighted
+            clip_frac = np.mean(np.abs(r - r_k) > eps)
+
+            # 6. Normalisers take in the newest batch
+            nets.stats_update(obs_stats, buf["s"][-n:])
+            nets.stats_update(ret_stats, buf["ret"][-n:])
+
+            # Log, evaluate, checkpoint
+            eval_return = ""
+            if cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every:
+                eval_return = evaluate(eval_env, p, obs_stats, cfg.episodes, cfg.seed + 10**6 + update)[0]
+            now = time.time()
+            row = {"steps": steps, "update": update, "episodes": episodes,
+                   "return_mean": np.mean(finished) if finished else "", "eval_return": eval_return,
+                   "tv": tv, "tv_target": eps / 2, "lr_actor": lr, "clip_frac": clip_frac, "approx_kl": approx_kl,
+                   "entropy": nets.entropy(log_std), "critic_loss": critic_loss / n_mb,
+                   "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
+                   "sps": n / (now - t_iter), "time": wall0 + now - t0}
+            log.writerow({c: (f"{x:.6g}" if isinstance(x, float) else x) for c, x in row.items()})
+            logf.flush()
+            if steps - last_ckpt >= cfg.checkpoint_every:
+                save_checkpoint(ckpt_path, checkpoint_state())
+                last_ckpt = steps
+            if now - last_print > 5 or steps + n > cfg.total_steps:
+                sps = (steps - n) / max(wall0 + now - t0, 1e-9)
+                ret = f"{np.mean(finished):9.1f}" if finished else "        -"
+                print(f"steps {steps:>9,} | return {ret} | tv {tv:.4f} / {eps / 2:.4f} | lr {lr:.2e} | "
+                      f"{row['sps']:,.0f} sps | {(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
+                last_print = now
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
+        logf.close()
+    save_checkpoint(ckpt_path, checkpoint_state())
+    if Interrupt.requested:
+        print(f"stopped at step {steps:,}; continue with: python geppo.py --resume {out}")
+    return theta, phi
+
+
+def package_versions():
+    from importlib.metadata import version, PackageNotFoundError
+    out = {"python": sys.version.split()[0]}
+    for name in ("numpy", "scipy", "gymnasium", "mujoco"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def main(argv=None):
+    p, args = parse_args(argv)
+    for run_dir in (args.evaluate, args.resume):
+        if run_dir and not os.path.exists(os.path.join(run_dir, "config.json")):
+            p.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
+    if args.evaluate:
+        cfg = argparse.Namespace(**json.load(open(os.path.join(args.evaluate, "config.json"))))
+        c = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"))
+        env = make_env(cfg.env)
+        sizes = [env.observation_space.shape[0], *cfg.hidden, env.action_space.shape[0]]
+        *pol, _ = nets.views(c["theta"], nets.policy_shapes(sizes))
+        mean, std = evaluate(env, pol, {"mean": c["obs_mean"], "var": c["obs_var"]}, args.episodes, 10**9)
+        print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(c['steps']):,} steps: "
+              f"return {mean:.1f} +- {std:.1f} over {args.episodes} episodes (mean action)")
+        return
+    if args.resume:
+        cfg = argparse.Namespace(**json.load(open(os.path.join(args.resume, "config.json"))))
+        if args.total_steps is not None:
+            cfg.total_steps = args.total_steps
+        return train(cfg, args.resume, resume=True)
+    cfg = configure(p, args)
+    make_env(cfg.env).close()         # an unknown env or a discrete one fails here, before anything is written
+    out = cfg.out or os.path.join("runs", f"{cfg.env}__{cfg.algo}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
+    os.makedirs(out, exist_ok=True)
+    config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate")}
+    config.update(out=out, versions=package_versions(), command=" ".join(sys.argv))
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
+    print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}, eps {cfg.eps:.4g}; "
+          f"logging to {out}")
+    return train(cfg, out)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except FloatingPointError as e:
+        sys.exit(f"error: {e}")

@@ -1,0 +1,78 @@
+"""V-trace advantages and value targets for GePPO (appendix D, eqs. (41)-(42)).
+
+With delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t) this computes
+    A_t     = sum_{j>=0} (gamma lam)^j (prod_{i=1..j} c_{t+i}) delta_{t+j}
+              = delta_t + gamma lam c_{t+1} A_{t+1},   (eq. (42), lambda-averaged)
+    V_hat_t = V(s_t) + c_t A_t,                      (eq. (41), lambda-averaged)
+the sums running to the end of the piece containing t (no second term in the
+recursion where ends[t]; GAE's cut of a finite piece). The lambda-average is
+GAE's: (1 - lam) sum_{K>=1} lam^(K-1) A^(K) turns gamma^j into (gamma lam)^j.
+With lam = 1 and no ends, A_t is eq. (42) with K to the end of the data and
+V_hat_t is eq. (41): c_t multiplies every term, so the product starts at i=0.
+Espeholt et al. truncate the last ratio of each term with rho_bar and the
+others with c_bar; we follow the paper, one c_bar for both (it notes they are
+equal in practice, 1.0), which is also what the authors' code computes.
+"""
+import numpy as np
+
+
+def _scan(x, g):
+    """Solve x_t <- x_t + g_t x_{t+1} (t < T-1) backwards, in place, by doubling.
+
+    Invariant: before the pass with offset k, x_t = sum_{j<k} (prod_{i<j}
+    g_{t+i}) delta_{t+j} (terms past T-1 absent) and, for t < T-k (the only
+    entries read), g_t = prod_{i<k} g_{t+i}. The pass x_t += g_t x_{t+k},
+    g_t <- g_t g_{t+k} doubles k, so after ceil(log2 T) passes x holds the same
+    sum as the loop, in tree order: exact up to rounding. Once g[:T-k] is all
+    0, every later pass adds exact zeros, so stopping then is exact. Safe: with
+    gamma lam c_bar <= 1 each product lies in [0, 1] and can only underflow to
+    0, dropping terms below 1e-308 |delta|; nothing is divided. Two g buffers
+    and one scratch array avoid temporaries and overlapping writes.
+    """
+    T = x.shape[0]
+    g2, tmp = np.empty_like(g), np.empty_like(x)
+    k = 1
+    while k < T and g[:T - k].any():
+        n, m = T - k, max(T - 2 * k, 0)
+        np.multiply(g[:n], x[k:], out=tmp[:n])
+        x[:n] += tmp[:n]
+        np.multiply(g[:m], g[k:k + m], out=g2[:m])
+        g, g2 = g2, g
+        k *= 2
+    return x
+
+
+def vtrace(rewards, values, next_values, terminated, ends, c, gamma, lam):
+    """Return (adv, v_target): eqs. (42) and (41), lambda-averaged (see module).
+
+    All inputs are 1-D of length T in time order; the result has the float
+    dtype of the inputs (float32 stays float32). values[t] = V(s_t);
+    next_values[t] = V(s_{t+1}) of the true next observation (on truncation the
+    final observation the env returned, not the one after reset).
+    terminated[t]: the episode truly ended at t, so V(s_{t+1}) is not used
+        (where() is used, so a NaN there is harmless).
+    ends[t]: the recursion stops after t (termination, time-limit truncation, a
+        cut at the end of the buffer); must hold wherever terminated does. The
+        last element always acts as an end, whatever ends[-1] says.
+    c[t] = min(c_bar, pi_k(a_t|s_t) / pi_beh(a_t|s_t)), truncated by the caller.
+    """
+    arrays = [np.asarray(a) for a in (rewards, values, next_values, c)]
+    dt = np.result_type(*arrays, np.float32)
+    r, v, nv, c = (a.astype(dt, copy=False) for a in arrays)
+    term = np.asarray(terminated, dtype=bool)
+    end = np.asarray(ends, dtype=bool)
+    if any(a.ndim != 1 or a.shape != r.shape for a in (v, nv, c, term, end)):
+        raise ValueError("vtrace: all inputs must be 1-D arrays of one length")
+    if np.any(term & ~end):
+        raise ValueError("vtrace: set ends[t] wherever terminated[t] is set")
+    gamma, lam = dt.type(gamma), dt.type(lam)
+    adv = r + gamma * np.where(term, dt.type(0), nv) - v        # delta_t
+    g = np.where(end[:-1], dt.type(0), (gamma * lam) * c[1:])   # g_t, t < T-1
+    _scan(adv, g)
+    return adv, v + c * adv
+
+
+def gae(rewards, values, next_values, terminated, ends, gamma, lam):
+    """GAE and the TD(lambda) return: vtrace with every c = 1 (same arguments)."""
+    ones = np.ones(np.shape(rewards), np.asarray(values).dtype)
+    return vtrace(rewards, values, next_values, terminated, ends, ones, gamma, lam)
