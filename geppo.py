@@ -14,6 +14,7 @@ import argparse
 import csv
 import difflib
 import json
+import math
 import os
 import signal
 import sys
@@ -57,6 +58,8 @@ def parse_args(argv=None):
     a("--std-mult", type=float, default=None, help="initial std as a multiple of half the action range (1.0; Ant, Humanoid 0.5)")
     a("--max-grad-norm", type=float, default=0.5, help="global-norm clip of the actor gradient")
     a("--hidden", type=int, nargs="+", default=[64, 64], help="hidden layer sizes of both networks")
+    a("--dtype", default="float32", choices=("float32", "float64"),
+      help="precision of the networks and the update; float32 trains about 1.6x faster (statistics stay float64)")
     a("--out", default=None, help="run directory (default runs/<env>__<algo>__<seed>__<time>)")
     a("--checkpoint-every", type=int, default=100_000, help="environment steps between checkpoints")
     a("--eval-every", type=int, default=0, help="environment steps between mean-action evaluations (0: none)")
@@ -179,14 +182,17 @@ def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
     The clip is centred on r_k and additive; with M = 1, r_k = 1 and this is
     PPO's clipped objective exactly.
     """
-    rkw = r_k * w
-    A = (adv - np.mean(rkw * adv) / np.mean(rkw)) / (np.std(rkw * adv) + 1e-8)
+    N, rkw = len(adv), r_k * w
+    x = rkw * adv
+    mean_x = x.sum() / N
+    A = (adv - mean_x * N / rkw.sum()) / (math.sqrt(max(x @ x / N - mean_x * mean_x, 0.0)) + 1e-8)
     logp, cache = nets.policy_logp(p, log_std, s, a)
     r = np.exp(logp - logp_beh)
-    clipped = np.clip(r, r_k - eps, r_k + eps)
-    unclipped_min = r * A <= clipped * A        # where the min takes r A, the gradient flows through r
-    loss = -np.mean(w * np.minimum(r * A, clipped * A))
-    nets.policy_backward(p, log_std, cache, -(w * A * r * unclipped_min) / len(r), g, g_log_std)   # dr/dlog pi = r
+    rA, clipped_A = r * A, np.minimum(np.maximum(r, r_k - eps), r_k + eps) * A
+    wA = w * A
+    loss = -(w @ np.minimum(rA, clipped_A)) / N
+    # where the min takes r A, the gradient flows through r, and dr/dlog pi = r
+    nets.policy_backward(p, log_std, cache, (rA <= clipped_A) * wA * r / -N, g, g_log_std)
     return loss
 
 
@@ -234,8 +240,9 @@ def evaluate(env, p, obs_stats, episodes, seed):
 # Training: the paper's algorithm, one iteration per batch of n new samples
 # ----------------------------------------------------------------------------
 COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
-           "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time"]
-TIME_COLUMNS = ("sps", "time")
+           "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
+           "t_env", "t_policy", "t_update"]
+TIME_COLUMNS = ("sps", "time", "t_env", "t_policy", "t_update")   # seconds: wall time, and this iteration's split
 
 
 class Interrupt:
@@ -260,14 +267,21 @@ def train(cfg, out, resume=False):
 
     # Networks: separate policy-mean and value MLPs (Appendix D), flat parameters
     sizes_pi, sizes_v = [obs_dim, *cfg.hidden, act_dim], [obs_dim, *cfg.hidden, 1]
+    dt = np.dtype(cfg.dtype)
     theta = nets.policy_init(sizes_pi, nets.initial_std(low, high, cfg.std_mult), rng)
-    phi = nets.value_init(sizes_v, rng)
+    # Policy theta and value phi share one vector (and one gradient vector), so a
+    # single Adam call steps both: the two losses do not depend on each other's
+    # parameters, so this equals a critic step followed by an actor step.
+    params = np.concatenate([theta, nets.value_init(sizes_v, rng)]).astype(dt)
+    theta, phi = params[:theta.size], params[theta.size:]
+    grad = np.zeros_like(params)
+    grad_theta, grad_phi = grad[:theta.size], grad[theta.size:]
     *p, log_std = nets.views(theta, nets.policy_shapes(sizes_pi))
     q = nets.views(phi, nets.layer_shapes(sizes_v))
-    grad_theta, grad_phi = np.zeros_like(theta), np.zeros_like(phi)
     *g, g_log_std = nets.views(grad_theta, nets.policy_shapes(sizes_pi))
     gq = nets.views(grad_phi, nets.layer_shapes(sizes_v))
-    opt_pi, opt_v = nets.adam_init(theta), nets.adam_init(phi)
+    opt = nets.adam_init(params)
+    lrs = np.full_like(params, cfg.lr_critic)     # per-parameter Adam rates: eta for theta, the critic's for phi
     obs_stats, ret_stats = nets.stats_init(obs_dim), nets.stats_init()
     lr = cfg.lr_actor
 
@@ -288,10 +302,14 @@ def train(cfg, out, resume=False):
         """Collect n steps with the current policy; episodes continue across calls.
         The batch is written into the last n rows of buf (raw inputs, unclipped actions)."""
         nonlocal o, episodes
-        finished = []
+        finished, t_env = [], 0.0
+        xi = rng.standard_normal((n, act_dim), dtype=dt)      # the batch's sampling noise, drawn at once
         for t in range(M * n - n, M * n):
-            a, logp = nets.policy_sample(p, log_std, nets.normalize(obs_stats, o), rng)
+            s = nets.normalize(obs_stats, o).astype(dt)
+            a, logp = nets.policy_sample(p, log_std, s, xi[t - (M - 1) * n])
+            t_step = time.perf_counter()
             o2, r, term, trunc, _ = env.step(np.clip(a, low, high))
+            t_env += time.perf_counter() - t_step
             ep["ret"] += r
             ep["len"] += 1
             ep["G"] = gamma * ep["G"] + r           # discounted return, for the reward scale
@@ -303,16 +321,15 @@ def train(cfg, out, resume=False):
                 o2, _ = env.reset()
             o = o2
         episodes += len(finished)
-        return finished
+        return finished, t_env
 
     def checkpoint_state():
         """Everything needed to continue exactly: parameters, Adam, normalisers,
         lr, random streams, the last M-1 batches and the env position."""
-        st = {"theta": theta, "phi": phi, "lr": lr, "k": k, "steps": steps, "update": update,
+        st = {"theta": theta, "phi": phi, "adam_m": opt["m"], "adam_v": opt["v"], "adam_t": opt["t"],
+              "lr": lr, "k": k, "steps": steps, "update": update,
               "episodes": episodes, "wall": wall0 + time.time() - t0, "o": o,
               "ep": np.array([ep["ret"], ep["len"], ep["G"]]), "rng": json.dumps(rng.bit_generator.state)}
-        for name, opt in (("pi", opt_pi), ("v", opt_v)):
-            st.update({f"adam_{name}_m": opt["m"], f"adam_{name}_v": opt["v"], f"adam_{name}_t": opt["t"]})
         for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
             st.update({f"{name}_{x}": stt[x] for x in ("mean", "var", "count")})
         st.update({f"buf_{x}": v[n:] for x, v in buf.items()})
@@ -329,8 +346,7 @@ def train(cfg, out, resume=False):
             o = c["o"]
             ep.update(ret=float(c["ep"][0]), len=int(c["ep"][1]), G=float(c["ep"][2]))
             rng.bit_generator.state = json.loads(str(c["rng"]))
-            for name, opt in (("pi", opt_pi), ("v", opt_v)):
-                opt["m"][...], opt["v"][...], opt["t"] = c[f"adam_{name}_m"], c[f"adam_{name}_v"], int(c[f"adam_{name}_t"])
+            opt["m"][...], opt["v"][...], opt["t"] = c["adam_m"], c["adam_v"], int(c["adam_t"])
             for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
                 stt.update(mean=c[f"{name}_mean"], var=c[f"{name}_var"], count=float(c[f"{name}_count"]))
             for x, v in buf.items():
@@ -367,7 +383,8 @@ def train(cfg, out, resume=False):
             # 1. Collect n new samples with pi_k; the oldest batch leaves the buffer
             for v in buf.values():
                 v[:-n] = v[n:]
-            finished = rollout(n)
+            finished, t_env = rollout(n)
+            t_rollout = time.time() - t_iter
             steps += n
             k = min(k + 1, M)
             N = k * n
@@ -376,14 +393,14 @@ def train(cfg, out, resume=False):
             # 2. Policy weights by age i (newest i = 0): w = M nu_i; while k < M
             #    batches exist, nu is cut to the ages present and renormalised
             w_age = k * nu[:k] / nu[:k].sum()
-            w = np.repeat(w_age[::-1], n)
+            w = np.repeat(w_age[::-1], n).astype(dt)
 
             # 3. Inputs normalised with the current statistics, so pi_k and V see
             #    what the current policy sees (the authors keep stale normalised
             #    inputs); the behaviour log-prob is the one recorded at sampling.
-            s, s2 = nets.normalize(obs_stats, B["s"]), nets.normalize(obs_stats, B["s2"])
-            rew = nets.scale(ret_stats, B["r"])
-            a, logp_beh = B["a"], B["logp"]
+            s, s2 = nets.normalize(obs_stats, B["s"]).astype(dt), nets.normalize(obs_stats, B["s2"]).astype(dt)
+            rew = nets.scale(ret_stats, B["r"]).astype(dt)
+            a, logp_beh = B["a"].astype(dt), B["logp"].astype(dt)
             logp_k, _ = nets.policy_logp(p, log_std, s, a)
             r_k = np.exp(logp_k - logp_beh)                                 # pi_k / pi_{k-i}
             v, v2 = nets.value(q, s), nets.value(q, s2)
@@ -392,16 +409,20 @@ def train(cfg, out, resume=False):
             adv, v_target = vtrace.vtrace(rew, v, v2, B["term"], ends, np.minimum(cfg.c_bar, r_k),
                                           gamma, cfg.lam)                   # eqs. (41)-(42)
 
-            # 4. Epochs of minibatch steps: a critic step, then an actor step
-            critic_loss, n_mb = 0.0, 0
+            # 4. Epochs of minibatch steps: a critic step, then an actor step.
+            #    Shuffling once per epoch makes every minibatch a contiguous slice.
+            critic_loss, edges = 0.0, np.arange(cfg.minibatches + 1) * N // cfg.minibatches
             for epoch in range(cfg.epochs):
-                for mb in np.array_split(rng.permutation(N), cfg.minibatches):
-                    critic_loss += nets.value_loss(q, s[mb], v_target[mb], w[mb], gq)
-                    nets.adam_step(phi, grad_phi, opt_v, cfg.lr_critic)
-                    policy_loss(p, log_std, s[mb], a[mb], logp_beh[mb], r_k[mb], adv[mb], w[mb], eps, g, g_log_std)
+                perm = rng.permutation(N)
+                S, A_, LB, RK, ADV, W, VT = (x[perm] for x in (s, a, logp_beh, r_k, adv, w, v_target))
+                for j0, j1 in zip(edges[:-1], edges[1:]):
+                    mb = slice(j0, j1)
+                    critic_loss += nets.value_loss(q, S[mb], VT[mb], W[mb], gq)
+                    policy_loss(p, log_std, S[mb], A_[mb], LB[mb], RK[mb], ADV[mb], W[mb], eps, g, g_log_std)
                     nets.clip_grad_norm(grad_theta, cfg.max_grad_norm)
-                    nets.adam_step(theta, grad_theta, opt_pi, lr)
-                    n_mb += 1
+                    lrs[:theta.size] = lr
+                    nets.adam_step(params, grad, opt, lrs)
+            n_mb = cfg.epochs * cfg.minibatches
             update += 1
             for name, x in (("critic loss", critic_loss), ("policy parameters", theta), ("value parameters", phi)):
                 if not np.all(np.isfinite(x)):
@@ -426,6 +447,8 @@ def train(cfg, out, resume=False):
             nets.stats_update(obs_stats, buf["s"][-n:])
             nets.stats_update(ret_stats, buf["ret"][-n:])
 
+            t_update = time.time() - t_iter - t_rollout
+
             # Log, evaluate, checkpoint
             eval_return = ""
             if cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every:
@@ -436,7 +459,8 @@ def train(cfg, out, resume=False):
                    "tv": tv, "tv_target": eps / 2, "lr_actor": lr, "clip_frac": clip_frac, "approx_kl": approx_kl,
                    "entropy": nets.entropy(log_std), "critic_loss": critic_loss / n_mb,
                    "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
-                   "sps": n / (now - t_iter), "time": wall0 + now - t0}
+                   "sps": n / (now - t_iter), "time": wall0 + now - t0,
+                   "t_env": t_env, "t_policy": t_rollout - t_env, "t_update": t_update}
             log.writerow({c: (f"{x:.6g}" if isinstance(x, float) else x) for c, x in row.items()})
             logf.flush()
             if steps - last_ckpt >= cfg.checkpoint_every:

@@ -9,9 +9,11 @@ updates every layer. Gradients live in a flat vector of the same layout.
 Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
 a single 1-D observation (the rollout's fast path).
 """
+import math
+
 import numpy as np
 
-LOG_2PI = np.log(2.0 * np.pi)
+LOG_2PI = math.log(2.0 * math.pi)   # a Python float, so float32 arrays stay float32
 
 
 # ----------------------------------------------------------------------------
@@ -67,13 +69,18 @@ def mlp_forward(p, x):
     """
     h = [x]
     for W, b in zip(p[0:-2:2], p[1:-2:2]):
-        h.append(np.tanh(h[-1] @ W + b))
-    return h[-1] @ p[-2] + p[-1], h
+        z = h[-1] @ W
+        z += b
+        h.append(np.tanh(z, out=z))        # in place: one array per layer
+    y = h[-1] @ p[-2]
+    y += p[-1]
+    return y, h
 
 
-def mlp_backward(p, h, dy, g):
+def mlp_backward(p, h, dy, g, input_grad=True):
     """Backward of mlp_forward. Given dy = dL/dy (rows), writes dL/dW_l and
-    dL/db_l into g (views laid out like p) and returns dL/dx.
+    dL/db_l into g (views laid out like p) and returns dL/dx (None when
+    input_grad is False: training needs no input gradient, a matmul saved).
 
     dW_l = h_{l-1}^T dz_l, db_l = sum_rows dz_l, dh_{l-1} = dz_l W_l^T and,
     through the tanh, dz_{l-1} = dh_{l-1} * (1 - h_{l-1}^2).
@@ -81,11 +88,11 @@ def mlp_backward(p, h, dy, g):
     dz = dy
     for l in range(len(p) // 2 - 1, -1, -1):
         np.matmul(h[l].T, dz, out=g[2 * l])
-        np.sum(dz, axis=0, out=g[2 * l + 1])
-        dh = dz @ p[2 * l].T
-        if l > 0:
-            dz = dh * (1.0 - h[l] * h[l])
-    return dh
+        np.add.reduce(dz, axis=0, out=g[2 * l + 1])
+        if l == 0:
+            return dz @ p[0].T if input_grad else None
+        dz = dz @ p[2 * l].T
+        dz *= 1.0 - h[l] * h[l]
 
 
 # ----------------------------------------------------------------------------
@@ -139,18 +146,18 @@ def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
     writes dL/dtheta of the mean network into g and of log std into g_log_std."""
     h, z = cache
     dmu, g_log_std[...] = gaussian_logp_backward(z, log_std, dlogp)
-    mlp_backward(p, h, dmu, g)
+    mlp_backward(p, h, dmu, g, input_grad=False)
 
 
-def policy_sample(p, log_std, s, rng):
-    """One action a = mu(s) + sigma * xi, xi ~ N(0, I), and its log pi(a|s).
+def policy_sample(p, log_std, s, xi):
+    """The action a = mu(s) + sigma * xi for standard normal noise xi (drawn
+    by the caller, a batch at a time), and its log pi(a|s) = log N(xi; 0, I) - sum(log sigma).
 
     The action is not clipped: the caller clips it for the environment and
     stores it unclipped, so its log-probability stays exact.
     """
     mu = mlp_forward(p, s)[0]
-    xi = rng.standard_normal(mu.shape)
-    logp = -0.5 * (xi @ xi) - log_std.sum() - 0.5 * LOG_2PI * xi.size
+    logp = -0.5 * (xi * xi).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * xi.shape[-1]
     return mu + np.exp(log_std) * xi, logp
 
 
@@ -181,8 +188,9 @@ def value_loss(p, s, target, w, g):
     """Critic loss 0.5 * mean(w (V_hat - V(s))^2), with its gradient written into g."""
     v, h = mlp_forward(p, s)
     err = v[:, 0] - target
-    mlp_backward(p, h, (w * err / err.size)[:, None], g)
-    return 0.5 * np.mean(w * err * err)
+    w_err = w * err
+    mlp_backward(p, h, (w_err / err.size)[:, None], g, input_grad=False)
+    return 0.5 * (w_err @ err) / err.size
 
 
 # ----------------------------------------------------------------------------
@@ -197,20 +205,27 @@ def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
     """One Adam step (Kingma and Ba, 2015, Algorithm 1), theta updated in place:
     m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g^2,
     theta -= lr * m_hat / (sqrt(v_hat) + eps), m_hat = m / (1 - b1^t), v_hat = v / (1 - b2^t).
-    lr may change between calls (the adaptive learning rate)."""
+    lr, a number or one rate per parameter, may change between calls (the adaptive learning rate)."""
     state["t"] += 1
     m, v, t = state["m"], state["v"], state["t"]
     m *= b1
     m += (1.0 - b1) * grad
     v *= b2
     v += (1.0 - b2) * grad * grad
-    theta -= (lr / (1.0 - b1 ** t)) * m / (np.sqrt(v / (1.0 - b2 ** t)) + eps)
+    # the same step as lr m_hat / (sqrt(v_hat) + eps), with the corrections
+    # folded into two scalars (Kingma and Ba, Section 2): fewer passes over theta
+    c2 = math.sqrt(1.0 - b2 ** t)
+    step = np.sqrt(v)
+    step += eps * c2
+    np.divide(m, step, out=step)
+    step *= lr * c2 / (1.0 - b1 ** t)
+    theta -= step
 
 
 def clip_grad_norm(grad, max_norm):
     """Scale grad in place so that its global L2 norm is at most max_norm;
     returns the norm before clipping."""
-    norm = np.sqrt(grad @ grad)
+    norm = math.sqrt(grad @ grad)
     if norm > max_norm:
         grad *= max_norm / norm
     return norm
@@ -243,7 +258,7 @@ def stats_update(st, x):
 
 def normalize(st, x, clip=10.0):
     """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser)."""
-    return np.clip((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip, clip)
+    return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
 
 
 def scale(st, r, clip=10.0):

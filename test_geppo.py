@@ -102,7 +102,7 @@ def test_gradient_check_catches_a_broken_derivative(monkeypatch):
     assert policy_grad_error()[1] > 1e-2
     monkeypatch.undo()
     # and a wrong tanh derivative (1 - h instead of 1 - h^2) in the MLP backward
-    def broken(p, h, dy, g):
+    def broken(p, h, dy, g, input_grad=True):
         dz = dy
         for l in range(len(p) // 2 - 1, -1, -1):
             np.matmul(h[l].T, dz, out=g[2 * l])
@@ -133,9 +133,11 @@ def test_gaussian_logp_matches_the_density_and_sampling():
     mu, sd = nets.policy_mean(p, s), np.exp(log_std)
     density = np.prod(np.exp(-0.5 * ((a - mu) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)), axis=1)
     np.testing.assert_allclose(np.exp(logp), density, rtol=1e-12)
-    a1, logp1 = nets.policy_sample(p, log_std, s[0], rng)           # 1-D fast path
+    a1, logp1 = nets.policy_sample(p, log_std, s[0], rng.standard_normal(3))     # 1-D fast path
     np.testing.assert_allclose(logp1, nets.policy_logp(p, log_std, s[:1], a1[None])[0][0], rtol=1e-12)
-    draws = np.array([nets.policy_sample(p, log_std, s[0], rng)[0] for _ in range(4000)])
+    draws, logp_draws = nets.policy_sample(p, log_std, s[:1], rng.standard_normal((4000, 3)))
+    np.testing.assert_allclose(logp_draws, nets.policy_logp(p, log_std, np.repeat(s[:1], 4000, 0), draws)[0],
+                               rtol=1e-12)
     assert np.all(np.abs(draws.mean(0) - mu[0]) < 4 * sd / np.sqrt(4000))
     assert np.all(np.abs(draws.std(0) / sd - 1) < 0.05)
     entropy_mc = -np.mean(nets.policy_logp(p, log_std, np.repeat(s[:1], 4000, 0), draws)[0])
@@ -761,7 +763,7 @@ def test_same_seed_gives_identical_runs(tmp_path):
     b = run(tmp_path, "b", "--total-steps", "1280")
     assert read_log(a) == read_log(b)
     ca, cb = load(a), load(b)
-    for key in ("theta", "phi", "adam_pi_m", "obs_mean", "buf_s", "env_sim"):
+    for key in ("theta", "phi", "adam_m", "obs_mean", "buf_s", "env_sim"):
         assert np.array_equal(ca[key], cb[key]), key
     c = run(tmp_path, "c", "--total-steps", "1280", "--seed", "4")
     assert not np.array_equal(load(c)["theta"], ca["theta"])
@@ -773,7 +775,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     geppo.main(["--resume", part, "--total-steps", "2048"])
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
-    for key in ("theta", "phi", "adam_pi_v", "adam_v_m", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
+    for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
         assert np.array_equal(cw[key], cp[key]), key
 
 

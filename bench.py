@@ -1,0 +1,248 @@
+"""How fast is GePPO here, measured against the environment it trains on.
+
+    python bench.py [--env HalfCheetah-v4] [--steps 50000] [--quick] [--json FILE] [--geppo-args "..."]
+    python bench.py --self-check        # checks the benchmark's own reference code, in a second
+
+Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
+  env alone      gym.make(env) stepped with actions drawn beforehand: the limit
+                 no training loop can beat. Physics alone is mj_step only.
+  training       geppo.py --algo geppo / ppo in a child process: wall time, peak
+                 RSS (wait4), and sps = (steps - warm-up batch) / the `time` of
+                 the last progress.csv row (seconds since just before the warm-up
+                 rollout, so it excludes start-up; the same sps geppo.py prints).
+  time split     the t_env, t_policy, t_update columns of progress.csv summed;
+                 "other" is the logged time they leave (warm-up batch, logging).
+  V-trace, nets  vtrace.vtrace against a plain loop; one critic step; one action.
+  SB3            stable_baselines3.PPO with its defaults, if it is installed.
+Reading the ratios: training sps / env-alone sps is the share of the time the
+loop leaves to the simulator; 100% would mean learning costs nothing. On a
+shared machine absolute numbers drift between runs, ratios much less.
+"""
+import argparse, csv, datetime, json, os, shlex, subprocess, sys, tempfile, time, timeit, warnings
+from importlib.metadata import version
+
+os.environ["OMP_NUM_THREADS"] = "1"      # before numpy loads BLAS, and inherited by every child
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+MiB = 1024.0                             # ru_maxrss is in KiB on Linux
+
+
+def env_alone(env_id, steps):
+    """Steps/s of gym.make(env) with its default wrappers, and of MuJoCo's physics alone."""
+    import gymnasium as gym
+    import mujoco
+    env, rng = gym.make(env_id), np.random.default_rng(0)
+    space = env.action_space      # drawn beforehand, so the loop times env.step and nothing else
+    acts = rng.uniform(space.low, space.high, (steps, *space.shape)).astype(space.dtype)
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for a in acts:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    out = {"env_sps": steps / (time.perf_counter() - t)}
+    u, t = env.unwrapped, time.perf_counter()
+    if hasattr(u, "model"):       # the C integrator alone, none of the env's Python: frame_skip mj_steps per env step
+        for _ in range(steps):
+            mujoco.mj_step(u.model, u.data, nstep=u.frame_skip)
+        out.update(physics_sps=steps / (time.perf_counter() - t), frame_skip=u.frame_skip)
+    return out, env.observation_space.shape[0], space.shape[0]
+
+
+def run_child(cmd, log_path):
+    """Run cmd to completion; its wall time and its own peak RSS (wait4, not our RSS)."""
+    with open(log_path, "w") as log:
+        t = time.perf_counter()     # cwd: MuJoCo's MUJOCO_LOG.TXT lands in the temporary directory
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=os.path.dirname(log_path))
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t
+    p.returncode = os.waitstatus_to_exitcode(status)     # so Popen does not wait again
+    if p.returncode:
+        raise SystemExit(f"error: {shlex.join(cmd)} exited with {p.returncode}:\n{open(log_path).read()[-2000:]}")
+    return wall, ru.ru_maxrss / MiB
+
+
+def split(rows):
+    """Seconds in env.step, the rest of the rollout, the update; None without the columns."""
+    cols = ("t_env", "t_policy", "t_update")
+    if not rows or not set(cols) <= rows[0].keys():
+        return None
+    parts = {c: sum(float(r[c]) for r in rows) for c in cols}
+    return {**parts, "other": float(rows[-1]["time"]) - sum(parts.values())}
+
+
+def train(env_id, algo, steps, extra, tmp):
+    out = os.path.join(tmp, algo)
+    cmd = [sys.executable, os.path.join(HERE, "geppo.py"), "--env", env_id, "--algo", algo, "--total-steps",
+           str(steps), "--out", out, "--checkpoint-every", str(10**9), *shlex.split(extra)]
+    wall, rss = run_child(cmd, out + ".log")
+    rows = list(csv.DictReader(open(os.path.join(out, "progress.csv"))))
+    n = json.load(open(os.path.join(out, "config.json")))["n"]
+    steps, t, s = int(rows[-1]["steps"]), float(rows[-1]["time"]), split(rows)
+    res = {"steps": steps, "n": n, "updates": len(rows), "time": t, "sps": (steps - n) / t,   # the warm-up batch earns no credit
+           "wall": wall, "rss_mib": rss, "split": s}
+    if s:
+        res.update(update_ms_per_1024=1e3 * s["t_update"] / (len(rows) * n) * 1024, update_ms=1e3 * s["t_update"] / len(rows))
+    return res
+
+
+SB3_CHILD = """
+import json, sys, time
+try:
+    import stable_baselines3, torch, gymnasium as gym
+except ImportError as e:
+    print(json.dumps({"skip": str(e)})); sys.exit()
+torch.set_num_threads(1)
+model = stable_baselines3.PPO("MlpPolicy", gym.make(sys.argv[1]), device="cpu", seed=0)
+t = time.perf_counter()
+model.learn(total_timesteps=int(sys.argv[2]))
+print(json.dumps({"steps": model.num_timesteps, "time": time.perf_counter() - t,
+                  "version": stable_baselines3.__version__}))
+"""
+
+
+def sb3(env_id, steps, tmp):
+    """SB3's PPO in its own process, so its peak RSS (torch included) is its own."""
+    log = os.path.join(tmp, "sb3.log")
+    wall, rss = run_child([sys.executable, "-c", SB3_CHILD, env_id, str(steps)], log)
+    res = json.loads([line for line in open(log) if line.startswith("{")][-1])    # warnings share the log
+    if "skip" not in res:
+        res.update(sps=res["steps"] / res["time"], wall=wall, rss_mib=rss)
+    return res
+
+
+def vtrace_loop(r, v, nv, term, ends, c, gamma, lam):
+    """The recursion of eqs. (41)-(42) as a plain reversed loop: the reference."""
+    r, v, nv, term, ends, c = (x.tolist() for x in (r, v, nv, term, ends, c))
+    T, adv, nxt = len(r), [0.0] * len(r), 0.0
+    for t in reversed(range(T)):
+        delta = r[t] + (0.0 if term[t] else gamma * nv[t]) - v[t]
+        nxt = delta if ends[t] or t == T - 1 else delta + gamma * lam * c[t + 1] * nxt
+        adv[t] = nxt
+    return np.array(adv), np.array(v) + np.array(c) * np.array(adv)
+
+
+def best(f, number, repeat=7):
+    """Best of several repeats, in seconds per call: the least disturbed by other load."""
+    return min(timeit.repeat(f, number=number, repeat=repeat)) / number
+
+
+def bench_vtrace(T=4096):
+    """T random samples; episodes end with probability 1/1000 (half as terminations) and at T."""
+    import vtrace
+    rng = np.random.default_rng(1)
+    ends = (rng.random(T) < 1e-3) | (np.arange(T) == T - 1)
+    c = np.minimum(1.0, np.exp(0.3 * rng.standard_normal(T)))
+    x = (*rng.standard_normal((3, T)), ends & (rng.random(T) < 0.5), ends, c, 0.995, 0.97)
+    diff = max(np.max(np.abs(a - b)) for a, b in zip(vtrace.vtrace(*x), vtrace_loop(*x)))
+    fast, loop = best(lambda: vtrace.vtrace(*x), 200), best(lambda: vtrace_loop(*x), 3)
+    return {"T": T, "vtrace_ms": 1e3 * fast, "loop_ms": 1e3 * loop, "speedup": loop / fast, "max_diff": float(diff)}
+
+
+def bench_nets(obs_dim, act_dim, rows=128):
+    """One 64-64 critic step (forward, backward, Adam) per dtype; one sampled action."""
+    import nets
+    rng, out, sizes = np.random.default_rng(2), {}, [obs_dim, 64, 64, 1]
+    for dt in (np.float64, np.float32):
+        phi = nets.value_init(sizes, rng).astype(dt)
+        grad, opt = np.zeros_like(phi), nets.adam_init(phi)
+        q, gq = nets.views(phi, nets.layer_shapes(sizes)), nets.views(grad, nets.layer_shapes(sizes))
+        s, y, w = rng.standard_normal((rows, obs_dim)).astype(dt), rng.standard_normal(rows).astype(dt), np.ones(rows, dt)
+        step = lambda: (nets.value_loss(q, s, y, w, gq), nets.adam_step(phi, grad, opt, 3e-4))
+        out[f"value_step_{np.dtype(dt).name}_us"] = 1e6 * best(step, 500)
+    sizes = [obs_dim, 64, 64, act_dim]
+    *p, log_std = nets.views(nets.policy_init(sizes, np.ones(act_dim), rng), nets.policy_shapes(sizes))
+    o, xi = rng.standard_normal(obs_dim), rng.standard_normal(act_dim)    # geppo.py draws the noise a batch at a time
+    out["policy_sample_us"] = 1e6 * best(lambda: nets.policy_sample(p, log_std, o, xi), 2000)
+    return out
+
+
+def report(a, R):
+    e, g, p, sb, v, n, i = (R[k] for k in ("env", "geppo", "ppo", "sb3", "vtrace", "nets", "info"))
+    ok = lambda x: "PASS" if x else "FAIL"
+    runs = [("GePPO", g), ("PPO", p)] + ([(f"SB3 {sb['version']} PPO", sb)] if "sps" in sb else [])
+    L = [f"GePPO benchmark: {a.env}, {a.steps:,} training steps, OMP_NUM_THREADS=1",
+         f"  {'':36}{'steps/s':>9}{'time s':>9}{'wall s':>9}{'peak MiB':>10}",
+         f"  {'env alone (gym.make, fixed actions)':36}{e['env_sps']:9,.0f}"]
+    if "physics_sps" in e:
+        L.append(f"  {'MuJoCo physics alone (mj_step x%d)' % e['frame_skip']:36}{e['physics_sps']:9,.0f}")
+    L += [f"  {name + ' training':36}{r['sps']:9,.0f}{r['time']:9.1f}{r['wall']:9.1f}{r['rss_mib']:10.1f}" for name, r in runs]
+    L += ["  (time: as logged, start-up excluded; wall: the whole child process, Python start-up included)",
+          f"time split{'env.step':>13}{'policy':>15}{'update':>15}{'other':>15}   update ms: per 1,024 new samples, per update"]
+    for name, r in runs[:2]:
+        s = r["split"]
+        L.append(f"  {name:7}" + ("unavailable (no t_env, t_policy, t_update columns in progress.csv)" if s is None else
+                 "".join(f"{s[c]:8.2f}s {100 * s[c] / r['time']:4.0f}%" for c in ("t_env", "t_policy", "t_update", "other"))
+                 + f"   {r['update_ms_per_1024']:.1f}, {r['update_ms']:.1f}"))
+    m = 1e6 / g["sps"] / 60
+    L += ["ratios",
+          f"  GePPO / env alone {100 * g['sps'] / e['env_sps']:7.1f} %    target >= 30 %    {ok(g['sps'] >= 0.3 * e['env_sps'])}",
+          f"  PPO / env alone   {100 * p['sps'] / e['env_sps']:7.1f} %    target >= 40 %    {ok(p['sps'] >= 0.4 * e['env_sps'])}",
+          f"  GePPO, 1M steps   {m:7.1f} min  target < 4 min    {ok(m < 4)}"]
+    L += [f"  {name + ' peak memory':18}{r['rss_mib']:7.1f} MiB  target < 150 MiB  {ok(r['rss_mib'] < 150)}" for name, r in runs[:2]]
+    if "sps" in sb:
+        L += [f"  {name + ' / SB3':18}speed {r['sps'] / sb['sps']:5.2f}x, memory {r['rss_mib'] / sb['rss_mib']:5.2f}x" for name, r in runs[:2]]
+    else:
+        L.append("  SB3: skipped (--quick)" if sb.get("quick") else f"  stable_baselines3 not installed: skipped ({sb['skip']})")
+    L += [f"V-trace, T = {v['T']:,}: vtrace {v['vtrace_ms']:.3f} ms, Python loop {v['loop_ms']:.2f} ms, "
+          f"speed-up {v['speedup']:.0f}x, max |diff| {v['max_diff']:.1e} {ok(v['max_diff'] < 1e-10)}",
+          f"nets: 64-64 critic step, 128 rows: {n['value_step_float64_us']:.0f} us float64, "
+          f"{n['value_step_float32_us']:.0f} us float32; policy_sample, one obs: {n['policy_sample_us']:.1f} us",
+          f"command: {i['command']}",
+          f"python {i['python']}, numpy {i['numpy']}, mujoco {i['mujoco']}, gymnasium {i['gymnasium']}; "
+          f"cpu_count {i['cpu_count']}; git {i['git']}; {i['date']}"]
+    return "\n".join(L)
+
+
+def git_state():
+    """The commit and the tracked files changed since (read-only git calls)."""
+    run = lambda *c: subprocess.run(["git", "-C", HERE, *c], capture_output=True, text=True).stdout.split()
+    head, changed = run("log", "-1", "--format=%h"), run("diff", "HEAD", "--name-only")
+    return (head[0] if head else "unknown") + (f" + uncommitted changes to {' '.join(changed)}" if changed else "")
+
+
+def self_check():
+    """The loop reference against a hand-computed case and vtrace.vtrace; the split without its columns."""
+    adv, _ = vtrace_loop(np.array([1.0, 2, 3]), np.zeros(3), np.ones(3), np.array([0, 1, 0], bool),
+                         np.array([0, 1, 0], bool), np.array([1.0, 0.5, 1]), 0.5, 1.0)
+    assert np.allclose(adv, [1.5 + 0.5 * 0.5 * 2.0, 2.0, 3.5]), adv
+    assert bench_vtrace(1000)["max_diff"] < 1e-10 and split([{"time": "1"}]) is None
+    assert split([{"t_env": "1", "t_policy": "2", "t_update": "3", "time": "7"}])["other"] == 1
+    print("bench.py self-check: ok")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    arg = p.add_argument
+    arg("--env", default="HalfCheetah-v4")
+    arg("--steps", type=int, default=50_000, help="environment steps of each training run")
+    arg("--env-steps", type=int, default=20_000, help="steps of the env-alone measurement")
+    arg("--quick", action="store_true", help="small everything, no SB3: a ~20 s smoke test")
+    arg("--json", metavar="FILE", help="also write every number to FILE")
+    arg("--geppo-args", default="", help='extra flags for geppo.py, e.g. "--hidden 32 32"')
+    arg("--self-check", action="store_true", help="check bench.py's own reference code and exit")
+    a = p.parse_args()
+    if a.self_check:
+        return self_check()
+    if a.quick:
+        a.steps, a.env_steps = 6144, 2000
+    warnings.filterwarnings("ignore")        # gymnasium's deprecation notes would break the report's layout
+    R = {}
+    R["env"], obs_dim, act_dim = env_alone(a.env, a.env_steps)      # the in-process parts first, then the children
+    R["vtrace"], R["nets"] = bench_vtrace(), bench_nets(obs_dim, act_dim)
+    with tempfile.TemporaryDirectory(prefix="geppo_bench_") as tmp:
+        for algo in ("geppo", "ppo"):        # one after the other: two at once would share the 2 cores
+            R[algo] = train(a.env, algo, a.steps, a.geppo_args, tmp)
+        R["sb3"] = {"quick": True} if a.quick else sb3(a.env, a.steps, tmp)
+    R["info"] = {"command": shlex.join([sys.executable, *sys.argv]), "python": sys.version.split()[0],
+                 **{m: version(m) for m in ("numpy", "mujoco", "gymnasium")}, "cpu_count": os.cpu_count(),
+                 "git": git_state(), "date": datetime.datetime.now().isoformat(timespec="seconds")}
+    print(report(a, R))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(R, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
