@@ -66,6 +66,7 @@ def parse_args(argv=None):
     a("--episodes", type=int, default=10, help="episodes per evaluation")
     a("--resume", metavar="RUN_DIR", help="continue the run saved in RUN_DIR (optionally to a new --total-steps)")
     a("--evaluate", metavar="RUN_DIR", help="evaluate the agent saved in RUN_DIR and exit")
+    a("--report", metavar="RUN_DIR", help="summarise the run in RUN_DIR (weights, TV against target, ESS, lr) and exit")
     args = p.parse_args(argv)
     return p, args
 
@@ -196,6 +197,35 @@ def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
     return loss
 
 
+def bound_terms(r, r_k, adv, w, age, nu, eps):
+    """The quantities of the paper's bounds on the buffer, after an update.
+
+    r = pi / pi_{k-i} (the updated policy), r_k = pi_k / pi_{k-i}, adv the V-trace
+    advantage, w = M nu_i per sample, age = i per sample (ages 0..k-1 present).
+      tv          Lemma 3, eq. (27): 1/2 E_{i~nu} E[|r - r_k|], the TV step of the update
+      tv_prior_i  Lemma 2, eq. (25): 1/2 E_{d^{pi_{k-i}}}[|pi / pi_{k-i} - 1|], TV to the policy of age i
+      tv_penalty  Theorem 1, eq. (23): E_{i~nu}[TV(pi, pi_{k-i})], the penalty term (without its constant)
+      surrogate_before/after  eq. (23)'s first term E_{i~nu} E[(pi / pi_{k-i}) A] at pi = pi_k and after
+      ess         eq. (36), in samples: (sum w)^2 / sum w^2 = n / sum nu_i^2 on a full buffer
+      clip_frac_i the fraction of age-i samples at the clip boundary, |r - r_k| >= eps
+      approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted
+    """
+    k = int(age.max()) + 1
+    nu_k = nu[:k] / nu[:k].sum()            # the warm-up rule: nu cut to the ages present
+    out = {"tv": 0.5 * np.mean(w * np.abs(r - r_k))}
+    tv_prior = np.array([0.5 * np.mean(np.abs(r[age == i] - 1)) for i in range(k)])
+    out["tv_penalty"] = nu_k @ tv_prior
+    out["surrogate_before"], out["surrogate_after"] = np.mean(w * r_k * adv), np.mean(w * r * adv)
+    out["ess"] = w.sum() ** 2 / (w @ w)
+    rho = r / r_k
+    out["approx_kl"] = np.mean(w * r_k * (rho - 1 - np.log(rho)))
+    out["clip_frac"] = np.mean(np.abs(r - r_k) >= eps)
+    for i in range(len(nu)):
+        out[f"tv_prior_{i}"] = tv_prior[i] if i < k else ""
+        out[f"clip_frac_{i}"] = np.mean(np.abs(r - r_k)[age == i] >= eps) if i < k else ""
+    return out
+
+
 # ----------------------------------------------------------------------------
 # Checkpoints
 # ----------------------------------------------------------------------------
@@ -241,8 +271,14 @@ def evaluate(env, p, obs_stats, episodes, seed):
 # ----------------------------------------------------------------------------
 COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
            "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
-           "t_env", "t_policy", "t_update"]
+           "t_env", "t_policy", "t_update",
+           "tv_per_N", "tv_per_N_ppo", "tv_penalty", "surrogate_before", "surrogate_after", "ess"]
 TIME_COLUMNS = ("sps", "time", "t_env", "t_policy", "t_update")   # seconds: wall time, and this iteration's split
+
+
+def columns(M):
+    """progress.csv's columns: COLUMNS, then TV to and clip fraction of each prior policy by age."""
+    return COLUMNS + [f"tv_prior_{i}" for i in range(M)] + [f"clip_frac_{i}" for i in range(M)]
 
 
 class Interrupt:
@@ -292,6 +328,8 @@ def train(cfg, out, resume=False):
     k = 0                                          # batches in the buffer (< M during warm-up)
     steps = update = episodes = 0
     ep = {"ret": 0.0, "len": 0, "G": 0.0}          # running episode return, length, discounted return
+    B_ppo = cfg.B if cfg.algo == "geppo" else 1    # updates per N samples
+    tv_hist = []                                   # TV steps of the last B_ppo updates
     wall0 = 0.0
     ckpt_path = os.path.join(out, "checkpoint.npz")
 
@@ -327,7 +365,7 @@ def train(cfg, out, resume=False):
         """Everything needed to continue exactly: parameters, Adam, normalisers,
         lr, random streams, the last M-1 batches and the env position."""
         st = {"theta": theta, "phi": phi, "adam_m": opt["m"], "adam_v": opt["v"], "adam_t": opt["t"],
-              "lr": lr, "k": k, "steps": steps, "update": update,
+              "lr": lr, "k": k, "steps": steps, "update": update, "tv_hist": np.array(tv_hist),
               "episodes": episodes, "wall": wall0 + time.time() - t0, "o": o,
               "ep": np.array([ep["ret"], ep["len"], ep["G"]]), "rng": json.dumps(rng.bit_generator.state)}
         for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
@@ -347,6 +385,7 @@ def train(cfg, out, resume=False):
             ep.update(ret=float(c["ep"][0]), len=int(c["ep"][1]), G=float(c["ep"][2]))
             rng.bit_generator.state = json.loads(str(c["rng"]))
             opt["m"][...], opt["v"][...], opt["t"] = c["adam_m"], c["adam_v"], int(c["adam_t"])
+            tv_hist = c["tv_hist"].tolist()
             for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
                 stt.update(mean=c[f"{name}_mean"], var=c[f"{name}_var"], count=float(c[f"{name}_count"]))
             for x, v in buf.items():
@@ -367,8 +406,9 @@ def train(cfg, out, resume=False):
     if resume:   # drop rows logged after the checkpoint, so the log continues where the state does
         with open(os.path.join(out, "progress.csv")) as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
+    columns_ = columns(M)
     logf = open(os.path.join(out, "progress.csv"), "w", newline="")
-    log = csv.DictWriter(logf, fieldnames=COLUMNS)
+    log = csv.DictWriter(logf, fieldnames=columns_)
     log.writeheader()
     if resume:
         log.writerows(rows)
@@ -433,15 +473,15 @@ def train(cfg, out, resume=False):
             #    and the adaptive learning rate that keeps it in [beta eps/2, eps/2]
             logp_new, _ = nets.policy_logp(p, log_std, s, a)
             r = np.exp(logp_new - logp_beh)
-            tv = 0.5 * np.mean(w * np.abs(r - r_k))
+            terms = bound_terms(r, r_k, adv, w, np.repeat(np.arange(k)[::-1], n), nu, eps)
+            tv = terms["tv"]
             if cfg.adaptive_lr:
                 if tv > eps / 2:
                     lr /= 1 + cfg.alpha
                 elif tv < cfg.beta * eps / 2:
                     lr *= 1 + cfg.alpha
-            rho = r / r_k                                                   # pi / pi_k
-            approx_kl = np.mean(w * r_k * (rho - 1 - np.log(rho)))          # KL(pi_k || pi), importance-weighted
-            clip_frac = np.mean(np.abs(r - r_k) > eps)
+            # Theorems 2 and 3, eqs. (33), (35): the TV moved per N = B n samples, against PPO's eps_PPO / 2
+            tv_hist = (tv_hist + [tv])[-B_ppo:]
 
             # 6. Normalisers take in the newest batch
             nets.stats_update(obs_stats, buf["s"][-n:])
@@ -456,12 +496,13 @@ def train(cfg, out, resume=False):
             now = time.time()
             row = {"steps": steps, "update": update, "episodes": episodes,
                    "return_mean": np.mean(finished) if finished else "", "eval_return": eval_return,
-                   "tv": tv, "tv_target": eps / 2, "lr_actor": lr, "clip_frac": clip_frac, "approx_kl": approx_kl,
-                   "entropy": nets.entropy(log_std), "critic_loss": critic_loss / n_mb,
+                   "tv_target": eps / 2, "lr_actor": lr, "entropy": nets.entropy(log_std),
+                   "critic_loss": critic_loss / n_mb,
                    "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
                    "sps": n / (now - t_iter), "time": wall0 + now - t0,
-                   "t_env": t_env, "t_policy": t_rollout - t_env, "t_update": t_update}
-            log.writerow({c: (f"{x:.6g}" if isinstance(x, float) else x) for c, x in row.items()})
+                   "t_env": t_env, "t_policy": t_rollout - t_env, "t_update": t_update,
+                   "tv_per_N": sum(tv_hist), "tv_per_N_ppo": cfg.eps_ppo / 2, **terms}
+            log.writerow({c: (f"{row[c]:.6g}" if isinstance(row[c], (float, np.floating)) else row[c]) for c in columns_})
             logf.flush()
             if steps - last_ckpt >= cfg.checkpoint_every:
                 save_checkpoint(ckpt_path, checkpoint_state())
@@ -481,6 +522,40 @@ def train(cfg, out, resume=False):
     return theta, phi
 
 
+def report(run_dir):
+    """A plain-text summary of a run: weights, eps, how well the TV step kept to
+    its target, the ESS and the learning-rate trajectory (no plotting library)."""
+    cfg = json.load(open(os.path.join(run_dir, "config.json")))
+    with open(os.path.join(run_dir, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise SystemExit(f"error: {run_dir}/progress.csv has no updates yet")
+    col = lambda c: np.array([float(r[c]) for r in rows if r.get(c, "") != ""])
+    tv, lr, eps = col("tv"), col("lr_actor"), cfg["eps"]
+    band = (tv >= cfg["beta"] * eps / 2) & (tv <= eps / 2)
+    returns = col("return_mean")
+    q = np.linspace(0, len(lr) - 1, 5).astype(int)
+    lines = [
+        f"{cfg['env']} {cfg['algo']} seed {cfg['seed']}: {int(rows[-1]['steps']):,} of {cfg['total_steps']:,} steps, "
+        f"{len(rows)} updates, {float(rows[-1]['time']) / 60:.1f} min",
+        f"weights   nu = {np.round(cfg['nu'], 4).tolist()} (M = {cfg['M']}, {cfg['weights'] if cfg['algo'] == 'geppo' else 'PPO'}), "
+        f"eps = {eps:.4g} (eps_PPO = {cfg['eps_ppo']}, Lemma 4)",
+        f"TV step   median {np.median(tv):.4f} against the target eps/2 = {eps / 2:.4f} (eq. (27)); "
+        f"inside [beta eps/2, eps/2] in {band.mean():.0%} of updates, above {np.mean(tv > eps / 2):.0%}, "
+        f"below {np.mean(tv < cfg['beta'] * eps / 2):.0%}",
+        f"TV per N  median {np.median(col('tv_per_N')):.4f} against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} "
+        f"(eqs. (33), (35))" if "tv_per_N" in rows[0] else "TV per N  not logged by this run",
+        f"ESS       mean {col('ess').mean():,.0f} samples = {col('ess').mean() / cfg['n']:.2f} n (eq. (36))"
+        if "ess" in rows[0] else "ESS       not logged by this run",
+        f"lr        {' -> '.join(f'{x:.2e}' for x in lr[q])} (at 0, 25, 50, 75, 100% of updates); "
+        f"min {lr.min():.2e}, max {lr.max():.2e}" + ("" if cfg["adaptive_lr"] else " (fixed: no adaptive lr)"),
+        f"return    {returns.mean():.1f} averaged over training, {returns[-10:].mean():.1f} over the last 10 "
+        f"updates with finished episodes",
+    ]
+    print("\n".join(lines))
+    return lines
+
+
 def package_versions():
     from importlib.metadata import version, PackageNotFoundError
     out = {"python": sys.version.split()[0]}
@@ -494,9 +569,11 @@ def package_versions():
 
 def main(argv=None):
     p, args = parse_args(argv)
-    for run_dir in (args.evaluate, args.resume):
+    for run_dir in (args.evaluate, args.resume, args.report):
         if run_dir and not os.path.exists(os.path.join(run_dir, "config.json")):
             p.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
+    if args.report:
+        return report(args.report)
     if args.evaluate:
         cfg = argparse.Namespace(**json.load(open(os.path.join(args.evaluate, "config.json"))))
         c = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"))
@@ -516,7 +593,7 @@ def main(argv=None):
     make_env(cfg.env).close()         # an unknown env or a discrete one fails here, before anything is written
     out = cfg.out or os.path.join("runs", f"{cfg.env}__{cfg.algo}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     os.makedirs(out, exist_ok=True)
-    config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate")}
+    config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report")}
     config.update(out=out, versions=package_versions(), command=" ".join(sys.argv))
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(config, f, indent=2)

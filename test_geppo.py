@@ -717,6 +717,31 @@ def test_standardised_advantage_makes_the_starting_objective_zero():
     assert abs(loss) < 1e-12
 
 
+def test_bound_terms_match_a_direct_computation():
+    """Each column of the bound audit against eqs. (23), (25), (27), (36) written
+    per age with the weights nu, on a buffer of 3 batches of 5 (warm-up: M = 4)."""
+    rng = np.random.default_rng(11)
+    nu, n, k, eps = np.array([0.4, 0.3, 0.2, 0.1]), 5, 3, 0.1
+    age = np.repeat(np.arange(k)[::-1], n)                        # oldest first, as in the buffer
+    nu_k = nu[:k] / nu[:k].sum()
+    w = k * nu_k[age]
+    r_k, r, adv = rng.uniform(0.8, 1.2, k * n), rng.uniform(0.7, 1.3, k * n), rng.standard_normal(k * n)
+    out = geppo.bound_terms(r, r_k, adv, w, age, nu, eps)
+    by_age = lambda x: np.array([np.mean(x[age == i]) for i in range(k)])
+    assert np.isclose(out["tv"], 0.5 * nu_k @ by_age(np.abs(r - r_k)))                      # eq. (27)
+    for i in range(k):
+        assert np.isclose(out[f"tv_prior_{i}"], 0.5 * np.mean([abs(r[j] - 1) for j in range(k * n) if age[j] == i]))
+        assert np.isclose(out[f"clip_frac_{i}"], np.mean(np.abs(r - r_k)[age == i] >= eps))
+    assert out["tv_prior_3"] == "" and out["clip_frac_3"] == ""                            # age 3 not yet present
+    assert np.isclose(out["tv_penalty"], nu_k @ (0.5 * by_age(np.abs(r - 1))))             # eq. (23), penalty
+    assert np.isclose(out["surrogate_after"], nu_k @ by_age(r * adv))                     # eq. (23), surrogate
+    assert np.isclose(out["surrogate_before"], nu_k @ by_age(r_k * adv))
+    assert np.isclose(out["ess"], n / np.sum(nu_k ** 2))                                 # eq. (36)
+    full = geppo.bound_terms(np.ones(20), np.ones(20), adv[:1].repeat(20), 4 * nu[np.repeat(np.arange(4)[::-1], 5)],
+                             np.repeat(np.arange(4)[::-1], 5), nu, eps)
+    assert np.isclose(full["ess"], 5 * weights.effective_sample_size(nu)) and full["tv"] == 0 == full["approx_kl"]
+
+
 # ----------------------------------------------------------------------------
 # geppo.py: whole runs
 # ----------------------------------------------------------------------------
@@ -748,7 +773,7 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     assert (cfg["M"], cfg["eps"]) == ((4, 0.1) if algo == "geppo" else (1, 0.2))
     assert np.allclose(cfg["nu"], [0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])
     rows = read_log(out, drop_time=False)
-    assert list(rows[0]) == geppo.COLUMNS
+    assert list(rows[0]) == geppo.columns(cfg["M"])
     assert [int(r["steps"]) for r in rows] == [512, 768, 1024, 1280, 1536]      # warm-up batch counted
     assert all(np.isfinite(float(r["tv"])) for r in rows)
     assert [r["eval_return"] != "" for r in rows] == [True, False, True, False, True]
@@ -852,3 +877,16 @@ def test_geppo_learns_inverted_pendulum(tmp_path):
     returns = [float(r["return_mean"]) for r in read_log(out) if r["return_mean"]]
     print(f"InvertedPendulum: best iteration mean return {max(returns):.0f}, last {returns[-1]:.0f}")
     assert max(returns[-5:]) >= 900
+
+
+def test_report_summarises_a_run(tmp_path, capsys):
+    out = run(tmp_path, "rep", "--total-steps", "2048")
+    lines = geppo.main(["--report", out])
+    rows = read_log(out)
+    tv = np.array([float(r["tv"]) for r in rows])
+    inside = np.mean((tv >= 0.5 * 0.1 / 2) & (tv <= 0.1 / 2))
+    assert f"inside [beta eps/2, eps/2] in {inside:.0%} of updates" in lines[2]
+    assert f"median {np.median(tv):.4f}" in lines[2]
+    ess = np.mean([float(r["ess"]) for r in rows])
+    assert f"mean {ess:,.0f} samples" in lines[4]
+    assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out

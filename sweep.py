@@ -1,0 +1,148 @@
+"""Run geppo.py for every (env, algo, seed), several at once, one process per core.
+
+    python sweep.py --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt --seeds 0 1 2
+    python sweep.py ... --jobs 4 --root runs/sweep -- --total-steps 500000   # flags after -- go to geppo.py
+    python sweep.py ... --dry-run                                            # list the runs, start nothing
+
+Each run lives in ROOT/ENV__ALGO__SEED, its output appended to stdout.txt there.
+Run the same command again to continue: finished runs are skipped, interrupted
+ones resume from their checkpoint, runs that never saved one start afresh.
+Ctrl-C asks every run to checkpoint and stop (twice: stop at once). The queue is
+seed-major (for seed: for env: for algo), so a sweep cut short stays balanced.
+
+On a cluster, give each task of a job array one run of the same queue (K = envs x
+algos x seeds runs; --dry-run prints K). For Slurm, `sbatch --array=0-17 sweep.sbatch`:
+
+    #!/bin/bash
+    #SBATCH --cpus-per-task=1 --time=4:00:00 --signal=B:INT@300
+    exec python sweep.py --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
+        --seeds 0 1 2 --root runs/sweep --jobs 1 --index $SLURM_ARRAY_TASK_ID
+
+(`--signal=B:INT@300` lets each run checkpoint 5 minutes before the time limit;
+resubmit the same array to continue.) With Ray, wrap subprocess.run of each
+`--index I` command in a `@ray.remote(num_cpus=1)` task.
+"""
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ALGOS = ["geppo", "ppo", "ppo-adapt"]
+OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate")
+
+
+def total_steps_flag(extra):
+    """The value of --total-steps among geppo.py's flags, or None."""
+    q = argparse.ArgumentParser(prog="sweep.py ... --", add_help=False, allow_abbrev=False)
+    q.add_argument("--total-steps", type=int)
+    return q.parse_known_args(extra)[0].total_steps
+
+
+def run_status(run_dir, total=None):
+    """("done" | "resume" | "new", steps): done when the checkpoint leaves no room for
+    another batch of n (steps + n > total_steps); a config.json without a checkpoint
+    means the run died before its first one, so it starts afresh."""
+    cfg_path, ckpt = os.path.join(run_dir, "config.json"), os.path.join(run_dir, "checkpoint.npz")
+    if not (os.path.exists(cfg_path) and os.path.exists(ckpt)):
+        return "new", 0
+    cfg = json.load(open(cfg_path))
+    try:
+        with np.load(ckpt) as f:
+            steps = int(f["steps"])
+    except Exception:             # unreadable: geppo.py --resume says so and what to do
+        return "resume", 0
+    return ("done" if steps + cfg["n"] > (total or cfg["total_steps"]) else "resume"), steps
+
+
+def command(run, root, extra):
+    env, algo, seed = run
+    out = os.path.join(root, f"{env}__{algo}__{seed}")
+    total = total_steps_flag(extra)
+    status, steps = run_status(out, total)
+    cmd = [sys.executable, os.path.join(HERE, "geppo.py")]
+    if status == "resume":
+        cmd += ["--resume", out] + (["--total-steps", str(total)] if total else [])
+    else:
+        cmd += ["--env", env, "--algo", algo, "--seed", str(seed), "--out", out] + extra
+    return out, status, steps, cmd
+
+
+def wall(seconds):
+    return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", nargs="+", required=True)
+    p.add_argument("--algos", nargs="+", default=ALGOS, choices=ALGOS)
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--jobs", type=int, default=os.cpu_count(), help="runs at once (default: one per core)")
+    p.add_argument("--root", default=os.path.join("runs", "sweep"), help="directory of the run directories")
+    p.add_argument("--index", type=int, help="run only the I-th run of the queue (for job arrays)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
+    args = p.parse_args(argv)
+    if any(x.split("=")[0] in OWN_FLAGS for x in extra):
+        p.error(f"the sweep sets {', '.join(OWN_FLAGS)} itself; give only other geppo.py flags after --")
+    total = total_steps_flag(extra)
+    queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
+    if args.index is not None:
+        if not 0 <= args.index < len(queue):
+            p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")
+        queue = [queue[args.index]]
+    elif args.dry_run:
+        print(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
+    stops = [0]                   # Ctrl-C / SIGTERM count; the loop forwards each as one SIGINT
+    for sig in (signal.SIGINT, signal.SIGTERM) if not args.dry_run else ():
+        signal.signal(sig, lambda *_: stops.__setitem__(0, stops[0] + 1))
+    running, results, forwarded = {}, {}, 0
+    while (queue and not stops[0]) or running:
+        while queue and not stops[0] and len(running) < max(args.jobs, 1):
+            i, run = queue.pop(0)
+            out, status, steps, cmd = command(run, args.root, extra)
+            if status == "done" or args.dry_run:
+                print(f"[{i}] skip {out}: finished at {steps:,} steps" if status == "done" else
+                      f"[{i}] {status}: {' '.join(cmd)}", flush=True)
+                results[i] = ("skipped", out)
+                continue
+            os.makedirs(out, exist_ok=True)
+            log = open(os.path.join(out, "stdout.txt"), "a")
+            print(f"\n$ {' '.join(cmd)}", file=log, flush=True)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                                    start_new_session=True)    # so a terminal's Ctrl-C reaches it once, through us
+            running[i] = (proc, log, time.time(), out)
+            print(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
+        if stops[0] > forwarded:
+            print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)", flush=True)
+            for proc, *_ in running.values():
+                proc.send_signal(signal.SIGINT)
+            forwarded = stops[0]
+        for i, (proc, log, t0, out) in list(running.items()):
+            if proc.poll() is not None:
+                log.close()
+                del running[i]
+                status, steps = run_status(out, total)
+                results[i] = ("failed" if proc.returncode else status, out)
+                print(f"[{i}] end {out}: exit {proc.returncode} after {wall(time.time() - t0)}, "
+                      f"{'finished' if status == 'done' else f'stopped at {steps:,} steps'}", flush=True)
+        time.sleep(0.05 if running else 0)
+    if args.dry_run:
+        return 0
+    count = lambda what: sum(r == what for r, _ in results.values())
+    print(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
+          f"finished, {count('failed')} failed, {len(queue)} not started")
+    for r, out in results.values():
+        if r == "failed":
+            print(f"  failed: see {os.path.join(out, 'stdout.txt')}")
+    return 1 if count("failed") else (130 if stops[0] else 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
