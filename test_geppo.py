@@ -890,3 +890,21 @@ def test_report_summarises_a_run(tmp_path, capsys):
     ess = np.mean([float(r["ess"]) for r in rows])
     assert f"mean {ess:,.0f} samples" in lines[4]
     assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out
+
+
+def test_readme_paper_map_names_existing_code_and_tests():
+    text = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "README.md")).read()
+    table = text.split("## The paper map")[1].split("###")[0]
+    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
+    modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights}
+    for row in rows:
+        paper, _, code, tests = [cell.strip() for cell in row.strip("|").split("|")]
+        for name in re.findall(r"`(\w+)\.(\w+)`", code):
+            assert hasattr(modules[name[0]], name[1]), f"{paper}: {name} does not exist"
+        for name in re.findall(r"`(test_\w+)`", tests):
+            assert callable(globals().get(name)), f"{paper}: {name} is not a test here"
+        assert re.findall(r"`(test_\w+)`", tests), f"{paper}: no test named"
+    listed = " ".join(row.split("|")[1] for row in rows)
+    for needed in ["eq. (23)", "eq. (25)", "eq. (27)", "eq. (31)", "eq. (36)", "eq. (37)", "(38)", "eq. (40)",
+                   "eq. (41)", "eq. (42)", "eq. (43)", "Theorem 2", "Theorem 3", "Theorem 4", "Theorem 5", "Lemma 4"]:
+        assert needed in listed, f"the paper map does not list {needed}"
