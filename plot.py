@@ -6,17 +6,14 @@ and the results table, from the run directories under ROOT (any depth).
     python plot.py runs/sweep --table --no-plots   # the table alone: needs only numpy
     python plot.py runs/sweep --out figs --window 10 --partial
 
-Runs are grouped by (env, algo) from their config.json; the seeds of a group are
-its runs. A run's curve: the rows of progress.csv binned by steps into bins of
-10,000 (bin j holds j*10000 < steps <= (j+1)*10000), a bin's value the mean of
-its rows' values (rows without a finished episode have no return), an empty bin
-the previous bin's value. Plots smooth it with a trailing mean over --window
-bins and show the mean over seeds with half a standard error shaded, as the
-paper does. "Average return throughout training" (the paper's metric) is the
-mean over all bins of the unsmoothed curve; "final return" the mean of the last
-5 bins. Runs that have not reached their total_steps are listed as partial and
-left out of plots and table unless --partial is given.
-Drawing needs matplotlib (pip install matplotlib); nothing else here does.
+Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
+A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve);
+plots smooth it with a trailing mean over --window bins and shade half a
+standard error over seeds, as the paper does. Average return throughout
+training (the paper's metric) is the mean over all bins of the unsmoothed
+curve; final return the mean of the last 5 bins. Runs short of their
+total_steps are listed as partial and left out unless --partial is given.
+Only drawing needs matplotlib (pip install matplotlib).
 """
 import argparse
 import csv
@@ -64,11 +61,12 @@ def load_run(d):
     cfg = json.load(open(os.path.join(d, "config.json")))
     with open(os.path.join(d, "progress.csv")) as f:
         rows = list(csv.DictReader(f))
-    col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv", "time")}
+    col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
     steps = int(col["steps"][-1]) if rows else 0
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
-            "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "minutes": col["time"][-1] / 60 if rows else np.nan,
+            "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2),
+            "minutes": float(rows[-1]["time"]) / 60 if rows else np.nan,
             "curve": binned_curve(col["steps"], col["return_mean"]), "tv": binned_curve(col["steps"], col["tv"])}
 
 
@@ -86,13 +84,17 @@ def summarise(root, partial=False):
                    "final": [np.nanmean(r["curve"][-5:]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
     improvement = {}
-    for env in dict.fromkeys(e for e, _ in table):
+    for env in envs(table):
         for base in ("ppo", "ppo-adapt"):
             if (env, "geppo") in table and (env, base) in table:
                 g, b = (np.mean(table[env, a]["average"]) for a in ("geppo", base))
-                improvement.setdefault(env, {})[base] = 100 * (g - b) / abs(b)
+                improvement.setdefault(env, {})[base] = 100 * (g - b) / abs(b) if b else np.nan
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
             "partial_included": partial, "improvement": improvement}
+
+
+def envs(groups):
+    return list(dict.fromkeys(e for e, _ in groups))
 
 
 def fmt(x):
@@ -105,8 +107,8 @@ def table(s):
     out = [f"# Results: {s['root']}", "", "Average return throughout training: mean over all 10,000-step bins of the "
            "training return (the paper's metric); final return: mean of the last 5 bins (50,000 steps); "
            "mean +- standard error over seeds.", ""]
-    for env in dict.fromkeys(e for e, _ in s["groups"]):
-        out += [f"## {env}", "", "| algorithm | seeds | steps | average return | final return | "
+    for env in envs(s["groups"]):
+        out += [f"## {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
                 "per seed: average return | wall time (median, min) |", "|---|---|---|---|---|---|---|"]
         for (e, algo), g in s["groups"].items():
             if e == env:
@@ -115,8 +117,9 @@ def table(s):
                 n_partial = sum(not r["finished"] for r in g["runs"])
                 steps += f" ({n_partial} partial)" if n_partial else ""
                 seeds = ", ".join(f"{r['seed']}: {a:.1f}" for r, a in zip(g["runs"], g["average"]))
+                minutes = f"{g['minutes']:.{1 if g['minutes'] >= 10 else 2}f}"
                 out.append(f"| {ALGOS.get(algo, (algo,))[0]} | {len(g['runs'])} | {steps} | {fmt(g['average'])} | "
-                           f"{fmt(g['final'])} | {seeds} | {g['minutes']:.{1 if g['minutes'] >= 10 else 2}f} |")
+                           f"{fmt(g['final'])} | {seeds} | {minutes} |")
         out.append("")
         for base, v in s["improvement"].get(env, {}).items():
             out += [f"GePPO over {ALGOS[base][0]}: {v:+.1f} % in average return throughout training "
@@ -124,7 +127,8 @@ def table(s):
     for base in ("ppo", "ppo-adapt"):
         v = [imp[base] for imp in s["improvement"].values() if base in imp]
         if v:
-            out.append(f"Mean improvement of GePPO over {ALGOS[base][0]}: {np.mean(v):+.1f} % over {len(v)} envs")
+            out.append(f"Mean improvement of GePPO over {ALGOS[base][0]}: {np.mean(v):+.1f} % "
+                       f"over {len(v)} env{'s' * (len(v) > 1)}")
     if s["partial"]:
         out += ["", f"Partial runs ({'included' if s['partial_included'] else 'left out; --partial includes them'}):"]
         out += [f"- {r['env']} {r['algo']} seed {r['seed']}: {r['steps']:,} of {r['total']:,} steps ({r['dir']})"
@@ -142,8 +146,8 @@ def plot(s, out, window=10):
         raise SystemExit("plot.py: drawing needs matplotlib: pip install matplotlib "
                          "(the table alone needs only numpy: --table --no-plots)")
     os.makedirs(out, exist_ok=True)
-    for env in dict.fromkeys(e for e, _ in s["groups"]):
-        for what, ylabel in (("curve", "training return"), ("tv", "TV distance per update")):
+    for env in envs(s["groups"]):
+        for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
             fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
             for (e, algo), g in s["groups"].items():
                 if e == env:
@@ -151,17 +155,17 @@ def plot(s, out, window=10):
                     y = np.array([smooth(r[what][:L], window) for r in g["runs"]])
                     x, m = (np.arange(L) + 1) * BIN, y.mean(0)
                     label, color = ALGOS.get(algo, (algo, None))
-                    ax.plot(x, m, color=color, marker="o" if L < 3 else None, label=f"{label} (n={len(y)})")
+                    line, = ax.plot(x, m, color=color, marker="o" if L < 3 else None, label=f"{label} (n={len(y)})")
                     if len(y) > 1:
                         h = 0.5 * y.std(0, ddof=1) / np.sqrt(len(y))
-                        ax.fill_between(x, m - h, m + h, color=color, alpha=0.25, lw=0)
+                        ax.fill_between(x, m - h, m + h, color=line.get_color(), alpha=0.25, lw=0)
             if what == "tv":
                 runs = [r for (e, _), g in s["groups"].items() if e == env for r in g["runs"]]
                 targets = {r["eps_ppo"] / 2: "$\\epsilon_{PPO}/2$" for r in runs}
                 targets.update({r["eps"] / 2: "$\\epsilon_{GePPO}/2$" for r in runs if r["algo"] == "geppo"})
-                for t, name in targets.items():
+                for t, symbol in targets.items():
                     ax.axhline(t, ls=":", color="0.3", lw=1)
-                    ax.annotate(f"{name} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
+                    ax.annotate(f"{symbol} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
                                 xytext=(3, 2), textcoords="offset points", color="0.3")
             ax.set_title(env, fontsize=10, loc="left")
             ax.set_title(f"mean over seeds, $\\pm$1/2 SE, {window}-bin trailing mean", fontsize=7, loc="right")
@@ -169,9 +173,9 @@ def plot(s, out, window=10):
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
             ax.legend(fontsize=8)
             fig.tight_layout()
-            fig.savefig(os.path.join(out, f"{env}_{'return' if what == 'curve' else 'tv'}.png"))
+            fig.savefig(os.path.join(out, f"{env}_{name}.png"))
             plt.close(fig)
-            print(f"wrote {os.path.join(out, env)}_{'return' if what == 'curve' else 'tv'}.png")
+            print(f"wrote {os.path.join(out, f'{env}_{name}.png')}")
 
 
 def main(argv=None):

@@ -32,6 +32,11 @@ import time
 
 import numpy as np
 
+try:
+    import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
+except ImportError:
+    fcntl = None
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ALGOS = ["geppo", "ppo", "ppo-adapt"]
 OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate")
@@ -60,9 +65,9 @@ def run_status(run_dir, total=None):
     return ("done" if steps + cfg["n"] > (total or cfg["total_steps"]) else "resume"), steps
 
 
-def command(run, root, extra):
+def command(run, out, extra):
+    """The geppo.py command of one run, after run_status's decision."""
     env, algo, seed = run
-    out = os.path.join(root, f"{env}__{algo}__{seed}")
     total = total_steps_flag(extra)
     status, steps = run_status(out, total)
     cmd = [sys.executable, os.path.join(HERE, "geppo.py")]
@@ -70,11 +75,7 @@ def command(run, root, extra):
         cmd += ["--resume", out] + (["--total-steps", str(total)] if total else [])
     else:
         cmd += ["--env", env, "--algo", algo, "--seed", str(seed), "--out", out] + extra
-    return out, status, steps, cmd
-
-
-def wall(seconds):
-    return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+    return status, steps, cmd
 
 
 def main(argv=None):
@@ -84,7 +85,8 @@ def main(argv=None):
     p.add_argument("--envs", nargs="+", required=True)
     p.add_argument("--algos", nargs="+", default=ALGOS, choices=ALGOS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    p.add_argument("--jobs", type=int, default=os.cpu_count(), help="runs at once (default: one per core)")
+    p.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                   else os.cpu_count(), help="runs at once (default: one per core this process may use)")
     p.add_argument("--root", default=os.path.join("runs", "sweep"), help="directory of the run directories")
     p.add_argument("--index", type=int, help="run only the I-th run of the queue (for job arrays)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
@@ -106,17 +108,30 @@ def main(argv=None):
     while (queue and not stops[0]) or running:
         while queue and not stops[0] and len(running) < max(args.jobs, 1):
             i, run = queue.pop(0)
-            out, status, steps, cmd = command(run, args.root, extra)
+            out, lock = os.path.join(args.root, "{}__{}__{}".format(*run)), None
+            if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
+                os.makedirs(out, exist_ok=True)
+                lock = open(os.path.join(out, "sweep.lock"), "w")
+                try:
+                    fcntl and fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    print(f"[{i}] skip {out}: another sweep is running it", flush=True)
+                    results[i] = "busy"
+                    lock.close()
+                    continue
+            status, steps, cmd = command(run, out, extra)
             if status == "done" or args.dry_run:
                 print(f"[{i}] skip {out}: finished at {steps:,} steps" if status == "done" else
                       f"[{i}] {status}: {' '.join(cmd)}", flush=True)
-                results[i] = ("skipped", out)
+                results[i] = "skipped"
+                lock and lock.close()
                 continue
-            os.makedirs(out, exist_ok=True)
             log = open(os.path.join(out, "stdout.txt"), "a")
             print(f"\n$ {' '.join(cmd)}", file=log, flush=True)
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                                    start_new_session=True)    # so a terminal's Ctrl-C reaches it once, through us
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                    pass_fds=(lock.fileno(),) if fcntl else (),     # the child keeps the lock
+                                    env=dict(os.environ, OMP_NUM_THREADS="1"))   # new session: Ctrl-C comes via us
+            lock.close()
             running[i] = (proc, log, time.time(), out)
             print(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
         if stops[0] > forwarded:
@@ -129,19 +144,18 @@ def main(argv=None):
                 log.close()
                 del running[i]
                 status, steps = run_status(out, total)
-                results[i] = ("failed" if proc.returncode else status, out)
-                print(f"[{i}] end {out}: exit {proc.returncode} after {wall(time.time() - t0)}, "
+                results[i] = f"failed: see {os.path.join(out, 'stdout.txt')}" if proc.returncode else status
+                print(f"[{i}] end {out}: exit {proc.returncode} after {(time.time() - t0) / 60:.2f} min, "
                       f"{'finished' if status == 'done' else f'stopped at {steps:,} steps'}", flush=True)
         time.sleep(0.05 if running else 0)
     if args.dry_run:
         return 0
-    count = lambda what: sum(r == what for r, _ in results.values())
+    failed = [r for r in results.values() if r.startswith("failed")]
+    count = list(results.values()).count
     print(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
-          f"finished, {count('failed')} failed, {len(queue)} not started")
-    for r, out in results.values():
-        if r == "failed":
-            print(f"  failed: see {os.path.join(out, 'stdout.txt')}")
-    return 1 if count("failed") else (130 if stops[0] else 0)
+          f"finished, {count('busy')} busy in another sweep, {len(failed)} failed, {len(queue)} not started")
+    print("".join(f"  {r}\n" for r in failed), end="")
+    return 1 if failed else (130 if stops[0] else 0)
 
 
 if __name__ == "__main__":

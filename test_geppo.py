@@ -770,7 +770,7 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     out = run(tmp_path, algo, "--algo", algo, "--total-steps", "1536", "--eval-every", "512", "--episodes", "2")
     cfg = json.load(open(os.path.join(out, "config.json")))
     assert cfg["algo"] == algo and cfg["versions"]["numpy"] == np.__version__
-    assert (cfg["M"], cfg["eps"]) == ((4, 0.1) if algo == "geppo" else (1, 0.2))
+    assert cfg["M"] == (4 if algo == "geppo" else 1) and np.isclose(cfg["eps"], 0.1 if algo == "geppo" else 0.2)
     assert np.allclose(cfg["nu"], [0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])
     rows = read_log(out, drop_time=False)
     assert list(rows[0]) == geppo.columns(cfg["M"])

@@ -4,8 +4,10 @@ matplotlib is never imported here."""
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -109,13 +111,17 @@ def test_plot_table_cli_needs_no_matplotlib(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "150.0 +- 50.0" in out.stdout
     assert "150.0 +- 50.0" in (tmp_path / "results.md").read_text()
+    # without matplotlib the table still works and drawing says what to install
+    code = "import sys; sys.modules['matplotlib'] = None; import plot; plot.main([sys.argv[1], '--table'])"
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
+    assert out.returncode == 1 and "150.0 +- 50.0" in out.stdout and "pip install matplotlib" in out.stderr
 
 
 # ----------------------------------------------------------------------------
 # sweep.py: the queue, restart decisions, --index, one real sweep
 # ----------------------------------------------------------------------------
 def dry_run(capsys, *argv):
-    assert sweep.main([*argv, "--dry-run"]) == 0
+    assert sweep.main(["--dry-run", *argv]) == 0
     return [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
 
 
@@ -172,4 +178,32 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
         assert "logging to" in (d / "stdout.txt").read_text()
         assert plot.load_run(str(d))["finished"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.count("skip") == 2 and "2 skipped" in out.stdout, out.stdout
+    assert out.returncode == 0 and out.stdout.count("] skip ") == 2 and "2 skipped" in out.stdout, out.stdout
+
+
+def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
+           "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512", "--minibatches", "8"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    log, t0 = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt", time.time()
+    while not (log.exists() and "\nsteps " in log.read_text()) and time.time() - t0 < 30:   # a progress line
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=30)[0]
+    assert proc.returncode == 130 and "stopped at" in out and "1 stopped early" in out, out
+    status, steps = sweep.run_status(str(log.parent))
+    assert status == "resume" and 512 < steps < 1_000_000
+    assert "checkpoint" in log.read_text()
+
+
+@pytest.mark.skipif(sweep.fcntl is None, reason="run directory locks need fcntl (POSIX)")
+def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
+    d = tmp_path / "InvertedPendulum-v4__ppo__0"
+    d.mkdir()
+    with open(d / "sweep.lock", "w") as lock:                      # as a child of another sweep holds it
+        sweep.fcntl.flock(lock, sweep.fcntl.LOCK_EX | sweep.fcntl.LOCK_NB)
+        out = subprocess.run([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4",
+                              "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1024",
+                              "--n", "512", "--minibatches", "8"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "another sweep is running it" in out.stdout and "1 busy" in out.stdout, out.stdout
+    assert not (d / "config.json").exists()
