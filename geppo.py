@@ -294,7 +294,6 @@ class Interrupt:
 
 
 def train(cfg, out, resume=False):
-    import gymnasium as gym
     env = make_env(cfg.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
@@ -402,17 +401,19 @@ def train(cfg, out, resume=False):
         steps = n
 
     eval_env = make_env(cfg.env) if cfg.eval_every else None
-    log_mode = "a" if resume else "w"
-    if resume:   # drop rows logged after the checkpoint, so the log continues where the state does
-        with open(os.path.join(out, "progress.csv")) as f:
+    # progress.csv: on resume, the rows logged after the checkpoint are dropped (the
+    # log continues where the state does), written aside and renamed, never lost
+    log_path, columns_ = os.path.join(out, "progress.csv"), columns(M)
+    rows = []
+    if resume and os.path.exists(log_path):
+        with open(log_path) as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
-    columns_ = columns(M)
-    logf = open(os.path.join(out, "progress.csv"), "w", newline="")
+    with open(log_path + ".tmp", "w", newline="") as f:
+        csv.DictWriter(f, fieldnames=columns_).writeheader()
+        csv.DictWriter(f, fieldnames=columns_).writerows(rows)
+    os.replace(log_path + ".tmp", log_path)
+    logf = open(log_path, "a", newline="")
     log = csv.DictWriter(logf, fieldnames=columns_)
-    log.writeheader()
-    if resume:
-        log.writerows(rows)
-    logf.flush()
 
     Interrupt.requested = False
     old_handler = signal.signal(signal.SIGINT, Interrupt.handler)
@@ -451,20 +452,23 @@ def train(cfg, out, resume=False):
 
             # 4. Epochs of minibatch steps: a critic step, then an actor step.
             #    Shuffling once per epoch makes every minibatch a contiguous slice.
-            critic_loss, edges = 0.0, np.arange(cfg.minibatches + 1) * N // cfg.minibatches
+            critic_loss = actor_loss = actor_grad_norm = 0.0
+            edges = np.arange(cfg.minibatches + 1) * N // cfg.minibatches
+            lrs[:theta.size] = lr
             for epoch in range(cfg.epochs):
                 perm = rng.permutation(N)
                 S, A_, LB, RK, ADV, W, VT = (x[perm] for x in (s, a, logp_beh, r_k, adv, w, v_target))
                 for j0, j1 in zip(edges[:-1], edges[1:]):
                     mb = slice(j0, j1)
                     critic_loss += nets.value_loss(q, S[mb], VT[mb], W[mb], gq)
-                    policy_loss(p, log_std, S[mb], A_[mb], LB[mb], RK[mb], ADV[mb], W[mb], eps, g, g_log_std)
-                    nets.clip_grad_norm(grad_theta, cfg.max_grad_norm)
-                    lrs[:theta.size] = lr
+                    actor_loss += policy_loss(p, log_std, S[mb], A_[mb], LB[mb], RK[mb], ADV[mb], W[mb], eps,
+                                              g, g_log_std)
+                    actor_grad_norm += nets.clip_grad_norm(grad_theta, cfg.max_grad_norm)
                     nets.adam_step(params, grad, opt, lrs)
             n_mb = cfg.epochs * cfg.minibatches
             update += 1
-            for name, x in (("critic loss", critic_loss), ("policy parameters", theta), ("value parameters", phi)):
+            for name, x in (("critic loss", critic_loss), ("actor loss", actor_loss), ("actor gradient", actor_grad_norm),
+                            ("policy parameters", theta), ("value parameters", phi)):
                 if not np.all(np.isfinite(x)):
                     raise FloatingPointError(f"update {update} (step {steps}): the {name} became non-finite; "
                                              f"the last good checkpoint is {ckpt_path}")
@@ -556,6 +560,12 @@ def report(run_dir):
     return lines
 
 
+def write_config(out, config):
+    with open(os.path.join(out, "config.json.tmp"), "w") as f:
+        json.dump(config, f, indent=2)
+    os.replace(os.path.join(out, "config.json.tmp"), os.path.join(out, "config.json"))
+
+
 def package_versions():
     from importlib.metadata import version, PackageNotFoundError
     out = {"python": sys.version.split()[0]}
@@ -586,8 +596,9 @@ def main(argv=None):
         return
     if args.resume:
         cfg = argparse.Namespace(**json.load(open(os.path.join(args.resume, "config.json"))))
-        if args.total_steps is not None:
-            cfg.total_steps = args.total_steps
+        if args.total_steps is not None and args.total_steps != cfg.total_steps:
+            cfg.total_steps = args.total_steps          # a new total: config.json says so from now on
+            write_config(args.resume, vars(cfg))
         return train(cfg, args.resume, resume=True)
     cfg = configure(p, args)
     make_env(cfg.env).close()         # an unknown env or a discrete one fails here, before anything is written
@@ -595,8 +606,7 @@ def main(argv=None):
     os.makedirs(out, exist_ok=True)
     config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report")}
     config.update(out=out, versions=package_versions(), command=" ".join(sys.argv))
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
+    write_config(out, config)
     print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}, eps {cfg.eps:.4g}; "
           f"logging to {out}")
     return train(cfg, out)

@@ -7,14 +7,17 @@
 Each run lives in ROOT/ENV__ALGO__SEED, its output appended to stdout.txt there.
 Run the same command again to continue: finished runs are skipped, interrupted
 ones resume from their checkpoint, runs that never saved one start afresh.
-Ctrl-C asks every run to checkpoint and stop (twice: stop at once). The queue is
-seed-major (for seed: for env: for algo), so a sweep cut short stays balanced.
+Ctrl-C (or SIGTERM) asks every run to checkpoint and stop; twice: stop at once.
+The queue is seed-major (for seed: for env: for algo), so a sweep cut short stays
+balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
 
 On a cluster, give each task of a job array one run of the same queue (K = envs x
 algos x seeds runs; --dry-run prints K). For Slurm, `sbatch --array=0-17 sweep.sbatch`:
 
     #!/bin/bash
-    #SBATCH --cpus-per-task=1 --time=4:00:00 --signal=B:INT@300
+    #SBATCH --cpus-per-task=1
+    #SBATCH --time=4:00:00
+    #SBATCH --signal=B:INT@300
     exec python sweep.py --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
         --seeds 0 1 2 --root runs/sweep --jobs 1 --index $SLURM_ARRAY_TASK_ID
 
