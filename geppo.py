@@ -21,6 +21,11 @@ import sys
 import time
 import zipfile
 
+# 64-wide layers gain nothing from BLAS threads and lose a lot when the cores are
+# busy (measured: 10x slower beside two other runs); set before numpy loads BLAS.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import numpy as np
 
 import nets

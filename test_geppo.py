@@ -768,6 +768,15 @@ def load(out):
         return {k: f[k] for k in f.files}
 
 
+def test_table2_defaults_for_ant_and_humanoid_unless_set():
+    p, args = geppo.parse_args(["--env", "Ant-v4"])
+    cfg = geppo.configure(p, args)
+    assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.adaptive_lr) == (1e-4, 0.5, 1024, 4, True)
+    p, args = geppo.parse_args(["--env", "Humanoid-v4", "--lr-actor", "3e-4", "--algo", "ppo"])
+    cfg = geppo.configure(p, args)
+    assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.eps, cfg.adaptive_lr) == (3e-4, 0.5, 2048, 1, 0.2, False)
+
+
 @pytest.mark.parametrize("algo", geppo.ALGOS)
 def test_smoke_run_writes_every_file(tmp_path, algo):
     out = run(tmp_path, algo, "--algo", algo, "--total-steps", "1536", "--eval-every", "512", "--episodes", "2")
@@ -788,8 +797,8 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
 
 def test_same_seed_gives_identical_runs(tmp_path):
     a = run(tmp_path, "a", "--total-steps", "1280")
-    b = run(tmp_path, "b", "--total-steps", "1280")
-    assert read_log(a) == read_log(b)
+    b = run(tmp_path, "b", "--total-steps", "1280", "--eval-every", "512")    # evaluation must not disturb training
+    assert read_log(a) == [{**r, "eval_return": ""} for r in read_log(b)]
     ca, cb = load(a), load(b)
     for key in ("theta", "phi", "adam_m", "obs_mean", "buf_s", "env_sim"):
         assert np.array_equal(ca[key], cb[key]), key
