@@ -164,7 +164,8 @@ def report(a, R):
     runs = [("GePPO", g), ("PPO", p)] + ([(f"SB3 {sb['version']} PPO", sb)] if "sps" in sb else [])
     L = [f"GePPO benchmark: {a.env}, {a.steps:,} training steps, OMP_NUM_THREADS=1",
          f"  {'':36}{'steps/s':>9}{'time s':>9}{'wall s':>9}{'peak MiB':>10}",
-         f"  {'env alone (gym.make, fixed actions)':36}{e['env_sps']:9,.0f}"]
+         f"  {'env alone (gym.make, fixed actions)':36}{e['env_sps']:9,.0f}   median of "
+         + ", ".join(f"{x:,.0f}" for x in e["env_sps_runs"])]
     if "physics_sps" in e:
         L.append(f"  {'MuJoCo physics alone (mj_step x%d)' % e['frame_skip']:36}{e['physics_sps']:9,.0f}")
     L += [f"  {name + ' training':36}{r['sps']:9,.0f}{r['time']:9.1f}{r['wall']:9.1f}{r['rss_mib']:10.1f}" for name, r in runs]
@@ -175,6 +176,9 @@ def report(a, R):
         L.append(f"  {name:7}" + ("unavailable (no t_env, t_policy, t_update columns in progress.csv)" if s is None else
                  "".join(f"{s[c]:8.2f}s {100 * s[c] / r['time']:4.0f}%" for c in ("t_env", "t_policy", "t_update", "other"))
                  + f"   {r['update_ms_per_1024']:.1f}, {r['update_ms']:.1f}"))
+    if g["split"] and p["split"]:   # the policy's clipped Gaussian actions can cost more physics than uniform ones
+        L.append("  env.step inside training: " + ", ".join(
+            f"{name} {r['updates'] * r['n'] / r['split']['t_env']:,.0f}/s" for name, r in runs[:2]))
     m = 1e6 / g["sps"] / 60
     L += ["ratios",
           f"  GePPO / env alone {100 * g['sps'] / e['env_sps']:7.1f} %    target >= 30 %    {ok(g['sps'] >= 0.3 * e['env_sps'])}",
@@ -231,10 +235,15 @@ def main():
     R = {}
     R["env"], obs_dim, act_dim = env_alone(a.env, a.env_steps)      # the in-process parts first, then the children
     R["vtrace"], R["nets"] = bench_vtrace(), bench_nets(obs_dim, act_dim)
+    env_runs = [R["env"]["env_sps"]]
     with tempfile.TemporaryDirectory(prefix="geppo_bench_") as tmp:
         for algo in ("geppo", "ppo"):        # one after the other: two at once would share the 2 cores
             R[algo] = train(a.env, algo, a.steps, a.geppo_args, tmp)
+            env_runs.append(env_alone(a.env, a.env_steps)[0]["env_sps"])   # the limit again, beside each run
         R["sb3"] = {"quick": True} if a.quick else sb3(a.env, a.steps, tmp)
+    # On a shared machine one measurement of the limit can be off by 30%: take
+    # the median of the three taken before, between and after the training runs.
+    R["env"].update(env_sps=float(np.median(env_runs)), env_sps_runs=env_runs)
     R["info"] = {"command": shlex.join([sys.executable, *sys.argv]), "python": sys.version.split()[0],
                  **{m: version(m) for m in ("numpy", "mujoco", "gymnasium")}, "cpu_count": os.cpu_count(),
                  "git": git_state(), "date": datetime.datetime.now().isoformat(timespec="seconds")}

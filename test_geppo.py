@@ -1115,3 +1115,15 @@ def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
                               "--n", "512", "--minibatches", "8"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "another sweep is running it" in out.stdout and "1 busy" in out.stdout, out.stdout
     assert not (d / "config.json").exists()
+
+
+def test_bench_quick_reports_every_ratio(tmp_path):
+    here = os.path.dirname(os.path.abspath(__file__))
+    subprocess.run([sys.executable, "bench.py", "--self-check"], cwd=here, check=True, capture_output=True)
+    out = subprocess.run([sys.executable, os.path.join(here, "bench.py"), "--quick", "--json", str(tmp_path / "b.json")],
+                         cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+    for line in ("GePPO / env alone", "PPO / env alone", "GePPO, 1M steps", "peak memory", "V-trace, T = 4,096"):
+        assert line in out
+    R = json.load(open(tmp_path / "b.json"))
+    assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3
+    assert 0 < R["geppo"]["sps"] < R["env"]["env_sps"] and R["geppo"]["split"]["t_update"] > 0
