@@ -102,6 +102,8 @@ def configure(p, args):
         p.error(f"--eps must be positive, got {args.eps}")
     if args.alpha < 0 or not 0 <= args.beta <= 1:
         p.error("--alpha must be >= 0 and --beta in [0, 1]")
+    if min(args.hidden) < 1:
+        p.error(f"--hidden sizes must be positive, got {args.hidden}")
     if args.eval_every < 0:
         p.error("--eval-every must be >= 0")
     if args.n < args.minibatches:
@@ -110,7 +112,7 @@ def configure(p, args):
         p.error(f"--total-steps {args.total_steps} must cover the warm-up batch and one update: at least 2 * n = {2 * args.n}")
     try:
         nu = np.array([1.0]) if ppo else weights.policy_weights(args.weights, args.B, args.M_max, args.prune)
-    except ValueError as e:
+    except (ValueError, RuntimeError) as e:        # an impossible setting, or a solver that did not converge
         p.error(f"--weights {args.weights} with --B {args.B} --M-max {args.M_max} --prune {args.prune}: {e}")
     args.nu = nu.tolist()
     args.M = len(nu)
@@ -140,43 +142,63 @@ def make_env(env_id):
     return env
 
 
+def time_limit(env):
+    """The TimeLimit wrapper of a gym.make env, or None."""
+    import gymnasium as gym
+    while isinstance(env, gym.Wrapper) and not isinstance(env, gym.wrappers.TimeLimit):
+        env = env.env
+    return env if isinstance(env, gym.wrappers.TimeLimit) else None
+
+
 def get_env_state(env):
     """What an env needs to continue exactly where it is: the simulator state
     (MuJoCo's integration state, or a classic-control `state`), the time-limit
-    counter and the env's random stream."""
-    import gymnasium as gym
+    counter and the env's random stream.
+
+    MuJoCo's integration state is all the next mj_step reads, but the envs'
+    rewards also read body positions left by the last step (Ant's and
+    Reacher's xpos, Humanoid's xipos), so those are saved too."""
     import mujoco
-    u = env.unwrapped
+    u, limit = env.unwrapped, time_limit(env)
     if hasattr(u, "data"):
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         sim = np.empty(mujoco.mj_stateSize(u.model, spec))
         mujoco.mj_getState(u.model, u.data, sim, spec)
-    else:
+        sim = np.concatenate([sim, u.data.xpos.ravel(), u.data.xipos.ravel()])
+    elif hasattr(u, "state"):
         sim = np.array(u.state, dtype=np.float64)
-    w = env
-    while not isinstance(w, gym.wrappers.TimeLimit):
-        w = w.env
-    return {"sim": sim, "elapsed": w._elapsed_steps, "np_random": json.dumps(u.np_random.bit_generator.state)}
+    else:
+        raise SystemExit(f"error: {env.spec.id} is neither a MuJoCo env nor one with a `state` attribute, so its "
+                         "position cannot be checkpointed; geppo.py supports MuJoCo and classic-control envs")
+    return {"sim": sim, "elapsed": limit._elapsed_steps if limit else 0,
+            "np_random": json.dumps(u.np_random.bit_generator.state)}
 
 
 def set_env_state(env, st):
-    import gymnasium as gym
     import mujoco
-    u = env.unwrapped
+    u, limit = env.unwrapped, time_limit(env)
     if hasattr(u, "data"):
-        mujoco.mj_setState(u.model, u.data, st["sim"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        size, nx = mujoco.mj_stateSize(u.model, spec), u.data.xpos.size
+        mujoco.mj_setState(u.model, u.data, st["sim"][:size], spec)
+        u.data.xpos.flat[:] = st["sim"][size:size + nx]
+        u.data.xipos.flat[:] = st["sim"][size + nx:]
     else:
         u.state = st["sim"].copy()
-    w = env
-    while not isinstance(w, gym.wrappers.TimeLimit):
-        w = w.env
-    w._elapsed_steps = int(st["elapsed"])
+    if limit:
+        limit._elapsed_steps = int(st["elapsed"])
     u.np_random.bit_generator.state = json.loads(str(st["np_random"]))
 
 
 # ----------------------------------------------------------------------------
 # The GePPO objective (Theorem 1's surrogate, clipped as in Section 6)
 # ----------------------------------------------------------------------------
+def ratio(logp, logp_beh):
+    """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
+    float32 (which overflows past 88) gives a huge but finite ratio."""
+    return np.exp(np.minimum(logp - logp_beh, 80.0))
+
+
 def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
     """L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ), its gradient written
     into g and g_log_std. r = pi_theta / pi_beh, r_k = pi_k / pi_beh, w = M nu_age.
@@ -193,7 +215,7 @@ def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
     mean_x = x.sum() / N
     A = (adv - mean_x * N / rkw.sum()) / (math.sqrt(max(x @ x / N - mean_x * mean_x, 0.0)) + 1e-8)
     logp, cache = nets.policy_logp(p, log_std, s, a)
-    r = np.exp(logp - logp_beh)
+    r = ratio(logp, logp_beh)
     rA, clipped_A = r * A, np.minimum(np.maximum(r, r_k - eps), r_k + eps) * A
     wA = w * A
     loss = -(w @ np.minimum(rA, clipped_A)) / N
@@ -287,8 +309,9 @@ def columns(M):
 
 
 class Interrupt:
-    """The first Ctrl-C asks the loop to stop after the current update (then it
-    checkpoints and exits); a second one stops at once."""
+    """The first Ctrl-C (or SIGTERM, as a scheduler sends before a time limit)
+    asks the loop to stop after the current update, then it checkpoints and
+    exits; a second Ctrl-C stops at once."""
     requested = False
 
     @classmethod
@@ -296,6 +319,17 @@ class Interrupt:
         cls.requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)
         print("\ninterrupt: finishing this update, then saving a checkpoint (Ctrl-C again to abort)", flush=True)
+
+
+def train_interruptibly(cfg, out, resume=False):
+    """train() with Interrupt's handlers in place for its whole length, restored after."""
+    Interrupt.requested = False
+    old = {sig: signal.signal(sig, Interrupt.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return train(cfg, out, resume)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def train(cfg, out, resume=False):
@@ -404,6 +438,7 @@ def train(cfg, out, resume=False):
         nets.stats_update(obs_stats, buf["s"][-n:])
         nets.stats_update(ret_stats, buf["ret"][-n:])
         steps = n
+        save_checkpoint(ckpt_path, checkpoint_state())      # so a run always has one to resume from
 
     eval_env = make_env(cfg.env) if cfg.eval_every else None
     # progress.csv: on resume, the rows logged after the checkpoint are dropped (the
@@ -420,8 +455,6 @@ def train(cfg, out, resume=False):
     logf = open(log_path, "a", newline="")
     log = csv.DictWriter(logf, fieldnames=columns_)
 
-    Interrupt.requested = False
-    old_handler = signal.signal(signal.SIGINT, Interrupt.handler)
     last_print, last_ckpt = 0.0, steps
     try:
         while steps + n <= cfg.total_steps and not Interrupt.requested:
@@ -448,7 +481,7 @@ def train(cfg, out, resume=False):
             rew = nets.scale(ret_stats, B["r"]).astype(dt)
             a, logp_beh = B["a"].astype(dt), B["logp"].astype(dt)
             logp_k, _ = nets.policy_logp(p, log_std, s, a)
-            r_k = np.exp(logp_k - logp_beh)                                 # pi_k / pi_{k-i}
+            r_k = ratio(logp_k, logp_beh)                                   # pi_k / pi_{k-i}
             v, v2 = nets.value(q, s), nets.value(q, s2)
             ends = B["done"].copy()
             ends[-1] = True                                                 # the buffer's end cuts the recursion
@@ -481,7 +514,7 @@ def train(cfg, out, resume=False):
             # 5. The TV step of this update, Lemma 3, eq. (27): 1/2 E_nu E[|r - r_k|],
             #    and the adaptive learning rate that keeps it in [beta eps/2, eps/2]
             logp_new, _ = nets.policy_logp(p, log_std, s, a)
-            r = np.exp(logp_new - logp_beh)
+            r = ratio(logp_new, logp_beh)
             terms = bound_terms(r, r_k, adv, w, np.repeat(np.arange(k)[::-1], n), nu, eps)
             tv = terms["tv"]
             if cfg.adaptive_lr:
@@ -523,7 +556,6 @@ def train(cfg, out, resume=False):
                       f"{row['sps']:,.0f} sps | {(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
                 last_print = now
     finally:
-        signal.signal(signal.SIGINT, old_handler)
         logf.close()
     save_checkpoint(ckpt_path, checkpoint_state())
     if Interrupt.requested:
@@ -582,15 +614,34 @@ def package_versions():
     return out
 
 
+def read_config(p, run_dir):
+    try:
+        return argparse.Namespace(**json.load(open(os.path.join(run_dir, "config.json"))))
+    except (OSError, ValueError, TypeError) as e:
+        p.error(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
+
+
 def main(argv=None):
     p, args = parse_args(argv)
-    for run_dir in (args.evaluate, args.resume, args.report):
-        if run_dir and not os.path.exists(os.path.join(run_dir, "config.json")):
+    for flag, allowed in (("report", ()), ("evaluate", ("episodes",)), ("resume", ("total_steps",))):
+        run_dir = getattr(args, flag)
+        if not run_dir:
+            continue
+        if not os.path.exists(os.path.join(run_dir, "config.json")):
             p.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
+        ignored = [k for k, v in vars(args).items() if k not in (flag, *allowed) and v != p.get_default(k)]
+        if ignored:
+            p.error(f"--{flag} uses the run's own config.json; it takes "
+                    + (" ".join("--" + a.replace("_", "-") for a in allowed) or "no other flag")
+                    + f", not --{ignored[0].replace('_', '-')}")
+        break
     if args.report:
+        read_config(p, args.report)
         return report(args.report)
     if args.evaluate:
-        cfg = argparse.Namespace(**json.load(open(os.path.join(args.evaluate, "config.json"))))
+        if args.episodes < 1:
+            p.error(f"--episodes must be positive, got {args.episodes}")
+        cfg = read_config(p, args.evaluate)
         c = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"))
         env = make_env(cfg.env)
         sizes = [env.observation_space.shape[0], *cfg.hidden, env.action_space.shape[0]]
@@ -600,21 +651,26 @@ def main(argv=None):
               f"return {mean:.1f} +- {std:.1f} over {args.episodes} episodes (mean action)")
         return
     if args.resume:
-        cfg = argparse.Namespace(**json.load(open(os.path.join(args.resume, "config.json"))))
+        cfg = read_config(p, args.resume)
         if args.total_steps is not None and args.total_steps != cfg.total_steps:
+            done = int(load_checkpoint(os.path.join(args.resume, "checkpoint.npz"))["steps"])
+            if args.total_steps < done:
+                p.error(f"--total-steps {args.total_steps} is below the {done:,} steps this run has taken")
             cfg.total_steps = args.total_steps          # a new total: config.json says so from now on
             write_config(args.resume, vars(cfg))
-        return train(cfg, args.resume, resume=True)
+        return train_interruptibly(cfg, args.resume, resume=True)
     cfg = configure(p, args)
     make_env(cfg.env).close()         # an unknown env or a discrete one fails here, before anything is written
     out = cfg.out or os.path.join("runs", f"{cfg.env}__{cfg.algo}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
+    if os.path.exists(os.path.join(out, "checkpoint.npz")):
+        p.error(f"--out {out} holds a run already: continue it with --resume {out}, or choose another --out")
     os.makedirs(out, exist_ok=True)
     config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report")}
     config.update(out=out, versions=package_versions(), command=" ".join(sys.argv))
     write_config(out, config)
     print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}, eps {cfg.eps:.4g}; "
           f"logging to {out}")
-    return train(cfg, out)
+    return train_interruptibly(cfg, out)
 
 
 if __name__ == "__main__":
@@ -622,3 +678,5 @@ if __name__ == "__main__":
         main()
     except FloatingPointError as e:
         sys.exit(f"error: {e}")
+    except KeyboardInterrupt:
+        sys.exit("aborted: the run's last checkpoint.npz is intact; continue with --resume RUN_DIR")

@@ -806,9 +806,10 @@ def test_same_seed_gives_identical_runs(tmp_path):
     assert not np.array_equal(load(c)["theta"], ca["theta"])
 
 
-def test_resumed_run_equals_uninterrupted_run(tmp_path):
-    whole = run(tmp_path, "whole", "--total-steps", "2048")
-    part = run(tmp_path, "part", "--total-steps", "1024")
+@pytest.mark.parametrize("env", ["Hopper-v4", "Ant-v4"])    # Ant's reward reads body positions (xpos)
+def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
+    whole = run(tmp_path, "whole", "--total-steps", "2048", "--env", env)
+    part = run(tmp_path, "part", "--total-steps", "1024", "--env", env)
     geppo.main(["--resume", part, "--total-steps", "2048"])
     assert json.load(open(os.path.join(part, "config.json")))["total_steps"] == 2048
     assert read_log(part) == read_log(whole)
@@ -817,7 +818,8 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
         assert np.array_equal(cw[key], cp[key]), key
 
 
-def test_ctrl_c_checkpoints_and_flushes(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_checkpoints_and_flushes(tmp_path, sig):
     out = str(tmp_path / "int")
     proc = subprocess.Popen([sys.executable, "geppo.py", *SMOKE, "--total-steps", "10000000", "--out", out],
                             cwd=os.path.dirname(os.path.abspath(geppo.__file__)), stdout=subprocess.PIPE,
@@ -826,7 +828,7 @@ def test_ctrl_c_checkpoints_and_flushes(tmp_path):
     deadline = time.time() + 60
     while time.time() < deadline and not (os.path.exists(log) and len(open(log).readlines()) >= 3):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stdout, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0, stdout
     assert "--resume" in stdout
@@ -860,6 +862,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--n", "16"], "fewer samples than --minibatches"),
     (["--B", "3", "--M-max", "4"], "--M-max"),
     (["--total-steps", "1000"], "--total-steps"),
+    (["--hidden", "64", "0"], "--hidden sizes must be positive"),
 ])
 def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as e:
@@ -867,6 +870,31 @@ def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
     text = str(e.value.code) + capsys.readouterr().err
     assert message in text
     assert not os.path.exists(tmp_path / "bad")              # nothing written for a run that cannot start
+
+
+def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch):
+    out = run(tmp_path, "m", "--total-steps", "768")
+    cases = [(SMOKE + ["--out", out], "holds a run already"),                    # never overwrite a run
+             (["--resume", out, "--eval-every", "100"], "takes --total-steps, not --eval-every"),
+             (["--resume", out, "--total-steps", "256"], "below the 768 steps"),
+             (["--evaluate", out, "--episodes", "0"], "--episodes must be positive")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit):
+            geppo.main(argv)
+        assert message in capsys.readouterr().err, argv
+    open(os.path.join(out, "config.json"), "w").write("{not json")
+    with pytest.raises(SystemExit):
+        geppo.main(["--report", out])
+    assert "config.json is unreadable" in capsys.readouterr().err
+    monkeypatch.setattr(weights, "optimal_weights", lambda *a: (_ for _ in ()).throw(RuntimeError("SLSQP failed")))
+    with pytest.raises(SystemExit):
+        geppo.main(["--out", str(tmp_path / "w")])
+    assert "SLSQP failed" in capsys.readouterr().err and not os.path.exists(tmp_path / "w")
+
+
+def test_ratio_stays_finite_in_float32():
+    r = geppo.ratio(np.float32([0.0, 200.0]), np.float32([0.0, 0.0]))
+    assert r.dtype == np.float32 and r[0] == 1 and np.isfinite(r[1])
 
 
 def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):

@@ -145,7 +145,7 @@ def main(argv=None):
     try:
         rows = [(name, policy_weights(s, a.B, a.M_max, a.prune)) for name, s in zip(names, SCHEMES)]
         eps = [clip_epsilon(a.eps_ppo, nu) for _, nu in rows]
-    except ValueError as err:
+    except (ValueError, RuntimeError) as err:
         p.error(str(err))
     print(f"B = {a.B}, M_max = {a.M_max}, eps_PPO = {a.eps_ppo}, prune = {a.prune}")
     print(f"{'weights':<28}  {'M':>2}  {'eps_GePPO':>9}  {'ESS/n':>6}  {'TV factor':>9}  nu")
