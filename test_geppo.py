@@ -390,6 +390,15 @@ def test_weights_bad_input(call, match):
         call()
 
 
+def test_weights_large_m_max_and_the_single_feasible_point():
+    """The paper suggests a large M_max; the optimum does not move. With M_max = B,
+    Theorem 4's only feasible nu is uniform (sum nu_i^2 >= 1/M, equality only there)."""
+    np.testing.assert_allclose(weights.optimal_weights(2, 100, "ess"), [0.4, 0.3, 0.2, 0.1], atol=1e-9)
+    np.testing.assert_allclose(padded(weights.optimal_weights(3, 90, "ess", 0), 90),
+                               padded(weights.optimal_weights(3, 7, "ess", 0), 90), atol=1e-9)
+    np.testing.assert_array_equal(weights.optimal_weights(13, 13, "tv", 0), np.full(13, 1 / 13))
+
+
 def test_weights_solver_failure_is_an_error(monkeypatch):
     fail = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.full(10, 0.1), success=False,
                                                          message="Iteration limit reached")

@@ -71,8 +71,13 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         raise ValueError(f"prune must be in [0, 1), got {prune!r}; use e.g. 0.01, or 0 to keep every weight")
     if B == 1:
         return np.array([1.0])  # E[i+1] = 1 forces nu = (1, 0, ...) in both programs: PPO
+    if not ess and M_max == B:
+        return uniform_weights(B)  # sum nu_i^2 >= 1/M with equality only at uniform: the one feasible point
     c, ones = np.arange(1.0, M_max + 1), np.ones(M_max)
     x0 = np.pad(uniform_weights(need), (0, M_max - need))  # Theorem 3 / Theorem 2: feasible
+    # SLSQP's ftol: Theorem 5 at 1e-12 cycles without end once M_max is past ~60
+    # (1e-10 already gives the exact [0.4, 0.3, 0.2, 0.1]); Theorem 4 needs 1e-12.
+    ftol = 1e-10 if ess else 1e-12
     if ess:
         fun, jac = (lambda nu: nu @ nu), (lambda nu: 2 * nu)
         con = {"type": "eq", "fun": lambda nu: nu @ c - B, "jac": lambda nu: c}
@@ -85,7 +90,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         con = {"type": "ineq", "fun": lambda nu: 1.0 / B - nu @ nu, "jac": lambda nu: -2 * nu}
     simplex = {"type": "eq", "fun": lambda nu: nu.sum() - 1, "jac": lambda nu: ones}
     res = optimize.minimize(fun, x0, jac=jac, method="SLSQP", bounds=[(0, None)] * M_max,
-                            constraints=[con, simplex], options={"ftol": 1e-12, "maxiter": 1000})
+                            constraints=[con, simplex], options={"ftol": ftol, "maxiter": 1000})
     if not res.success:
         raise RuntimeError(f"SLSQP did not solve Theorem {theorem} (B={B}, M_max={M_max}): {res.message}")
     nu = np.asarray(res.x, dtype=np.float64)
