@@ -802,6 +802,9 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     assert int(c["steps"]) == 1536 and int(c["update"]) == 5
     lr = [float(r["lr_actor"]) for r in rows]
     assert (len(set(lr)) == 1) == (algo == "ppo")          # only the adaptive variants move the lr
+    tv, tv_per_N = (np.array([float(r[c]) for r in rows]) for c in ("tv", "tv_per_N"))
+    B = 2 if algo == "geppo" else 1                        # eqs. (33), (35): the TV of the last B updates
+    np.testing.assert_allclose(tv_per_N[1:], tv[1:] + (tv[:-1] if B == 2 else 0), rtol=1e-5)
 
 
 def test_same_seed_gives_identical_runs(tmp_path):
