@@ -35,9 +35,18 @@ import weights
 ALGOS = ("geppo", "ppo", "ppo-adapt")
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help shows each flag's default after its meaning (flags whose default
+    depends on the algorithm or the env say so in their text)."""
+    def _get_help_string(self, action):
+        if action.default in (None, argparse.SUPPRESS) or "%(default)" in action.help:
+            return action.help
+        return action.help + " (default: %(default)s)"
+
+
 def parse_args(argv=None):
     """Every default of Table 2, named after the paper's symbol where it has one."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     a = p.add_argument
     a("--env", default="HalfCheetah-v4", help="Gymnasium env id with a continuous (Box) action space")
     a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
