@@ -200,7 +200,7 @@ def set_env_state(env, st):
 
 
 # ----------------------------------------------------------------------------
-# The GePPO objective (Theorem 1's surrogate, clipped as in Section 6)
+# The GePPO objective: Theorem 1's surrogate, clipped around r_k (ALGORITHM.md, step 4)
 # ----------------------------------------------------------------------------
 def ratio(logp, logp_beh):
     """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
