@@ -9,7 +9,8 @@ Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
   training       geppo.py --algo geppo / ppo in a child process: wall time, peak
                  RSS (wait4), and sps = (steps - warm-up batch) / the `time` of
                  the last progress.csv row (seconds since just before the warm-up
-                 rollout, so it excludes start-up; the same sps geppo.py prints).
+                 rollout, so it excludes start-up; geppo.py's progress line shows
+                 the speed of the latest iteration instead).
   time split     the t_env, t_policy, t_update columns of progress.csv summed;
                  "other" is the logged time they leave (warm-up batch, logging).
   V-trace, nets  vtrace.vtrace against a plain loop; one critic step; one action.

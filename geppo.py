@@ -52,8 +52,9 @@ def parse_args(argv=None):
     a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
     a("--seed", type=int, default=0, help="seeds env, init, sampling and shuffling through one numpy Generator")
     a("--total-steps", type=int, default=None, help="environment steps, warm-up included (default 1,000,000)")
-    a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N for PPO (2048)")
-    a("--B", type=int, default=2, help="B = N / n: PPO's batch split into B GePPO batches (Theorems 2-5)")
+    a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N = B * 1024 for PPO (2048)")
+    a("--B", type=int, default=2, help="B = N / n: PPO's batch N in B GePPO batches of n (Theorems 2-5); "
+      "sets GePPO's weights and PPO's default N, not n")
     a("--weights", default="optimal-ess", choices=weights.SCHEMES,
       help="policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)")
     a("--M-max", type=int, default=10, help="largest number M of prior policies the weight programs consider")
@@ -92,8 +93,11 @@ def configure(p, args):
     env_name = args.env.split("-")[0]
     if args.total_steps is None:
         args.total_steps = 1_000_000
-    if args.n is None:
-        args.n = 2048 if ppo else 1024
+    if args.n is None:      # PPO's N = B n, as the authors size it (2048 at the defaults)
+        args.n = args.B * 1024 if ppo else 1024
+    given = [f for f in ("weights", "M_max", "prune") if getattr(args, f) != p.get_default(f)]
+    if ppo and given:
+        p.error(f"--{given[0].replace('_', '-')} chooses GePPO's weights; --algo {args.algo} uses one policy (M = 1)")
     if args.lr_actor is None:
         args.lr_actor = {"Ant": 1e-4, "Humanoid": 3e-5}.get(env_name, 3e-4)
     if args.std_mult is None:
@@ -200,7 +204,7 @@ def set_env_state(env, st):
 
 
 # ----------------------------------------------------------------------------
-# The GePPO objective: Theorem 1's surrogate, clipped around r_k (ALGORITHM.md, step 4)
+# The GePPO objective: Theorem 1's surrogate, clipped around r_k (the paper's main text)
 # ----------------------------------------------------------------------------
 def ratio(logp, logp_beh):
     """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
@@ -320,8 +324,9 @@ def columns(M):
 class Interrupt:
     """The first Ctrl-C (or SIGTERM, as a scheduler sends before a time limit)
     asks the loop to stop after the current update, then it checkpoints and
-    exits; a second Ctrl-C stops at once."""
+    exits (with status 130); a second Ctrl-C stops at once."""
     requested = False
+    run_dir = None
 
     @classmethod
     def handler(cls, signum, frame):
@@ -332,7 +337,7 @@ class Interrupt:
 
 def train_interruptibly(cfg, out, resume=False):
     """train() with Interrupt's handlers in place for its whole length, restored after."""
-    Interrupt.requested = False
+    Interrupt.requested, Interrupt.run_dir = False, out
     old = {sig: signal.signal(sig, Interrupt.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         return train(cfg, out, resume)
@@ -397,7 +402,7 @@ def train(cfg, out, resume=False):
             t_env += time.perf_counter() - t_step
             ep["ret"] += r
             ep["len"] += 1
-            ep["G"] = gamma * ep["G"] + r           # discounted return, for the reward scale
+            ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
             buf["s"][t], buf["a"][t], buf["logp"][t], buf["r"][t] = o, a, logp, r
             buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
             if term or trunc:
@@ -569,6 +574,8 @@ def train(cfg, out, resume=False):
     save_checkpoint(ckpt_path, checkpoint_state())
     if Interrupt.requested:
         print(f"stopped at step {steps:,}; continue with: python geppo.py --resume {out}")
+    elif resume and update == int(c["update"]):
+        print(f"{out} has finished: {steps:,} of {cfg.total_steps:,} steps; raise --total-steps to go on")
     return theta, phi
 
 
@@ -685,7 +692,10 @@ def main(argv=None):
 if __name__ == "__main__":
     try:
         main()
+        sys.exit(130 if Interrupt.requested else 0)     # a stopped run is not a finished one
     except FloatingPointError as e:
         sys.exit(f"error: {e}")
     except KeyboardInterrupt:
-        sys.exit("aborted: the run's last checkpoint.npz is intact; continue with --resume RUN_DIR")
+        d = Interrupt.run_dir
+        sys.exit(f"aborted; continue with: python geppo.py --resume {d}"
+                 if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else "aborted")

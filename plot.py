@@ -23,6 +23,7 @@ import os
 import numpy as np
 
 BIN = 10_000
+SETTINGS = ("n", "B", "weights", "M", "eps", "hidden", "dtype", "lr_actor", "total_steps")   # what makes runs comparable
 ALGOS = {"geppo": ("GePPO", "tab:blue"), "ppo": ("PPO", "tab:orange"), "ppo-adapt": ("PPO-Adapt", "tab:green")}
 
 
@@ -63,7 +64,8 @@ def load_run(d):
         rows = list(csv.DictReader(f))
     col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
     steps = int(col["steps"][-1]) if rows else 0
-    return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps,
+    settings = tuple(str(cfg.get(k)) for k in SETTINGS)
+    return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2),
             "minutes": float(rows[-1]["time"]) / 60 if rows else np.nan,
@@ -76,10 +78,18 @@ def summarise(root, partial=False):
     runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
     order = lambda r: (r["env"], list(ALGOS).index(r["algo"]) if r["algo"] in ALGOS else 9, r["algo"], r["seed"])
     runs.sort(key=order)
+    if not os.path.isdir(root):
+        raise SystemExit(f"error: {root} is not a directory")
     groups = {}
     for r in runs:
         if r["steps"] and (r["finished"] or partial):
             groups.setdefault((r["env"], r["algo"]), []).append(r)
+    for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
+        seeds = [r["seed"] for r in rs]
+        if len(set(seeds)) < len(seeds) or len({r["settings"] for r in rs}) > 1:
+            dirs = ", ".join(r["dir"] for r in rs)
+            raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
+                             f"({dirs}); plot runs of different {', '.join(SETTINGS)} under separate roots")
     table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
                    "final": [np.nanmean(r["curve"][-5:]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
@@ -109,7 +119,7 @@ def table(s):
            "mean +- standard error over seeds.", ""]
     for env in envs(s["groups"]):
         out += [f"## {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
-                "per seed: average return | wall time (median, min) |", "|---|---|---|---|---|---|---|"]
+                "per seed: average return | wall time, median (minutes) |", "|---|---|---|---|---|---|---|"]
         for (e, algo), g in s["groups"].items():
             if e == env:
                 st = sorted({r["steps"] for r in g["runs"]})
@@ -185,7 +195,7 @@ def main(argv=None):
     p.add_argument("--window", type=int, default=10, help="bins (of 10,000 steps) of the trailing moving average")
     p.add_argument("--table", action="store_true", help="print the results table and write ROOT/results.md")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
-    p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps")
+    p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
     args = p.parse_args(argv)
     s = summarise(args.root, args.partial)
     if not s["groups"]:

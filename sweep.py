@@ -42,7 +42,7 @@ except ImportError:
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ALGOS = ["geppo", "ppo", "ppo-adapt"]
-OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate")
+OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate", "--report")
 
 
 def total_steps_flag(extra):
@@ -85,12 +85,13 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", nargs="+", required=True)
-    p.add_argument("--algos", nargs="+", default=ALGOS, choices=ALGOS)
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--envs", nargs="+", required=True, help="Gymnasium env ids, e.g. Hopper-v4 Walker2d-v4")
+    p.add_argument("--algos", nargs="+", default=ALGOS, choices=ALGOS, help="default: all three")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="default: 0 1 2 3 4 (the paper's 5)")
     p.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                    else os.cpu_count(), help="runs at once (default: one per core this process may use)")
-    p.add_argument("--root", default=os.path.join("runs", "sweep"), help="directory of the run directories")
+    p.add_argument("--root", default=os.path.join("runs", "sweep"), help="directory of the run directories "
+                   "(default: runs/sweep)")
     p.add_argument("--index", type=int, help="run only the I-th run of the queue (for job arrays)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
     args = p.parse_args(argv)
@@ -138,7 +139,8 @@ def main(argv=None):
             running[i] = (proc, log, time.time(), out)
             print(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
         if stops[0] > forwarded:
-            print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)", flush=True)
+            print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)"
+                  if stops[0] == 1 else f"sweep: stopping {len(running)} runs at once", flush=True)
             for proc, *_ in running.values():
                 proc.send_signal(signal.SIGINT)
             forwarded = stops[0]
@@ -147,7 +149,11 @@ def main(argv=None):
                 log.close()
                 del running[i]
                 status, steps = run_status(out, total)
-                results[i] = f"failed: see {os.path.join(out, 'stdout.txt')}" if proc.returncode else status
+                # geppo.py exits 130 when asked to stop (a checkpointed run, not a failure), and
+                # non-zero when a second Ctrl-C aborts it (the user's doing, not a failure either)
+                rc = proc.returncode
+                results[i] = status if rc in (0, 130) else "aborted" if stops[0] > 1 else \
+                    f"failed: see {os.path.join(out, 'stdout.txt')}"
                 print(f"[{i}] end {out}: exit {proc.returncode} after {(time.time() - t0) / 60:.2f} min, "
                       f"{'finished' if status == 'done' else f'stopped at {steps:,} steps'}", flush=True)
         time.sleep(0.05 if running else 0)
@@ -156,7 +162,8 @@ def main(argv=None):
     failed = [r for r in results.values() if r.startswith("failed")]
     count = list(results.values()).count
     print(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
-          f"finished, {count('busy')} busy in another sweep, {len(failed)} failed, {len(queue)} not started")
+          f"finished, {count('busy')} busy in another sweep, {count('aborted')} aborted, {len(failed)} failed, "
+          f"{len(queue)} not started")
     print("".join(f"  {r}\n" for r in failed), end="")
     return 1 if failed else (130 if stops[0] else 0)
 

@@ -483,7 +483,7 @@ def _literal_reference(r, v, nv, terminated, ends, c, gamma, lam):
 
 
 def _loop_reference(rewards, values, next_values, terminated, ends, c, gamma, lam):
-    """The backward recursion, one sample at a time (ALGORITHM.md step 3)."""
+    """The backward recursion, one sample at a time (eqs. (41)-(42) as a recursion)."""
     T = len(rewards)
     adv = np.zeros(T)
     for t in reversed(range(T)):
@@ -784,6 +784,8 @@ def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = geppo.parse_args(["--env", "Humanoid-v4", "--lr-actor", "3e-4", "--algo", "ppo"])
     cfg = geppo.configure(p, args)
     assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.eps, cfg.adaptive_lr) == (3e-4, 0.5, 2048, 1, 0.2, False)
+    p, args = geppo.parse_args(["--algo", "ppo-adapt", "--B", "3"])
+    assert geppo.configure(p, args).n == 3072            # PPO's N = B n, as the authors size it
 
 
 @pytest.mark.parametrize("algo", geppo.ALGOS)
@@ -842,7 +844,7 @@ def test_ctrl_c_checkpoints_and_flushes(tmp_path, sig):
         time.sleep(0.2)
     proc.send_signal(sig)
     stdout, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 0, stdout
+    assert proc.returncode == 130, stdout                    # stopped, not finished
     assert "--resume" in stdout
     assert int(load(out)["update"]) == len(read_log(out))   # the checkpoint and the log agree
 
@@ -875,6 +877,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--B", "3", "--M-max", "4"], "--M-max"),
     (["--total-steps", "1000"], "--total-steps"),
     (["--hidden", "64", "0"], "--hidden sizes must be positive"),
+    (["--algo", "ppo", "--weights", "uniform-2b-1"], "--weights chooses GePPO's weights"),
 ])
 def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as e:
@@ -1167,3 +1170,12 @@ def test_bench_quick_reports_every_ratio(tmp_path):
     R = json.load(open(tmp_path / "b.json"))
     assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3
     assert 0 < R["geppo"]["sps"] < R["env"]["env_sps"] and R["geppo"]["split"]["t_update"] > 0
+
+
+def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
+    fake_run(tmp_path / "a", "Hopper-v4", "geppo", 0, [1.0] * 6)
+    fake_run(tmp_path / "b", "Hopper-v4", "geppo", 0, [2.0] * 6)          # the same seed again
+    with pytest.raises(SystemExit, match="distinct seeds"):
+        plot.summarise(str(tmp_path))
+    with pytest.raises(SystemExit, match="not a directory"):
+        plot.summarise(str(tmp_path / "missing"))
