@@ -481,7 +481,7 @@ def train(cfg, out, resume=False):
             steps += n
             k = min(k + 1, M)
             N = k * n
-            B = {x: v[-N:] for x, v in buf.items()}
+            D = {x: v[-N:] for x, v in buf.items()}          # the k batches present (B is the paper's N / n)
 
             # 2. Policy weights by age i (newest i = 0): w = M nu_i; while k < M
             #    batches exist, nu is cut to the ages present and renormalised
@@ -491,15 +491,15 @@ def train(cfg, out, resume=False):
             # 3. Inputs normalised with the current statistics, so pi_k and V see
             #    what the current policy sees (the authors keep stale normalised
             #    inputs); the behaviour log-prob is the one recorded at sampling.
-            s, s2 = nets.normalize(obs_stats, B["s"]).astype(dt), nets.normalize(obs_stats, B["s2"]).astype(dt)
-            rew = nets.scale(ret_stats, B["r"]).astype(dt)
-            a, logp_beh = B["a"].astype(dt), B["logp"].astype(dt)
+            s, s2 = nets.normalize(obs_stats, D["s"]).astype(dt), nets.normalize(obs_stats, D["s2"]).astype(dt)
+            rew = nets.scale(ret_stats, D["r"]).astype(dt)
+            a, logp_beh = D["a"].astype(dt), D["logp"].astype(dt)
             logp_k, _ = nets.policy_logp(p, log_std, s, a)
             r_k = ratio(logp_k, logp_beh)                                   # pi_k / pi_{k-i}
             v, v2 = nets.value(q, s), nets.value(q, s2)
-            ends = B["done"].copy()
+            ends = D["done"].copy()
             ends[-1] = True                                                 # the buffer's end cuts the recursion
-            adv, v_target = vtrace.vtrace(rew, v, v2, B["term"], ends, np.minimum(cfg.c_bar, r_k),
+            adv, v_target = vtrace.vtrace(rew, v, v2, D["term"], ends, np.minimum(cfg.c_bar, r_k),
                                           gamma, cfg.lam)                   # eqs. (41)-(42)
 
             # 4. Epochs of minibatch steps: a critic step, then an actor step.
