@@ -252,17 +252,18 @@ def bound_terms(r, r_k, adv, w, age, nu, eps):
     """
     k = int(age.max()) + 1
     nu_k = nu[:k] / nu[:k].sum()            # the warm-up rule: nu cut to the ages present
-    out = {"tv": 0.5 * np.mean(w * np.abs(r - r_k))}
+    step = np.abs(r - r_k)                  # per sample: how far this update moved the ratio
+    out = {"tv": 0.5 * np.mean(w * step)}
     tv_prior = np.array([0.5 * np.mean(np.abs(r[age == i] - 1)) for i in range(k)])
     out["tv_penalty"] = nu_k @ tv_prior
     out["surrogate_before"], out["surrogate_after"] = np.mean(w * r_k * adv), np.mean(w * r * adv)
     out["ess"] = w.sum() ** 2 / (w @ w)
     rho = r / r_k
     out["approx_kl"] = np.mean(w * r_k * (rho - 1 - np.log(rho)))
-    out["clip_frac"] = np.mean(np.abs(r - r_k) >= eps)
+    out["clip_frac"] = np.mean(step >= eps)
     for i in range(len(nu)):
         out[f"tv_prior_{i}"] = tv_prior[i] if i < k else ""
-        out[f"clip_frac_{i}"] = np.mean(np.abs(r - r_k)[age == i] >= eps) if i < k else ""
+        out[f"clip_frac_{i}"] = np.mean(step[age == i] >= eps) if i < k else ""
     return out
 
 
@@ -379,7 +380,7 @@ def train(cfg, out, resume=False):
            "term": np.zeros(M * n, bool), "done": np.zeros(M * n, bool)}
     k = 0                                          # batches in the buffer (< M during warm-up)
     steps = update = episodes = 0
-    ep = {"ret": 0.0, "len": 0, "G": 0.0}          # running episode return, length, discounted return
+    ep = {"ret": 0.0, "G": 0.0}                    # running episode return and discounted return
     B_ppo = cfg.B if cfg.algo == "geppo" else 1    # updates per N samples
     tv_hist = []                                   # TV steps of the last B_ppo updates
     wall0 = 0.0
@@ -401,13 +402,12 @@ def train(cfg, out, resume=False):
             o2, r, term, trunc, _ = env.step(np.clip(a, low, high))
             t_env += time.perf_counter() - t_step
             ep["ret"] += r
-            ep["len"] += 1
             ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
             buf["s"][t], buf["a"][t], buf["logp"][t], buf["r"][t] = o, a, logp, r
             buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
             if term or trunc:
                 finished.append(ep["ret"])
-                ep.update(ret=0.0, len=0, G=0.0)
+                ep.update(ret=0.0, G=0.0)
                 o2, _ = env.reset()
             o = o2
         episodes += len(finished)
@@ -419,7 +419,7 @@ def train(cfg, out, resume=False):
         st = {"theta": theta, "phi": phi, "adam_m": opt["m"], "adam_v": opt["v"], "adam_t": opt["t"],
               "lr": lr, "k": k, "steps": steps, "update": update, "tv_hist": np.array(tv_hist),
               "episodes": episodes, "wall": wall0 + time.time() - t0, "o": o,
-              "ep": np.array([ep["ret"], ep["len"], ep["G"]]), "rng": json.dumps(rng.bit_generator.state)}
+              "ep": np.array([ep["ret"], ep["G"]]), "rng": json.dumps(rng.bit_generator.state)}
         for name, stt in (("obs", obs_stats), ("ret", ret_stats)):
             st.update({f"{name}_{x}": stt[x] for x in ("mean", "var", "count")})
         st.update({f"buf_{x}": v[n:] for x, v in buf.items()})
@@ -434,7 +434,7 @@ def train(cfg, out, resume=False):
             lr, k, steps, update, episodes, wall0 = float(c["lr"]), int(c["k"]), int(c["steps"]), \
                 int(c["update"]), int(c["episodes"]), float(c["wall"])
             o = c["o"]
-            ep.update(ret=float(c["ep"][0]), len=int(c["ep"][1]), G=float(c["ep"][2]))
+            ep.update(ret=float(c["ep"][0]), G=float(c["ep"][1]))
             rng.bit_generator.state = json.loads(str(c["rng"]))
             opt["m"][...], opt["v"][...], opt["t"] = c["adam_m"], c["adam_v"], int(c["adam_t"])
             tv_hist = c["tv_hist"].tolist()
@@ -463,8 +463,9 @@ def train(cfg, out, resume=False):
         with open(log_path) as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
     with open(log_path + ".tmp", "w", newline="") as f:
-        csv.DictWriter(f, fieldnames=columns_).writeheader()
-        csv.DictWriter(f, fieldnames=columns_).writerows(rows)
+        kept = csv.DictWriter(f, fieldnames=columns_)
+        kept.writeheader()
+        kept.writerows(rows)
     os.replace(log_path + ".tmp", log_path)
     logf = open(log_path, "a", newline="")
     log = csv.DictWriter(logf, fieldnames=columns_)
