@@ -1,6 +1,6 @@
 """How fast is GePPO here, measured against the environment it trains on.
 
-    python bench.py [--env HalfCheetah-v4] [--steps 50000] [--quick] [--json FILE] [--geppo-args "..."]
+    python bench.py [--env HalfCheetah-v4] [--steps 50000] [--repeats 3] [--quick] [--json FILE] [--geppo-args "..."]
     python bench.py --self-check        # checks the benchmark's own reference code, in a second
 
 Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
@@ -10,14 +10,17 @@ Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
                  RSS (wait4), and sps = (steps - warm-up batch) / the `time` of
                  the last progress.csv row (seconds since just before the warm-up
                  rollout, so it excludes start-up; geppo.py's progress line shows
-                 the speed of the latest iteration instead).
+                 the speed of the latest iteration instead). --repeats rounds,
+                 the limit measured again after every run.
   time split     the t_env, t_policy, t_update columns of progress.csv summed;
                  "other" is the logged time they leave (warm-up batch, logging).
   V-trace, nets  vtrace.vtrace against a plain loop; one critic step; one action.
   SB3            stable_baselines3.PPO with its defaults, if it is installed.
 Reading the ratios: training sps / env-alone sps is the share of the time the
 loop leaves to the simulator; 100% would mean learning costs nothing. On a
-shared machine absolute numbers drift between runs, ratios much less.
+shared machine absolute numbers drift by 20-30 % within minutes: each run is
+held against the limits measured just before and after it, and the median
+ratio over the rounds is reported.
 """
 import argparse, csv, datetime, json, os, shlex, subprocess, sys, tempfile, time, timeit, warnings
 from importlib.metadata import version
@@ -74,6 +77,7 @@ def split(rows):
 
 
 def train(env_id, algo, steps, extra, tmp):
+    os.makedirs(tmp, exist_ok=True)
     out = os.path.join(tmp, algo)
     cmd = [sys.executable, os.path.join(HERE, "geppo.py"), "--env", env_id, "--algo", algo, "--total-steps",
            str(steps), "--out", out, "--checkpoint-every", str(10**9), *shlex.split(extra)]
@@ -87,6 +91,27 @@ def train(env_id, algo, steps, extra, tmp):
         res.update(update_ms_per_1024=1e3 * s["t_update"] / (len(rows) * n) * 1024, update_ms=1e3 * s["t_update"] / len(rows))
     return res
 
+
+
+def measure_training(a, first_limit, tmp):
+    """--repeats rounds of GePPO then PPO, one run at a time (two at once would
+    share the 2 cores), with the limit measured again after every run. On a
+    shared machine the speed of everything drifts by 20-30 % within minutes, so
+    each run is held against the mean of the two limits measured just before and
+    just after it, and the median over the rounds is the ratio reported."""
+    limits, runs = [first_limit], {"geppo": [], "ppo": []}
+    for r in range(a.repeats):
+        for algo in runs:
+            run = train(a.env, algo, a.steps, a.geppo_args, os.path.join(tmp, f"{r}"))
+            limits.append(env_alone(a.env, a.env_steps)[0]["env_sps"])
+            run["ratio"] = run["sps"] / np.mean(limits[-2:])
+            runs[algo].append(run)
+    out = {"env_sps_runs": limits}
+    for algo, rs in runs.items():
+        ratios = [r["ratio"] for r in rs]
+        median = rs[int(np.argsort(ratios)[(len(rs) - 1) // 2])]      # the run with the median ratio
+        out[algo] = {**median, "ratio_runs": ratios, "rss_mib": max(r["rss_mib"] for r in rs)}
+    return out
 
 SB3_CHILD = """
 import json, sys, time
@@ -142,7 +167,7 @@ def bench_vtrace(T=4096):
 
 
 def bench_nets(obs_dim, act_dim, rows=128):
-    """One 64-64 critic step (forward, backward, Adam) per dtype; one sampled action."""
+    """One 64-64 critic step (forward, backward, Adam) per dtype; one action of the rollout."""
     import nets
     rng, out, sizes = np.random.default_rng(2), {}, [obs_dim, 64, 64, 1]
     for dt in (np.float64, np.float32):
@@ -154,8 +179,9 @@ def bench_nets(obs_dim, act_dim, rows=128):
         out[f"value_step_{np.dtype(dt).name}_us"] = 1e6 * best(step, 500)
     sizes = [obs_dim, 64, 64, act_dim]
     *p, log_std = nets.views(nets.policy_init(sizes, np.ones(act_dim), rng), nets.policy_shapes(sizes))
-    o, xi = rng.standard_normal(obs_dim), rng.standard_normal(act_dim)    # geppo.py draws the noise a batch at a time
-    out["policy_sample_us"] = 1e6 * best(lambda: nets.policy_sample(p, log_std, o, xi), 2000)
+    o = rng.standard_normal(obs_dim)       # geppo.py draws the noise sigma xi a batch at a time
+    noise = nets.policy_noise(log_std, rng.standard_normal(act_dim))[0]
+    out["action_us"] = 1e6 * best(lambda: nets.policy_mean(p, o) + noise, 2000)
     return out
 
 
@@ -165,12 +191,13 @@ def report(a, R):
     runs = [("GePPO", g), ("PPO", p)] + ([(f"SB3 {sb['version']} PPO", sb)] if "sps" in sb else [])
     L = [f"GePPO benchmark: {a.env}, {a.steps:,} training steps, OMP_NUM_THREADS=1",
          f"  {'':36}{'steps/s':>9}{'time s':>9}{'wall s':>9}{'peak MiB':>10}",
-         f"  {'env alone (gym.make, fixed actions)':36}{e['env_sps']:9,.0f}   median of "
-         + ", ".join(f"{x:,.0f}" for x in e["env_sps_runs"])]
+         f"  {'env alone (gym.make, fixed actions)':36}{e['env_sps']:9,.0f}   median of {len(e['env_sps_runs'])}: "
+         + ", ".join(f"{x / 1e3:.1f}k" for x in e["env_sps_runs"])]
     if "physics_sps" in e:
         L.append(f"  {'MuJoCo physics alone (mj_step x%d)' % e['frame_skip']:36}{e['physics_sps']:9,.0f}")
     L += [f"  {name + ' training':36}{r['sps']:9,.0f}{r['time']:9.1f}{r['wall']:9.1f}{r['rss_mib']:10.1f}" for name, r in runs]
-    L += ["  (time: as logged, start-up excluded; wall: the whole child process, Python start-up included)",
+    L += ["  (training: the run with the median ratio; time: as logged, start-up excluded;",
+          "   wall: the whole child process, Python start-up included; peak: the highest of the runs)",
           f"time split{'env.step':>13}{'policy':>15}{'update':>15}{'other':>15}   update ms: per 1,024 new samples, per update"]
     for name, r in runs[:2]:
         s = r["split"]
@@ -182,8 +209,9 @@ def report(a, R):
             f"{name} {r['updates'] * r['n'] / r['split']['t_env']:,.0f}/s" for name, r in runs[:2]))
     m = 1e6 / g["sps"] / 60
     L += ["ratios",
-          f"  GePPO / env alone {100 * g['sps'] / e['env_sps']:7.1f} %    target >= 30 %    {ok(g['sps'] >= 0.3 * e['env_sps'])}",
-          f"  PPO / env alone   {100 * p['sps'] / e['env_sps']:7.1f} %    target >= 40 %    {ok(p['sps'] >= 0.4 * e['env_sps'])}",
+          *(f"  {name + ' / env alone':18}{100 * r['ratio']:7.1f} %    target >= {target} %    {ok(r['ratio'] >= target / 100)}"
+            f"   median of {len(r['ratio_runs'])}: " + ", ".join(f"{100 * x:.1f}" for x in r["ratio_runs"])
+            for (name, r), target in zip(runs[:2], (30, 40))),
           f"  GePPO, 1M steps   {m:7.1f} min  target < 4 min    {ok(m < 4)}"]
     L += [f"  {name + ' peak memory':18}{r['rss_mib']:7.1f} MiB  target < 150 MiB  {ok(r['rss_mib'] < 150)}" for name, r in runs[:2]]
     if "sps" in sb:
@@ -193,7 +221,7 @@ def report(a, R):
     L += [f"V-trace, T = {v['T']:,}: vtrace {v['vtrace_ms']:.3f} ms, Python loop {v['loop_ms']:.2f} ms, "
           f"speed-up {v['speedup']:.0f}x, max |diff| {v['max_diff']:.1e} {ok(v['max_diff'] < 1e-10)}",
           f"nets: 64-64 critic step, 128 rows: {n['value_step_float64_us']:.0f} us float64, "
-          f"{n['value_step_float32_us']:.0f} us float32; policy_sample, one obs: {n['policy_sample_us']:.1f} us",
+          f"{n['value_step_float32_us']:.0f} us float32; one action mu(s) + sigma xi: {n['action_us']:.1f} us",
           f"command: {i['command']}",
           f"python {i['python']}, numpy {i['numpy']}, mujoco {i['mujoco']}, gymnasium {i['gymnasium']}; "
           f"cpu_count {i['cpu_count']}; git {i['git']}; {i['date']}"]
@@ -223,7 +251,8 @@ def main():
     arg("--env", default="HalfCheetah-v4")
     arg("--steps", type=int, default=50_000, help="environment steps of each training run")
     arg("--env-steps", type=int, default=20_000, help="steps of the env-alone measurement")
-    arg("--quick", action="store_true", help="small everything, no SB3: a ~20 s smoke test")
+    arg("--repeats", type=int, default=3, help="rounds of GePPO and PPO runs; the median ratio is reported")
+    arg("--quick", action="store_true", help="small everything, one round, no SB3: a ~20 s smoke test")
     arg("--json", metavar="FILE", help="also write every number to FILE")
     arg("--geppo-args", default="", help='extra flags for geppo.py, e.g. "--hidden 32 32"')
     arg("--self-check", action="store_true", help="check bench.py's own reference code and exit")
@@ -231,20 +260,18 @@ def main():
     if a.self_check:
         return self_check()
     if a.quick:
-        a.steps, a.env_steps = 6144, 2000
+        a.steps, a.env_steps, a.repeats = 6144, 2000, 1
+    if a.repeats < 1:
+        p.error("--repeats must be >= 1")
     warnings.filterwarnings("ignore")        # gymnasium's deprecation notes would break the report's layout
     R = {}
     R["env"], obs_dim, act_dim = env_alone(a.env, a.env_steps)      # the in-process parts first, then the children
     R["vtrace"], R["nets"] = bench_vtrace(), bench_nets(obs_dim, act_dim)
-    env_runs = [R["env"]["env_sps"]]
     with tempfile.TemporaryDirectory(prefix="geppo_bench_") as tmp:
-        for algo in ("geppo", "ppo"):        # one after the other: two at once would share the 2 cores
-            R[algo] = train(a.env, algo, a.steps, a.geppo_args, tmp)
-            env_runs.append(env_alone(a.env, a.env_steps)[0]["env_sps"])   # the limit again, beside each run
+        R.update(measure_training(a, R["env"]["env_sps"], tmp))
         R["sb3"] = {"quick": True} if a.quick else sb3(a.env, a.steps, tmp)
-    # On a shared machine one measurement of the limit can be off by 30%: take
-    # the median of the three taken before, between and after the training runs.
-    R["env"].update(env_sps=float(np.median(env_runs)), env_sps_runs=env_runs)
+    limits = R.pop("env_sps_runs")
+    R["env"].update(env_sps=float(np.median(limits)), env_sps_runs=limits)
     R["info"] = {"command": shlex.join([sys.executable, *sys.argv]), "python": sys.version.split()[0],
                  **{m: version(m) for m in ("numpy", "mujoco", "gymnasium")}, "cpu_count": os.cpu_count(),
                  "git": git_state(), "date": datetime.datetime.now().isoformat(timespec="seconds")}

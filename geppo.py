@@ -394,16 +394,17 @@ def train(cfg, out, resume=False):
         The batch is written into the last n rows of buf (raw inputs, unclipped actions)."""
         nonlocal o, episodes
         finished, t_env = [], 0.0
-        xi = rng.standard_normal((n, act_dim), dtype=dt)      # the batch's sampling noise, drawn at once
+        # the batch's sampling noise, drawn at once: sigma xi and log pi(a|s) of every action
+        noise, buf["logp"][-n:] = nets.policy_noise(log_std, rng.standard_normal((n, act_dim), dtype=dt))
         for t in range(M * n - n, M * n):
             s = nets.normalize(obs_stats, o).astype(dt)
-            a, logp = nets.policy_sample(p, log_std, s, xi[t - (M - 1) * n])
+            a = nets.policy_mean(p, s) + noise[t - (M - 1) * n]
             t_step = time.perf_counter()
-            o2, r, term, trunc, _ = env.step(np.clip(a, low, high))
+            o2, r, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))    # np.clip, without its overhead
             t_env += time.perf_counter() - t_step
             ep["ret"] += r
             ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
-            buf["s"][t], buf["a"][t], buf["logp"][t], buf["r"][t] = o, a, logp, r
+            buf["s"][t], buf["a"][t], buf["r"][t] = o, a, r
             buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
             if term or trunc:
                 finished.append(ep["ret"])

@@ -91,8 +91,13 @@ def mlp_backward(p, h, dy, g, input_grad=True):
         np.add.reduce(dz, axis=0, out=g[2 * l + 1])
         if l == 0:
             return dz @ p[0].T if input_grad else None
-        dz = dz @ p[2 * l].T
-        dz *= 1.0 - h[l] * h[l]
+        W = p[2 * l]
+        # a one-column layer (the value head) makes dz W^T an outer product:
+        # broadcasting gives the same numbers as matmul, four times faster
+        dz = dz * W[:, 0] if W.shape[1] == 1 else dz @ W.T
+        d = h[l] * h[l]
+        np.subtract(1.0, d, out=d)
+        dz *= d
 
 
 # ----------------------------------------------------------------------------
@@ -149,16 +154,16 @@ def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
     mlp_backward(p, h, dmu, g, input_grad=False)
 
 
-def policy_sample(p, log_std, s, xi):
-    """The action a = mu(s) + sigma * xi for standard normal noise xi (drawn
-    by the caller, a batch at a time), and its log pi(a|s) = log N(xi; 0, I) - sum(log sigma).
+def policy_noise(log_std, xi):
+    """For standard normal noise xi (one row per action), the offsets sigma * xi
+    of the actions a = mu(s) + sigma * xi, and their log pi(a|s) = log N(xi; 0, I) - sum(log sigma).
 
-    The action is not clipped: the caller clips it for the environment and
-    stores it unclipped, so its log-probability stays exact.
+    Neither depends on s, so the rollout computes a whole batch's before it sees
+    the states; each step then only adds mu(s). The caller clips the action for
+    the environment and stores it unclipped, so its log-probability stays exact.
     """
-    mu = mlp_forward(p, s)[0]
     logp = -0.5 * (xi * xi).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * xi.shape[-1]
-    return mu + np.exp(log_std) * xi, logp
+    return np.exp(log_std) * xi, logp
 
 
 def policy_mean(p, s):

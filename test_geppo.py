@@ -136,9 +136,11 @@ def test_gaussian_logp_matches_the_density_and_sampling():
     mu, sd = nets.policy_mean(p, s), np.exp(log_std)
     density = np.prod(np.exp(-0.5 * ((a - mu) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)), axis=1)
     np.testing.assert_allclose(np.exp(logp), density, rtol=1e-12)
-    a1, logp1 = nets.policy_sample(p, log_std, s[0], rng.standard_normal(3))     # 1-D fast path
+    noise1, logp1 = nets.policy_noise(log_std, rng.standard_normal(3))
+    a1 = nets.policy_mean(p, s[0]) + noise1                                          # 1-D fast path
     np.testing.assert_allclose(logp1, nets.policy_logp(p, log_std, s[:1], a1[None])[0][0], rtol=1e-12)
-    draws, logp_draws = nets.policy_sample(p, log_std, s[:1], rng.standard_normal((4000, 3)))
+    noise, logp_draws = nets.policy_noise(log_std, rng.standard_normal((4000, 3)))
+    draws = nets.policy_mean(p, s[:1]) + noise
     np.testing.assert_allclose(logp_draws, nets.policy_logp(p, log_std, np.repeat(s[:1], 4000, 0), draws)[0],
                                rtol=1e-12)
     assert np.all(np.abs(draws.mean(0) - mu[0]) < 4 * sd / np.sqrt(4000))
@@ -1168,8 +1170,11 @@ def test_bench_quick_reports_every_ratio(tmp_path):
     for line in ("GePPO / env alone", "PPO / env alone", "GePPO, 1M steps", "peak memory", "V-trace, T = 4,096"):
         assert line in out
     R = json.load(open(tmp_path / "b.json"))
-    assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3
+    assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3     # before, between, after
     assert 0 < R["geppo"]["sps"] < R["env"]["env_sps"] and R["geppo"]["split"]["t_update"] > 0
+    lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
+    assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
+        R["ppo"]["sps"] / np.mean(lim[1:])]
 
 
 def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
