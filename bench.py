@@ -92,7 +92,6 @@ def train(env_id, algo, steps, extra, tmp):
     return res
 
 
-
 def measure_training(a, first_limit, tmp):
     """--repeats rounds of GePPO then PPO, one run at a time (two at once would
     share the 2 cores), with the limit measured again after every run. On a
@@ -100,9 +99,9 @@ def measure_training(a, first_limit, tmp):
     each run is held against the mean of the two limits measured just before and
     just after it, and the median over the rounds is the ratio reported."""
     limits, runs = [first_limit], {"geppo": [], "ppo": []}
-    for r in range(a.repeats):
+    for i in range(a.repeats):
         for algo in runs:
-            run = train(a.env, algo, a.steps, a.geppo_args, os.path.join(tmp, f"{r}"))
+            run = train(a.env, algo, a.steps, a.geppo_args, os.path.join(tmp, str(i)))
             limits.append(env_alone(a.env, a.env_steps)[0]["env_sps"])
             run["ratio"] = run["sps"] / np.mean(limits[-2:])
             runs[algo].append(run)
@@ -112,6 +111,7 @@ def measure_training(a, first_limit, tmp):
         median = rs[int(np.argsort(ratios)[(len(rs) - 1) // 2])]      # the run with the median ratio
         out[algo] = {**median, "ratio_runs": ratios, "rss_mib": max(r["rss_mib"] for r in rs)}
     return out
+
 
 SB3_CHILD = """
 import json, sys, time
