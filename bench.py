@@ -92,13 +92,13 @@ def train(env_id, algo, steps, extra, tmp):
     return res
 
 
-def measure_training(a, first_limit, tmp):
+def measure_training(a, tmp):
     """--repeats rounds of GePPO then PPO, one run at a time (two at once would
     share the 2 cores), with the limit measured again after every run. On a
     shared machine the speed of everything drifts by 20-30 % within minutes, so
     each run is held against the mean of the two limits measured just before and
     just after it, and the median over the rounds is the ratio reported."""
-    limits, runs = [first_limit], {"geppo": [], "ppo": []}
+    limits, runs = [env_alone(a.env, a.env_steps)[0]["env_sps"]], {"geppo": [], "ppo": []}
     for i in range(a.repeats):
         for algo in runs:
             run = train(a.env, algo, a.steps, a.geppo_args, os.path.join(tmp, str(i)))
@@ -182,6 +182,36 @@ def bench_nets(obs_dim, act_dim, rows=128):
     o = rng.standard_normal(obs_dim)       # geppo.py draws the noise sigma xi a batch at a time
     noise = nets.policy_noise(log_std, rng.standard_normal(act_dim))[0]
     out["action_us"] = 1e6 * best(lambda: nets.policy_mean(p, o) + noise, 2000)
+    out.update(bench_minibatch_step(obs_dim, act_dim, rng))
+    return out
+
+
+def bench_minibatch_step(obs_dim, act_dim, rng):
+    """One minibatch step as geppo.train runs it in float32: both losses with their
+    backward passes, on 128 rows (GePPO's 4,096 / 32) and on 8, where the
+    arithmetic is 16 times smaller and what remains is NumPy's fixed cost per
+    call; then the Adam step over both networks' parameters."""
+    import geppo, nets
+    dt, out = np.float32, {}
+    sizes_pi, sizes_v = [obs_dim, 64, 64, act_dim], [obs_dim, 64, 64, 1]
+    theta = nets.policy_init(sizes_pi, np.ones(act_dim), rng)
+    params = np.concatenate([theta, nets.value_init(sizes_v, rng)]).astype(dt)
+    grad = np.zeros_like(params)
+    *p, log_std = nets.views(params[:theta.size], nets.policy_shapes(sizes_pi))
+    *g, g_log_std = nets.views(grad[:theta.size], nets.policy_shapes(sizes_pi))
+    q, gq = nets.views(params[theta.size:], nets.layer_shapes(sizes_v)), nets.views(grad[theta.size:], nets.layer_shapes(sizes_v))
+    for rows in (128, 8):
+        s, a = rng.standard_normal((rows, obs_dim)).astype(dt), rng.standard_normal((rows, act_dim)).astype(dt)
+        logp_beh = nets.policy_logp(p, log_std, s, a)[0]
+        r_k, adv, w, v_target = (np.exp(0.05 * rng.standard_normal(rows)).astype(dt),
+                                 *rng.standard_normal((2, rows)).astype(dt), np.ones(rows, dt))
+        losses = lambda: (nets.value_loss(q, s, v_target, w, gq),
+                          geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, 0.1, g, g_log_std))
+        out[f"losses_{rows}_us"] = 1e6 * best(losses, 500)
+    opt = nets.adam_init(params)
+    opt["m"][:], opt["v"][:], grad[:] = 1e-3, 1e-6, 1e-3       # typical sizes: no subnormal numbers
+    out["adam_us"] = 1e6 * best(lambda: nets.adam_step(params, grad, opt, 3e-4), 500)
+    out["n_params"] = params.size
     return out
 
 
@@ -197,7 +227,8 @@ def report(a, R):
         L.append(f"  {'MuJoCo physics alone (mj_step x%d)' % e['frame_skip']:36}{e['physics_sps']:9,.0f}")
     L += [f"  {name + ' training':36}{r['sps']:9,.0f}{r['time']:9.1f}{r['wall']:9.1f}{r['rss_mib']:10.1f}" for name, r in runs]
     L += ["  (training: the run with the median ratio; time: as logged, start-up excluded;",
-          "   wall: the whole child process, Python start-up included; peak: the highest of the runs)",
+          "   wall: the whole child process, Python start-up included; peak: the highest of the runs;",
+          "   ratios: each run's steps/s against the mean of the env-alone measurements just before and after it)",
           f"time split{'env.step':>13}{'policy':>15}{'update':>15}{'other':>15}   update ms: per 1,024 new samples, per update"]
     for name, r in runs[:2]:
         s = r["split"]
@@ -222,6 +253,8 @@ def report(a, R):
           f"speed-up {v['speedup']:.0f}x, max |diff| {v['max_diff']:.1e} {ok(v['max_diff'] < 1e-10)}",
           f"nets: 64-64 critic step, 128 rows: {n['value_step_float64_us']:.0f} us float64, "
           f"{n['value_step_float32_us']:.0f} us float32; one action mu(s) + sigma xi: {n['action_us']:.1f} us",
+          f"minibatch step, float32: critic and actor losses with their backward passes {n['losses_128_us']:.0f} us "
+          f"on 128 rows, {n['losses_8_us']:.0f} us on 8; Adam over {n['n_params']:,} parameters {n['adam_us']:.0f} us",
           f"command: {i['command']}",
           f"python {i['python']}, numpy {i['numpy']}, mujoco {i['mujoco']}, gymnasium {i['gymnasium']}; "
           f"cpu_count {i['cpu_count']}; git {i['git']}; {i['date']}"]
@@ -251,7 +284,7 @@ def main():
     arg("--env", default="HalfCheetah-v4")
     arg("--steps", type=int, default=50_000, help="environment steps of each training run")
     arg("--env-steps", type=int, default=20_000, help="steps of the env-alone measurement")
-    arg("--repeats", type=int, default=3, help="rounds of GePPO and PPO runs; the median ratio is reported")
+    arg("--repeats", type=int, default=3, help="rounds of GePPO and PPO runs, odd; the median ratio is reported")
     arg("--quick", action="store_true", help="small everything, one round, no SB3: a ~20 s smoke test")
     arg("--json", metavar="FILE", help="also write every number to FILE")
     arg("--geppo-args", default="", help='extra flags for geppo.py, e.g. "--hidden 32 32"')
@@ -259,16 +292,16 @@ def main():
     a = p.parse_args()
     if a.self_check:
         return self_check()
+    if a.repeats < 1 or a.repeats % 2 == 0:
+        p.error(f"--repeats must be odd, so that the median ratio is one run's (got {a.repeats})")
     if a.quick:
         a.steps, a.env_steps, a.repeats = 6144, 2000, 1
-    if a.repeats < 1:
-        p.error("--repeats must be >= 1")
     warnings.filterwarnings("ignore")        # gymnasium's deprecation notes would break the report's layout
     R = {}
     R["env"], obs_dim, act_dim = env_alone(a.env, a.env_steps)      # the in-process parts first, then the children
     R["vtrace"], R["nets"] = bench_vtrace(), bench_nets(obs_dim, act_dim)
     with tempfile.TemporaryDirectory(prefix="geppo_bench_") as tmp:
-        R.update(measure_training(a, R["env"]["env_sps"], tmp))
+        R.update(measure_training(a, tmp))
         R["sb3"] = {"quick": True} if a.quick else sb3(a.env, a.steps, tmp)
     limits = R.pop("env_sps_runs")
     R["env"].update(env_sps=float(np.median(limits)), env_sps_runs=limits)

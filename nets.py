@@ -92,7 +92,7 @@ def mlp_backward(p, h, dy, g, input_grad=True):
         if l == 0:
             return dz @ p[0].T if input_grad else None
         W = p[2 * l]
-        # a one-column layer (the value head) makes dz W^T an outer product:
+        # a layer with one output (the value head, say) makes dz W^T an outer product:
         # broadcasting gives the same numbers as matmul, about three times faster
         dz = dz * W[:, 0] if W.shape[1] == 1 else dz @ W.T
         dz *= 1.0 - h[l] * h[l]

@@ -78,17 +78,18 @@ def policy_grad_error():
 # ----------------------------------------------------------------------------
 # nets.py
 # ----------------------------------------------------------------------------
-def test_mlp_gradients_match_finite_differences():
+@pytest.mark.parametrize("sizes", [SIZES, [5, 7, 1, 1], [5, 1, 6, 3]])   # one-column layers: the outer-product path
+def test_mlp_gradients_match_finite_differences(sizes):
     rng = np.random.default_rng(1)
-    theta = nets.mlp_init(SIZES, 1.0, rng)
-    p = nets.views(theta, nets.layer_shapes(SIZES))
-    x = rng.standard_normal((8, SIZES[0]))
-    cy = rng.standard_normal((8, SIZES[-1]))       # L = sum(cy * y)
+    theta = nets.mlp_init(sizes, 1.0, rng)
+    p = nets.views(theta, nets.layer_shapes(sizes))
+    x = rng.standard_normal((8, sizes[0]))
+    cy = rng.standard_normal((8, sizes[-1]))       # L = sum(cy * y)
     grad = np.zeros_like(theta)
-    dx = nets.mlp_backward(p, nets.mlp_forward(p, x)[1], cy, nets.views(grad, nets.layer_shapes(SIZES)))
+    dx = nets.mlp_backward(p, nets.mlp_forward(p, x)[1], cy, nets.views(grad, nets.layer_shapes(sizes)))
     loss = lambda: np.sum(cy * nets.mlp_forward(p, x)[0])
     err_theta, err_x = rel_error(grad, numeric_grad(loss, theta)), rel_error(dx, numeric_grad(loss, x))
-    print(f"mlp: max rel error theta {err_theta:.2e}, input {err_x:.2e}")
+    print(f"mlp {sizes}: max rel error theta {err_theta:.2e}, input {err_x:.2e}")
     assert err_theta < 1e-6 and err_x < 1e-6
 
 
@@ -1165,13 +1166,17 @@ def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
 def test_bench_quick_reports_every_ratio(tmp_path):
     here = os.path.dirname(os.path.abspath(__file__))
     subprocess.run([sys.executable, "bench.py", "--self-check"], cwd=here, check=True, capture_output=True)
+    bad = subprocess.run([sys.executable, "bench.py", "--repeats", "2"], cwd=here, capture_output=True, text=True)
+    assert bad.returncode == 2 and "--repeats must be odd" in bad.stderr
     out = subprocess.run([sys.executable, os.path.join(here, "bench.py"), "--quick", "--json", str(tmp_path / "b.json")],
                          cwd=tmp_path, check=True, capture_output=True, text=True).stdout
-    for line in ("GePPO / env alone", "PPO / env alone", "GePPO, 1M steps", "peak memory", "V-trace, T = 4,096"):
+    for line in ("GePPO / env alone", "PPO / env alone", "GePPO, 1M steps", "peak memory", "V-trace, T = 4,096",
+                 "minibatch step, float32"):
         assert line in out
     R = json.load(open(tmp_path / "b.json"))
     assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3     # before, between, after
     assert 0 < R["geppo"]["sps"] < R["env"]["env_sps"] and R["geppo"]["split"]["t_update"] > 0
+    assert R["nets"]["losses_8_us"] < R["nets"]["losses_128_us"]
     lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
     assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
         R["ppo"]["sps"] / np.mean(lim[1:])]
