@@ -505,13 +505,14 @@ def train(cfg, out, resume=False):
                                           gamma, cfg.lam)                   # eqs. (41)-(42)
 
             # 4. Epochs of minibatch steps: a critic step, then an actor step.
-            #    Shuffling once per epoch makes every minibatch a contiguous slice.
+            #    Shuffling once per epoch makes every minibatch a contiguous slice
+            #    (np.take gathers rows about three times faster than x[perm]).
             critic_loss = actor_loss = actor_grad_norm = 0.0
             edges = np.arange(cfg.minibatches + 1) * N // cfg.minibatches
             lrs[:theta.size] = lr
             for epoch in range(cfg.epochs):
                 perm = rng.permutation(N)
-                S, A_, LB, RK, ADV, W, VT = (x[perm] for x in (s, a, logp_beh, r_k, adv, w, v_target))
+                S, A_, LB, RK, ADV, W, VT = (np.take(x, perm, axis=0) for x in (s, a, logp_beh, r_k, adv, w, v_target))
                 for j0, j1 in zip(edges[:-1], edges[1:]):
                     mb = slice(j0, j1)
                     critic_loss += nets.value_loss(q, S[mb], VT[mb], W[mb], gq)
