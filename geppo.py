@@ -206,6 +206,26 @@ def set_env_state(env, st):
 # ----------------------------------------------------------------------------
 # The GePPO objective: Theorem 1's surrogate, clipped around r_k (the paper's main text)
 # ----------------------------------------------------------------------------
+def age_weights(nu, k, n):
+    """The policy weight of every sample in a buffer of k batches of n, oldest
+    first: w = M nu_i for a sample of age i (the newest batch is i = 0), so that
+    w has mean 1. While only k < M batches exist, nu is cut to the ages present
+    and renormalised, and M is k (the authors' warm-up rule)."""
+    w_age = k * nu[:k] / nu[:k].sum()
+    return np.repeat(w_age[::-1], n)
+
+
+def adapt_lr(lr, tv, eps, alpha, beta):
+    """The adaptive learning rate, once per update (the authors' rule): keep the
+    TV step of Lemma 3, eq. (27), inside [beta eps/2, eps/2] by dividing lr by
+    1 + alpha when the step was above eps/2 and multiplying it when below."""
+    if tv > eps / 2:
+        return lr / (1 + alpha)
+    if tv < beta * eps / 2:
+        return lr * (1 + alpha)
+    return lr
+
+
 def ratio(logp, logp_beh):
     """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
     float32 (which overflows past 88) gives a huge but finite ratio."""
@@ -216,10 +236,12 @@ def policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g, g_log_std):
     """L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ), its gradient written
     into g and g_log_std. r = pi_theta / pi_beh, r_k = pi_k / pi_beh, w = M nu_age.
 
-    A is first standardised as eq. (43) asks, so that r_k w A has mean zero
-    on the minibatch: mu = mean(r_k w A) / mean(r_k w), sigma = std(r_k w A).
-    The authors' code weights by w and divides by the std of r_k w A (eq. (43)
-    has no w); we follow the code, whose numbers the paper reports.
+    A is first standardised as eq. (43) asks: centred so that r_k A has mean
+    zero over the samples of the prior policies, i ~ nu (the weights w take
+    that expectation over the buffer): mu = mean(r_k w A) / mean(r_k w). The
+    scale is the authors' code's, sigma = std(r_k w A) of the raw A, which
+    does not give the centred r_k w A unit spread; we follow the code, whose
+    numbers the paper reports.
     The clip is centred on r_k and additive; with M = 1, r_k = 1 and this is
     PPO's clipped objective exactly.
     """
@@ -485,10 +507,10 @@ def train(cfg, out, resume=False):
             N = k * n
             D = {x: v[-N:] for x, v in buf.items()}          # the k batches present (B is the paper's N / n)
 
-            # 2. Policy weights by age i (newest i = 0): w = M nu_i; while k < M
-            #    batches exist, nu is cut to the ages present and renormalised
-            w_age = k * nu[:k] / nu[:k].sum()
-            w = np.repeat(w_age[::-1], n).astype(dt)
+            # 2. Policy weights by age, w = M nu_i. During the warm-up (k < M) eps
+            #    stays the full nu's, the smaller clip: Lemma 4 with nu cut to the
+            #    ages present would allow 0.2, 0.14 and 0.11 in the first updates.
+            w = age_weights(nu, k, n).astype(dt)
 
             # 3. Inputs normalised with the current statistics, so pi_k and V see
             #    what the current policy sees (the authors keep stale normalised
@@ -535,11 +557,9 @@ def train(cfg, out, resume=False):
             terms = bound_terms(r, r_k, adv, w, np.repeat(np.arange(k)[::-1], n), nu, eps)
             tv = terms["tv"]
             if cfg.adaptive_lr:
-                if tv > eps / 2:
-                    lr /= 1 + cfg.alpha
-                elif tv < cfg.beta * eps / 2:
-                    lr *= 1 + cfg.alpha
-            # Theorems 2 and 3, eqs. (33), (35): the TV moved per N = B n samples, against PPO's eps_PPO / 2
+                lr = adapt_lr(lr, tv, eps, cfg.alpha, cfg.beta)
+            # eq. (37) (Theorems 2, 3, eqs. (33), (35); Theorem 5's constraint): the TV
+            # moved per N = B n samples, against PPO's eps_PPO / 2
             tv_hist = (tv_hist + [tv])[-B_ppo:]
 
             # 6. Normalisers take in the newest batch

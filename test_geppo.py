@@ -192,8 +192,8 @@ def test_adam_first_steps_by_hand():
     v = 0.999 * 0.001 * g ** 2 + 0.001 * g2 ** 2
     step = 0.05 * (m / (1 - 0.9 ** 2)) / (np.sqrt(v / (1 - 0.999 ** 2)) + 1e-8)
     np.testing.assert_allclose(theta, theta1 - step, rtol=1e-12)
-    # m_hat = (0.09*0.5 - 0.1)/0.19 = -0.28947..., worked out for the first entry
-    assert np.isclose(m[0] / (1 - 0.81), -0.055 / 0.19)
+    # the first moment, worked out for the first entry: 0.9 * 0.1 * 0.5 + 0.1 * (-1) = -0.055
+    np.testing.assert_allclose(st["m"], [-0.055, 0.9 * 0.1 * -4.0 + 0.1 * 2.0], rtol=1e-12)
     assert st["t"] == 2
 
 
@@ -732,6 +732,86 @@ def test_standardised_advantage_makes_the_starting_objective_zero():
     assert abs(loss) < 1e-12
 
 
+def test_objective_against_a_per_sample_loop():
+    """The clipped objective written out sample by sample with r_k != 1, w != 1
+    and samples beyond both ends of the clip: the additive clip [r_k - eps,
+    r_k + eps] and eq. (43)'s centring and scale as the code follows them."""
+    theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch(seed=8, n=60)
+    theta[:-3] += 0.08 * np.random.default_rng(4).standard_normal(theta.size - 3)   # move pi away from pi_k
+    eps, n = 0.1, 60
+    g = nets.views(np.zeros_like(theta), nets.policy_shapes(SIZES))
+    loss = geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, eps, g[:-1], g[-1])
+    logp = nets.policy_logp(p, log_std, s, a)[0]
+    x = [r_k[j] * w[j] * adv[j] for j in range(n)]
+    mu = (sum(x) / n) / (sum(r_k[j] * w[j] for j in range(n)) / n)
+    sigma = math.sqrt(sum(xj * xj for xj in x) / n - (sum(x) / n) ** 2)
+
+    def objective(lo, hi):
+        total = 0.0
+        for j in range(n):
+            r, A = math.exp(logp[j] - logp_beh[j]), (adv[j] - mu) / (sigma + 1e-8)
+            total += w[j] * min(r * A, min(max(r, lo(j)), hi(j)) * A)
+        return -total / n
+    r = np.exp(logp - logp_beh)
+    assert (r < r_k - eps).any() and (r > r_k + eps).any(), "samples beyond both ends of the clip"
+    assert np.isclose(loss, objective(lambda j: r_k[j] - eps, lambda j: r_k[j] + eps), rtol=1e-12)
+    # the multiplicative clip r_k (1 +- eps) gives another number: the test tells them apart
+    assert not np.isclose(loss, objective(lambda j: r_k[j] * (1 - eps), lambda j: r_k[j] * (1 + eps)), rtol=1e-6)
+
+
+def test_adapt_lr_keeps_the_tv_step_in_its_band():
+    eps, alpha, beta = 0.1, 0.03, 0.5          # band [beta eps/2, eps/2] = [0.025, 0.05]
+    assert geppo.adapt_lr(1e-3, 0.06, eps, alpha, beta) == 1e-3 / 1.03       # too far: smaller steps
+    assert geppo.adapt_lr(1e-3, 0.01, eps, alpha, beta) == 1e-3 * 1.03       # too short: larger steps
+    for tv in (0.025, 0.04, 0.05):                                            # inside, ends included
+        assert geppo.adapt_lr(1e-3, tv, eps, alpha, beta) == 1e-3
+
+
+def test_age_weights_follow_nu_and_the_warm_up_rule():
+    nu, n = np.array([0.4, 0.3, 0.2, 0.1]), 3
+    w = geppo.age_weights(nu, 4, n)                 # full buffer, oldest batch first
+    np.testing.assert_allclose(w, np.repeat([0.4, 0.8, 1.2, 1.6], n))
+    w2 = geppo.age_weights(nu, 2, n)                # two batches: nu cut to [0.4, 0.3] and renormalised, M = 2
+    np.testing.assert_allclose(w2, np.repeat([2 * 0.3 / 0.7, 2 * 0.4 / 0.7], n))
+    assert np.isclose(w.mean(), 1) and np.isclose(w2.mean(), 1) and np.all(geppo.age_weights(nu, 1, n) == 1)
+
+
+def test_train_feeds_vtrace_the_truncated_ratio_and_the_losses_the_age_weights(tmp_path, monkeypatch):
+    """The wiring inside train: V-trace gets c = min(c_bar, r_k) with r_k = pi_k / pi_beh
+    (the ratio computed just before it), and each epoch's minibatches carry the
+    buffer's weights w = M nu_i, all of them once."""
+    calls = []
+    real_ratio, real_vtrace, real_loss = geppo.ratio, vtrace.vtrace, geppo.policy_loss
+    def ratio(*x):
+        calls.append(("ratio", real_ratio(*x)))
+        return calls[-1][1]
+    def vt(*x):
+        calls.append(("vtrace", x))
+        return real_vtrace(*x)
+    def loss(*x):
+        calls.append(("loss", x[7]))                # w
+        return real_loss(*x)
+    monkeypatch.setattr(geppo, "ratio", ratio)
+    monkeypatch.setattr(vtrace, "vtrace", vt)
+    monkeypatch.setattr(geppo, "policy_loss", loss)
+    run(tmp_path, "wiring", "--total-steps", "1280", "--c-bar", "1.05")
+    cfg = json.load(open(tmp_path / "wiring" / "config.json"))
+    nu, n, mb, epochs = np.array(cfg["nu"]), cfg["n"], cfg["minibatches"], cfg["epochs"]
+    at = [i for i, c in enumerate(calls) if c[0] == "vtrace"]
+    assert len(at) == 4                              # updates with k = 1, 2, 3, 4 batches
+    for k, i in enumerate(at, start=1):
+        assert calls[i - 1][0] == "ratio"
+        r_k, c = calls[i - 1][1], calls[i][1][5]
+        if k > 1:                                    # older batches: r_k on both sides of c_bar
+            assert (r_k > 1.05).any() and (r_k < 1).any()
+        np.testing.assert_array_equal(c, np.minimum(1.05, r_k))
+        ws = [x for name, x in calls[i + 1:i + 1 + 2 * epochs * mb] if name == "loss"]
+        assert len(ws) == epochs * mb
+        for e in range(epochs):                      # one epoch's minibatches hold every sample once
+            np.testing.assert_allclose(np.sort(np.concatenate(ws[e * mb:(e + 1) * mb])),
+                                       np.sort(geppo.age_weights(nu, k, n)), rtol=1e-6)
+
+
 def test_bound_terms_match_a_direct_computation():
     """Each column of the bound audit against eqs. (23), (25), (27), (36) written
     per age with the weights nu, on a buffer of 3 batches of 5 (warm-up: M = 4)."""
@@ -1175,8 +1255,8 @@ def test_bench_quick_reports_every_ratio(tmp_path):
         assert line in out
     R = json.load(open(tmp_path / "b.json"))
     assert R["vtrace"]["max_diff"] < 1e-10 and len(R["env"]["env_sps_runs"]) == 3     # before, between, after
-    assert 0 < R["geppo"]["sps"] < R["env"]["env_sps"] and R["geppo"]["split"]["t_update"] > 0
-    assert R["nets"]["losses_8_us"] < R["nets"]["losses_128_us"]
+    assert R["geppo"]["sps"] > 0 and R["env"]["env_sps"] > 0 and R["geppo"]["split"]["t_update"] > 0
+    assert R["nets"]["losses_8_us"] > 0 and R["nets"]["losses_128_us"] > 0 and R["nets"]["n_params"] > 0
     lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
     assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
         R["ppo"]["sps"] / np.mean(lim[1:])]

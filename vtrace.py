@@ -9,6 +9,9 @@ recursion where ends[t]; GAE's cut of a finite piece). The lambda-average is
 GAE's: (1 - lam) sum_{K>=1} lam^(K-1) A^(K) turns gamma^j into (gamma lam)^j.
 With lam = 1 and no ends, A_t is eq. (42) with K to the end of the data and
 V_hat_t is eq. (41): c_t multiplies every term, so the product starts at i=0.
+The (1 - terminated_t) mask is not in the paper's delta^V, which has no
+episode ends; a true termination has no next value, a time-limit truncation
+keeps it (bootstrapped), as in common practice and the authors' code.
 Espeholt et al. truncate the last ratio of each term with rho_bar and the
 others with c_bar; we follow the paper, one c_bar for both (it notes they are
 equal in practice, 1.0), which is also what the authors' code computes.

@@ -54,8 +54,10 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     objective "tv", Theorem 4, eq. (38): min sum nu_i (i+1)
         s.t. sum nu_i^2 <= 1/B, sum nu_i = 1, nu >= 0    (needs M_max >= B).
     The un-pruned optimum is checked against the constraints. Then, as the
-    authors do, weights below `prune` are set to 0 and the rest renormalised
-    (so a pruned "tv" nu may miss eq. (39) by about the pruned mass). Index i
+    authors do, weights below `prune` are set to 0 and the rest renormalised,
+    so a pruned nu may miss its program's constraint by about the pruned mass:
+    eq. (39) for "tv", and for "ess" eq. (40)'s sum nu_i (i+1) = B and with it
+    eq. (37)'s TV target (B = 6, M_max = 20: E[i+1] = 5.93; none at B = 2). Index i
     is the age of a batch, so the array is cut after its last kept weight and
     any zero inside it would stay a zero; the optimum is nu_i = max(0, a - b i),
     decreasing in i, so in practice only the tail is pruned. M = len(nu).
@@ -70,7 +72,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     if not 0 <= prune < 1:
         raise ValueError(f"prune must be in [0, 1), got {prune!r}; use e.g. 0.01, or 0 to keep every weight")
     if B == 1:
-        return np.array([1.0])  # E[i+1] = 1 forces nu = (1, 0, ...) in both programs: PPO
+        return np.array([1.0])  # both programs' optimum is nu = (1, 0, ...): PPO
     if not ess and M_max == B:
         return uniform_weights(B)  # sum nu_i^2 >= 1/M with equality only at uniform: the one feasible point
     c, ones = np.arange(1.0, M_max + 1), np.ones(M_max)
