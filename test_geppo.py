@@ -903,7 +903,7 @@ def test_same_seed_gives_identical_runs(tmp_path):
     assert not np.array_equal(load(c)["theta"], ca["theta"])
 
 
-@pytest.mark.parametrize("env", ["Hopper-v4", "Ant-v4"])    # Ant's reward reads body positions (xpos)
+@pytest.mark.parametrize("env", ["Hopper-v4", "Ant-v4", "Pendulum-v1"])   # Ant: xpos; Pendulum: classic state
 def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     whole = run(tmp_path, "whole", "--total-steps", "2048", "--env", env)
     part = run(tmp_path, "part", "--total-steps", "1024", "--env", env)
@@ -915,6 +915,17 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
         assert np.array_equal(cw[key], cp[key]), key
 
 
+def wait_for(proc, ready, seconds, what):
+    """Poll until ready() or the deadline; past it, stop the child and fail saying
+    it was too slow to start (a loaded machine), not that the signal went wrong."""
+    deadline = time.time() + seconds
+    while not ready():
+        if time.time() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"the child did not {what} within {seconds} s (exit {proc.poll()}):\n{proc.communicate()[0]}")
+        time.sleep(0.05)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_checkpoints_and_flushes(tmp_path, sig):
     out = str(tmp_path / "int")
@@ -922,9 +933,7 @@ def test_ctrl_c_checkpoints_and_flushes(tmp_path, sig):
                             cwd=os.path.dirname(os.path.abspath(geppo.__file__)), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     log = os.path.join(out, "progress.csv")
-    deadline = time.time() + 60
-    while time.time() < deadline and not (os.path.exists(log) and len(open(log).readlines()) >= 3):
-        time.sleep(0.2)
+    wait_for(proc, lambda: os.path.exists(log) and len(open(log).readlines()) >= 3, 120, "log two updates")
     proc.send_signal(sig)
     stdout, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, stdout                    # stopped, not finished
@@ -943,9 +952,26 @@ def test_non_finite_loss_stops_with_a_message(tmp_path, monkeypatch):
 
 
 def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
+    """--evaluate against a by-hand rollout of the saved agent: the mean action of
+    the saved theta on observations normalised with the saved statistics, clipped
+    to the action space, episodes reset with seeds 10^9 + j."""
+    import gymnasium as gym
     out = run(tmp_path, "ev", "--total-steps", "768")
     geppo.main(["--evaluate", out, "--episodes", "2"])
-    assert "over 2 episodes" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    c, env = load(out), gym.make("Hopper-v4")
+    W1, b1, W2, b2, W3, b3 = nets.views(c["theta"][:-3].astype(np.float64), nets.layer_shapes([11, 64, 64, 3]))
+    returns = []
+    for j in range(2):
+        o, _ = env.reset(seed=10**9 + j)
+        total, done = 0.0, False
+        while not done:
+            s = np.clip((o - c["obs_mean"]) / np.sqrt(c["obs_var"] + 1e-8), -10, 10)
+            mu = np.tanh(np.tanh(s @ W1 + b1) @ W2 + b2) @ W3 + b3
+            o, r, term, trunc, _ = env.step(np.clip(mu, -1, 1))
+            total, done = total + r, term or trunc
+        returns.append(total)
+    assert f"return {np.mean(returns):.1f} +- {np.std(returns):.1f} over 2 episodes (mean action)" in printed
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -1219,9 +1245,8 @@ def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
            "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512",
            "--minibatches", "8"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
-    log, t0 = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt", time.time()
-    while not (log.exists() and "\nsteps " in log.read_text()) and time.time() - t0 < 30:   # a progress line
-        time.sleep(0.05)
+    log = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt"
+    wait_for(proc, lambda: log.exists() and "\nsteps " in log.read_text(), 120, "print a progress line")
     proc.send_signal(signal.SIGINT)
     out = proc.communicate(timeout=30)[0]
     assert proc.returncode == 130 and "stopped at" in out and "1 stopped early" in out, out
