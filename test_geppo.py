@@ -222,6 +222,7 @@ def test_running_stats_over_uneven_chunks_equal_numpy():
     r = nets.stats_init()                                            # scalar stats: reward scale
     nets.stats_update(r, np.array([1.0, 3.0]))
     assert np.isclose(nets.scale(r, np.array(2.0)), 2.0 / np.sqrt(1.0 + 1e-8))  # divides, no centring
+    np.testing.assert_array_equal(nets.scale(r, np.array([-50.0, 50.0])), [-10.0, 10.0])   # clipped to +-10
 
 
 # ----------------------------------------------------------------------------
@@ -941,6 +942,25 @@ def test_ctrl_c_checkpoints_and_flushes(tmp_path, sig):
     assert int(load(out)["update"]) == len(read_log(out))   # the checkpoint and the log agree
 
 
+def test_second_ctrl_c_aborts_at_once_and_leaves_the_last_checkpoint(tmp_path):
+    """Ctrl-C twice during a long update: no waiting for it to end, and the
+    checkpoint on disk is the whole one from before (here the warm-up's)."""
+    out = str(tmp_path / "abort")
+    proc = subprocess.Popen([sys.executable, "geppo.py", *SMOKE, "--epochs", "3000", "--total-steps", "10000000",
+                             "--out", out], cwd=os.path.dirname(os.path.abspath(geppo.__file__)),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for(proc, lambda: os.path.exists(os.path.join(out, "progress.csv")), 120, "finish its warm-up")
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)                          # inside the first update, which takes seconds
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)                          # the second: abort now
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and f"aborted; continue with: python geppo.py --resume {out}" in stdout, stdout
+    assert "saving a checkpoint" in stdout                   # the first Ctrl-C was heard
+    c = load(out)
+    assert int(c["update"]) == 0 and int(c["steps"]) == 256 and read_log(out) == []
+
+
 def test_non_finite_loss_stops_with_a_message(tmp_path, monkeypatch):
     out = run(tmp_path, "ok", "--total-steps", "1024")
     before = load(out)["theta"]
@@ -1055,6 +1075,12 @@ def test_report_summarises_a_run(tmp_path, capsys):
     ess = np.mean([float(r["ess"]) for r in rows])
     assert f"mean {ess:,.0f} samples" in lines[4]
     assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out
+    with open(os.path.join(out, "progress.csv")) as f:          # a run stopped before its first update
+        header = f.readline()
+    with open(os.path.join(out, "progress.csv"), "w") as f:
+        f.write(header)
+    with pytest.raises(SystemExit, match="has no updates yet"):
+        geppo.main(["--report", out])
 
 
 def test_readme_paper_map_names_existing_code_and_tests():
