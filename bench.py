@@ -14,7 +14,8 @@ Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
                  the limit measured again after every run.
   time split     the t_env, t_policy, t_update columns of progress.csv summed;
                  "other" is the logged time they leave (warm-up batch, logging).
-  V-trace, nets  vtrace.vtrace against a plain loop; one critic step; one action.
+  V-trace, nets  vtrace.vtrace against a plain loop; one critic step; one action;
+                 one minibatch step on 128 and on 8 rows (NumPy's fixed cost), Adam.
   SB3            stable_baselines3.PPO with its defaults, if it is installed.
 Reading the ratios: training sps / env-alone sps is the share of the time the
 loop leaves to the simulator; 100% would mean learning costs nothing. On a
