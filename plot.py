@@ -38,6 +38,7 @@ BASELINES = ("ppo", "ppo-adapt")
 WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py, --window)
 RESAMPLES = 10_000       # bootstrap resamples of the seeds
 LEVEL = 0.95             # the bootstrap interval's coverage
+EDGE = 100_000           # steps at each end of training that the TV table averages
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -198,6 +199,22 @@ def mean_improvements(s, base, keep=lambda env: True):
     return (float(np.mean(v)), len(v)) if v else (None, 0)
 
 
+def tv_edges(runs, edge=EDGE):
+    """'early -> late': the mean TV step per update (eq. (27)) over the first and the last `edge`
+    steps of training (whole bins), mean over seeds: does the step hold or grow?"""
+    k = max(edge // BIN, 1)
+    early, late = (np.mean([np.nanmean(r["tv"][sl]) for r in runs]) for sl in (slice(0, k), slice(-k, None)))
+    return f"{early:.4f} -> {late:.4f}"
+
+
+def peak_end(runs, window=WINDOW):
+    """'peak P at S; end E' of the mean-over-seeds return curve smoothed as in the figures (a
+    trailing mean over `window` steps): end below peak is a return that declined in training."""
+    x, m, _ = group_curve(runs, "curve", window)
+    i = int(np.nanargmax(m))
+    return f"peak {m[i]:.1f} at {x[i] / 1e6:.2f}M; end {m[-1]:.1f}"
+
+
 def table(s, title=None):
     """The Markdown results of a summarise() result: the main table (average return throughout
     training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
@@ -213,7 +230,10 @@ def table(s, title=None):
            "metric); final return: mean of the last 5 bins (50,000 steps); mean +- standard error over seeds. "
            "GePPO vs a baseline: (GePPO - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
            f"bootstrap interval over seeds ({RESAMPLES:,} resamples of each algorithm's seeds, drawn independently; "
-           "percentile interval).", "",
+           "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
+           f"and the last {EDGE:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
+           f"return curve smoothed as in the figures (a trailing mean over {WINDOW:,} steps, in whole bins), its "
+           "highest value, where, and its last.", "",
            "## Average return throughout training", "",
            "| env | seeds | " + " | ".join(label(a) for a in algos) + "".join(f" | GePPO vs {label(b)}" for b in bases)
            + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
@@ -251,6 +271,18 @@ def table(s, title=None):
     for env in names:
         out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
                                             for a in algos) + " |")
+    out += ["", "## TV step per update (first and last 100,000 steps)", "", "| env | eps_PPO/2 | eps_GePPO/2 | "
+            + " | ".join(label(a) for a in algos) + " |", "|---" * (3 + len(algos)) + "|"]
+    for env in names:
+        runs = [r for a in algos if (env, a) in groups for r in groups[env, a]["runs"]]
+        geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
+        out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
+                   + " | ".join(tv_edges(groups[env, a]["runs"]) if (env, a) in groups else "" for a in algos) + " |")
+    out += ["", "## Peak and end of the smoothed return", "", "| env | " + " | ".join(label(a) for a in algos) + " |",
+            "|---" * (1 + len(algos)) + "|"]
+    for env in names:
+        out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"]) if (env, a) in groups else ""
+                                            for a in algos) + " |")
     out += ["", "## Per env and seed", ""]
     for env in names:
         out += [f"### {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
@@ -280,12 +312,13 @@ def table(s, title=None):
     return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --envs(?: [^ :]+)+)?) : (average|final) -->\n)(.*?)(<!-- end -->)", re.S)
-SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)"}
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --envs(?: [^ :]+)+)?) : (average|final|tv|trend) -->\n)(.*?)(<!-- end -->)", re.S)
+SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)",
+            "tv": "## TV step per update (first and last 100,000 steps)", "trend": "## Peak and end of the smoothed return"}
 
 
 def readme_blocks(text):
-    """text with every block `<!-- plot.py ROOT [--envs ENV ...] : average|final -->` ... `<!-- end -->`
+    """text with every block `<!-- plot.py ROOT [--envs ENV ...] : average|final|tv|trend -->` ... `<!-- end -->`
     (README.md's results) refilled with that section of table() for those runs, read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
     def fill(m):

@@ -2134,6 +2134,23 @@ def test_summarise_and_table_by_hand(tmp_path):
     assert "30,000 - 60,000 (1 partial)" in plot.table(s)
 
 
+def test_tv_edges_and_peak_end_by_hand(tmp_path):
+    """The TV table's early -> late means and the return's peak and end, against numbers by hand."""
+    runs = [{"curve": np.array([1.0, 5, 3, 2]), "tv": np.array([0.01, 0.03, NAN, 0.2])},
+            {"curve": np.array([3.0, 7, 5, 4]), "tv": np.array([0.03, 0.05, 0.1, 0.1])}]
+    # first 2 bins: seed means 0.02 and 0.04; last 2: 0.2 (the NaN bin left out) and 0.1
+    assert plot.tv_edges(runs, edge=20_000) == "0.0300 -> 0.1500"
+    assert plot.peak_end(runs, window=10_000) == "peak 6.0 at 0.02M; end 3.0"     # mean [2, 6, 4, 3]
+    # a trailing mean over 2 bins: [1, 3, 4, 2.5] and [3, 5, 6, 4.5], mean [2, 4, 5, 3.5]
+    assert plot.peak_end(runs, window=20_000) == "peak 5.0 at 0.03M; end 3.5"
+    make_fake_sweep(str(tmp_path))
+    text = plot.table(plot.summarise(str(tmp_path)))
+    # fake runs: tv 0.01 ... 0.06 over 6 bins, so 100,000 steps at each end is the whole run; GePPO's eps 0.1
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 |" in text
+    # GePPO: the mean [90, 150, 150, 150, 150, 210] smoothed from the start: 90, 120, ..., 150; flat: the first bin
+    assert "| Hopper-v4 | peak 150.0 at 0.06M; end 150.0 | peak 100.0 at 0.01M; end 100.0 |" in text
+
+
 def exact_bootstrap(g, b):
     """Every equally likely bootstrap resample, enumerated: len(g)**len(g) ordered draws of GePPO's
     seeds times len(b)**len(b) of the baseline's, and the improvement of each, sorted."""
