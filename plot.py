@@ -130,7 +130,7 @@ def load_run(d):
     settings = tuple(str(cfg.get(k)) for k in SETTINGS)
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
-            "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2),
+            "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
             "minutes": float(rows[-1]["time"]) / 60 if rows else np.nan,
             "curve": binned_curve(col["steps"], col["return_mean"]), "tv": binned_curve(col["steps"], col["tv"])}
 
@@ -361,7 +361,9 @@ def plot(s, out, window=WINDOW):
                     ax.annotate(f"{symbol} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
                                 xytext=(3, 2), textcoords="offset points", color="0.3")
             smoothing = f"trailing mean over {bins * BIN:,} steps" if bins > 1 else "unsmoothed"
-            ax.set_title(f"{env}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=8, loc="left")
+            sizes = {"-".join(map(str, r["hidden_pi"])) for (e, _), g in s["groups"].items() if e == env for r in g["runs"]}
+            policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
+            ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=8, loc="left")
             ax.set(xlabel="environment steps", ylabel=ylabel)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
             ax.legend(fontsize=8)

@@ -2261,6 +2261,22 @@ def test_plot_table_cli_needs_no_matplotlib(tmp_path):
     assert out.returncode == 1 and "150.0 +- 50.0" in out.stdout and "pip install matplotlib" in out.stderr
 
 
+def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    titles = []
+    monkeypatch.setattr(figure.Figure, "savefig", lambda fig, path: titles.append(
+        (os.path.basename(path), fig.axes[0].get_title("left").split("\n")[0])))
+    fake_run(str(tmp_path / "default"), "Hopper-v4", "geppo", 0, [1.0] * 6)
+    for seed in (0, 1):
+        d = fake_run(str(tmp_path / "wide"), "Hopper-v4", "ppo", seed, [1.0] * 6)
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        json.dump(dict(cfg, hidden_pi=[400, 300], hidden_v=[64, 64]), open(os.path.join(d, "config.json"), "w"))
+    plot.plot(plot.summarise(str(tmp_path / "default")), str(tmp_path))
+    plot.plot(plot.summarise(str(tmp_path / "wide")), str(tmp_path))
+    assert titles == [("Hopper-v4_return.png", "Hopper-v4"), ("Hopper-v4_tv.png", "Hopper-v4"),
+                      ("Hopper-v4_return.png", "Hopper-v4, policy 400-300"), ("Hopper-v4_tv.png", "Hopper-v4, policy 400-300")]
+
+
 def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
     fake_run(tmp_path / "a", "Hopper-v4", "geppo", 0, [1.0] * 6)
     fake_run(tmp_path / "b", "Hopper-v4", "geppo", 0, [2.0] * 6)          # the same seed again
