@@ -258,9 +258,9 @@ def train(cfg, out, resume=False):
         st = load_checkpoint(ckpt_path, like=checkpoint_state())
         check_counters(st, ckpt_path, n, M)
         restore_state(st)
-        write_config(out, vars(cfg))           # a new --total-steps, from now on
         if not env_state_saveable(env) and steps + n <= cfg.total_steps:
-            record_inexact_resume(cfg, out, steps)
+            record_inexact_resume(cfg, steps)
+        write_config(out, vars(cfg))           # a new --total-steps or inexact resume, from now on
     start_update = update
     if steps == 0:
         # Warm-up: one batch with the initial policy, only to start the normalisers

@@ -346,13 +346,12 @@ def report(run_dir):
     return lines
 
 
-def record_inexact_resume(cfg, out, steps):
-    """Say on the console and in config.json (inexact_resumes) that this resume starts
-    a fresh episode, the env's position not being saved (env_state_saveable)."""
+def record_inexact_resume(cfg, steps):
+    """Say on the console and in cfg (inexact_resumes, for config.json) that this resume
+    starts a fresh episode, the env's position not being saved (env_state_saveable)."""
     print(f"resume at step {steps:,}: the position of {cfg.env} was not saved, so the run goes on from a fresh "
           "episode and is not bit-for-bit the uninterrupted run (the cut episode is not counted as finished)")
     cfg.inexact_resumes = [*getattr(cfg, "inexact_resumes", []), steps]
-    write_config(out, vars(cfg))
 
 
 def write_config(out, config):
