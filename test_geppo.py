@@ -1461,7 +1461,7 @@ def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeyp
     out = run(tmp_path, "ok", "--total-steps", "768")
     before = files_of(out)["checkpoint.npz"]
     monkeypatch.setattr(geppo, "adapt_lr", lambda *a: math.nan)
-    with pytest.raises(FloatingPointError, match=f"step 1,024|step 1024: the checkpoint: the lr became non-finite"):
+    with pytest.raises(FloatingPointError, match="step 1024: the checkpoint: the lr became non-finite"):
         geppo.main(["--resume", out, "--total-steps", "1024"])
     assert files_of(out)["checkpoint.npz"] == before
 
