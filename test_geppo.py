@@ -2044,7 +2044,8 @@ def test_remade_runs_have_the_numbers_the_readme_reported_before():
     now = {(env, algo, r["seed"]): f"{a:.1f}" for (env, algo), g in s["groups"].items()
            for r, a in zip(g["runs"], g["average"])}
     common = sorted(set(before) & set(now))
-    assert len(common) >= 10 and len(before) > 80
+    # every shipped run in a v4 id is a remade one: 4 tasks x 3 algorithms x 5 seeds
+    assert {k for k in now if k[0].endswith("-v4")} == set(common) and len(common) == 60 and len(before) > 80
     assert {k: now[k] for k in common} == {k: before[k] for k in common}
 
 
