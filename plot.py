@@ -39,6 +39,9 @@ WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py,
 RESAMPLES = 10_000       # bootstrap resamples of the seeds
 LEVEL = 0.95             # the bootstrap interval's coverage
 EDGE = 100_000           # steps at each end of training that the TV table averages
+SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)",
+            "tv": f"## TV step per update (first and last {EDGE:,} steps)",
+            "trend": "## Peak and end of the smoothed return"}          # table()'s, by README block kind
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -218,8 +221,9 @@ def peak_end(runs, window=WINDOW):
 def table(s, title=None):
     """The Markdown results of a summarise() result: the main table (average return throughout
     training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
-    improvement over envs with and without Ant), the final-return table, and per env each
-    algorithm's per-seed numbers, steps reached and wall time."""
+    improvement over envs with and without Ant), the final-return table, the TV step at the
+    start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
+    per env each algorithm's per-seed numbers, steps reached and wall time."""
     groups, names = s["groups"], envs(s["groups"])
     algos = sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
     label = lambda a: LOOK.get(a, (a,))[0]
@@ -234,7 +238,7 @@ def table(s, title=None):
            f"and the last {EDGE:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
            f"return curve smoothed as in the figures (a trailing mean over {WINDOW:,} steps, in whole bins), its "
            "highest value, where, and its last.", "",
-           "## Average return throughout training", "",
+           SECTIONS["average"], "",
            "| env | seeds | " + " | ".join(label(a) for a in algos) + "".join(f" | GePPO vs {label(b)}" for b in bases)
            + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
     uneven = False
@@ -266,19 +270,19 @@ def table(s, title=None):
             if ants and k2:
                 line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
             out.append(line)
-    out += ["", "## Final return (last 50,000 steps)", "", "| env | " + " | ".join(label(a) for a in algos) + " |",
+    out += ["", SECTIONS["final"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
             "|---" * (1 + len(algos)) + "|"]
     for env in names:
         out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
                                             for a in algos) + " |")
-    out += ["", "## TV step per update (first and last 100,000 steps)", "", "| env | eps_PPO/2 | eps_GePPO/2 | "
+    out += ["", SECTIONS["tv"], "", "| env | eps_PPO/2 | eps_GePPO/2 | "
             + " | ".join(label(a) for a in algos) + " |", "|---" * (3 + len(algos)) + "|"]
     for env in names:
         runs = [r for a in algos if (env, a) in groups for r in groups[env, a]["runs"]]
         geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
         out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
                    + " | ".join(tv_edges(groups[env, a]["runs"]) if (env, a) in groups else "" for a in algos) + " |")
-    out += ["", "## Peak and end of the smoothed return", "", "| env | " + " | ".join(label(a) for a in algos) + " |",
+    out += ["", SECTIONS["trend"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
             "|---" * (1 + len(algos)) + "|"]
     for env in names:
         out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"]) if (env, a) in groups else ""
@@ -313,8 +317,6 @@ def table(s, title=None):
 
 
 README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --envs(?: [^ :]+)+)?) : (average|final|tv|trend) -->\n)(.*?)(<!-- end -->)", re.S)
-SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)",
-            "tv": "## TV step per update (first and last 100,000 steps)", "trend": "## Peak and end of the smoothed return"}
 
 
 def readme_blocks(text):
