@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -2006,6 +2007,21 @@ def test_readme_results_are_the_shipped_logs():
     finally:
         os.chdir(cwd)
     assert refilled == text, "README.md's results differ from the logs: run python plot.py --readme README.md"
+
+
+def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
+    """results/results.md and results/results_wide.md are, byte for byte, what the README's
+    `python plot.py ... --table ... --md FILE` commands make of the shipped logs now."""
+    text = open(os.path.join(HERE, "README.md")).read()
+    commands = re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", text, re.M)
+    assert {md for _, md in commands} == {"results/results.md", "results/results_wide.md"}
+    monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
+    for line, md in commands:
+        argv = shlex.split(line)
+        argv[argv.index("--md") + 1] = str(tmp_path / "made.md")
+        plot.main(argv)
+        assert (tmp_path / "made.md").read_text() == open(md).read(), f"{md} differs: run {line}"
+    capsys.readouterr()
 
 
 def test_plot_readme_refills_blocks_and_leaves_the_file_whole_on_an_error(tmp_path, monkeypatch):
