@@ -184,6 +184,11 @@ def envs(groups):
     return list(dict.fromkeys(e for e, _ in groups))
 
 
+def env_runs(groups, env):
+    """Every run of env, of any algorithm."""
+    return [r for (e, _), g in groups.items() if e == env for r in g["runs"]]
+
+
 def is_ant(env):
     return env.startswith("Ant-")
 
@@ -278,7 +283,7 @@ def table(s, title=None):
     out += ["", SECTIONS["tv"], "", "| env | eps_PPO/2 | eps_GePPO/2 | "
             + " | ".join(label(a) for a in algos) + " |", "|---" * (3 + len(algos)) + "|"]
     for env in names:
-        runs = [r for a in algos if (env, a) in groups for r in groups[env, a]["runs"]]
+        runs = env_runs(groups, env)
         geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
         out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
                    + " | ".join(tv_edges(groups[env, a]["runs"]) if (env, a) in groups else "" for a in algos) + " |")
@@ -344,6 +349,9 @@ def plot(s, out, window=WINDOW):
     os.makedirs(out, exist_ok=True)
     bins = window_bins(window)
     for env in envs(s["groups"]):
+        runs = env_runs(s["groups"], env)
+        sizes = {"-".join(map(str, r["hidden_pi"])) for r in runs}
+        policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
         for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
             fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
             for (e, algo), g in s["groups"].items():
@@ -355,7 +363,6 @@ def plot(s, out, window=WINDOW):
                     if h is not None:
                         ax.fill_between(x, m - h, m + h, color=line.get_color(), alpha=0.25, lw=0)
             if what == "tv":
-                runs = [r for (e, _), g in s["groups"].items() if e == env for r in g["runs"]]
                 targets = {r["eps_ppo"] / 2: "$\\epsilon_{PPO}/2$" for r in runs}
                 targets.update({r["eps"] / 2: "$\\epsilon_{GePPO}/2$" for r in runs if r["algo"] == "geppo"})
                 for t, symbol in targets.items():
@@ -363,8 +370,6 @@ def plot(s, out, window=WINDOW):
                     ax.annotate(f"{symbol} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
                                 xytext=(3, 2), textcoords="offset points", color="0.3")
             smoothing = f"trailing mean over {bins * BIN:,} steps" if bins > 1 else "unsmoothed"
-            sizes = {"-".join(map(str, r["hidden_pi"])) for (e, _), g in s["groups"].items() if e == env for r in g["runs"]}
-            policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
             ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=8, loc="left")
             ax.set(xlabel="environment steps", ylabel=ylabel)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
