@@ -222,9 +222,6 @@ def train(cfg, out, resume=False):
     def restore_state(st):
         """checkpoint_state's mirror: the same keys, in the same order."""
         nonlocal lr, batches, steps, update, tv_hist, episodes, wall0, o
-        if str(st.get("gym_id", cfg.env)) != cfg.env:     # the same shapes would let another env through
-            raise SystemExit(f"error: {ckpt_path} was trained on {st['gym_id']}, but config.json says {cfg.env}; "
-                             "restore config.json, or start a new run")
         theta[...], phi[...], opt["m"][...], opt["v"][...], opt["t"] = \
             st["theta"], st["phi"], st["adam_m"], st["adam_v"], int(st["adam_t"])
         lr, batches, steps, update, tv_hist = float(st["lr"]), int(st["k"]), int(st["steps"]), int(st["update"]), \
@@ -255,7 +252,7 @@ def train(cfg, out, resume=False):
         return steps
 
     if resume:
-        st = load_checkpoint(ckpt_path, like=checkpoint_state())
+        st = load_checkpoint(ckpt_path, like=checkpoint_state(), env_id=cfg.env)
         check_counters(st, ckpt_path, n, M)
         restore_state(st)
         if not env_state_saveable(env) and steps + n <= cfg.total_steps:
@@ -690,11 +687,9 @@ def evaluate_run(parser, args):
             import imageio.v3 as iio
         except ImportError:
             parser.error("--video needs imageio: pip install imageio")
-    ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0})
+    ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0}, env_id=cfg.env)
     act = load_policy(args.evaluate, ckpt)
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
-    if str(ckpt.get("gym_id", cfg.env)) != cfg.env:
-        parser.error(f"the agent in {args.evaluate} was trained on {ckpt['gym_id']}, but config.json says {cfg.env}")
     if ckpt["obs_mean"].size != env.observation_space.shape[0]:
         parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_mean'].size}, and {cfg.env} "
                      f"gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")

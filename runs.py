@@ -33,9 +33,11 @@ def save_checkpoint(path, state):
 OPTIONAL_KEYS = ("gym_id",)       # keys that checkpoints of earlier versions lack
 
 
-def load_checkpoint(path, like=None):
+def load_checkpoint(path, like=None, env_id=None):
     """The arrays of a checkpoint.npz. With `like` (what this run's checkpoint_state
-    holds), every key must be there with its shape, or the error names the first that is not."""
+    holds), every key must be there with its shape, or the error names the first that is not.
+    With env_id (config.json's env), the agent must have been trained on it: another
+    version of the same task has the same shapes and would otherwise pass."""
     if not os.path.exists(path):
         logged = os.path.exists(os.path.join(os.path.dirname(path), "progress.csv"))
         raise SystemExit(f"error: no checkpoint at {path}: " + (
@@ -58,6 +60,9 @@ def load_checkpoint(path, like=None):
             found = f"has shape {np.shape(st[key])}, not {np.shape(x)}" if key in st else "is missing"
             raise SystemExit(f"error: the checkpoint {path} does not match this run's config.json ('{key}' {found}); "
                              "it belongs to another run or another version of geppo.py")
+    if env_id is not None and str(st.get("gym_id", env_id)) != env_id:
+        raise SystemExit(f"error: the agent in {path} was trained on {st['gym_id']}, but config.json says {env_id}; "
+                         "restore config.json, or start a new run")
     bad = [k for k, x in st.items() if x.dtype.kind == "f" and not np.all(np.isfinite(x)) and not k.startswith("act_")]
     if bad:
         raise SystemExit(f"error: the checkpoint {path} holds non-finite values ('{bad[0]}'), so no run can continue "

@@ -1806,9 +1806,8 @@ def test_evaluate_caps_an_endless_episode_and_checks_the_checkpoint(tmp_path, co
     hopper = run(tmp_path, "hopper", "--total-steps", "768")
     cfg = json.load(open(os.path.join(hopper, "config.json")))
     json.dump({**cfg, "env": "Hopper-v5"}, open(os.path.join(hopper, "config.json"), "w"))     # the same sizes
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="was trained on Hopper-v4, but config.json says Hopper-v5; restore config.json"):
         geppo.main(["--evaluate", hopper])
-    assert "was trained on Hopper-v4, but config.json says Hopper-v5" in capsys.readouterr().err
     json.dump({**cfg, "env": "Walker2d-v4"}, open(os.path.join(hopper, "config.json"), "w"))
     older = {k: v for k, v in load(hopper).items() if k != "gym_id"}        # a checkpoint from before gym_id
     np.savez(os.path.join(hopper, "checkpoint.npz"), **older)
