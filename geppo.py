@@ -426,18 +426,25 @@ def load_policy(run_dir, ckpt=None):
     the dict itself, or the vector FlattenObservation makes of it). The network's sizes
     come from the checkpoint and config.json's hidden_pi. A checkpoint from before the
     bounds were saved in it (act_low, act_high) has them read from the env instead.
-    ckpt: the checkpoint's arrays, when the caller has read them already."""
+    ckpt: the checkpoint's arrays, when the caller has read them already. A run_dir
+    without a run is a FileNotFoundError, a damaged or foreign one a ValueError."""
     try:
         cfg = json.load(open(os.path.join(run_dir, "config.json")))
         hidden = cfg.get("hidden_pi", cfg.get("hidden"))
         if not (isinstance(hidden, list) and hidden and all(isinstance(h, int) and h > 0 for h in hidden)):
             raise ValueError(f"its hidden_pi is {hidden!r}")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{run_dir}/config.json does not exist; give the directory of a run started by geppo.py")
     except (OSError, ValueError, AttributeError) as e:
-        raise SystemExit(f"error: {run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
-    st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz")) if ckpt is None else ckpt
+        raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
+    try:
+        st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz")) if ckpt is None else ckpt
+    except SystemExit as e:           # load_checkpoint speaks to the command line; a library call raises
+        missing = not os.path.exists(os.path.join(run_dir, "checkpoint.npz"))
+        raise (FileNotFoundError if missing else ValueError)(str(e).removeprefix("error: ")) from None
     lacking = [k for k in ("theta", "obs_mean", "obs_var") if k not in st]
     if lacking or st["obs_mean"].shape != st["obs_var"].shape or st["theta"].ndim != 1:
-        raise SystemExit(f"error: {run_dir}/checkpoint.npz does not hold a policy ("
+        raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy ("
                          + (f"no '{lacking[0]}'" if lacking else "its arrays are of other shapes") +
                          "); it belongs to another program or another version of geppo.py")
     theta = st["theta"]
@@ -446,7 +453,7 @@ def load_policy(run_dir, ckpt=None):
     inner = sum(int(np.prod(s)) for s in nets.layer_shapes([st["obs_mean"].size, *hidden]))
     act_dim, rest = divmod(theta.size - inner, hidden[-1] + 2)
     if rest or act_dim < 1:
-        raise SystemExit(f"error: {run_dir}/checkpoint.npz does not hold a policy of config.json's hidden_pi {hidden}; "
+        raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy of config.json's hidden_pi {hidden}; "
                          "the two belong to different runs")
     *pi, log_std = nets.views(theta, nets.policy_shapes([st["obs_mean"].size, *hidden, act_dim]))
     if "act_low" in st:
@@ -517,7 +524,8 @@ def json_object(text):
 
 def parse_args(argv=None):
     """Every default of Table 2, named after the paper's symbol where it has one."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter,
+                                     allow_abbrev=False)     # sweep.py must see the flags it sets, spelt out
     a = parser.add_argument
     a("--env", default="HalfCheetah-v4", help="what gym.make takes: an id (Hopper-v5), or module:EnvId to import the "
       "module that registers EnvId; the env needs a 1-D Box action space, observations in a 1-D Box or a Dict of Boxes")
@@ -599,6 +607,11 @@ def check_settings(c):
             return f"{name} sizes must be positive, got {x!r}"
     if c["M_max"] > M_MAX_LIMIT:
         return f"M_max must be at most {M_MAX_LIMIT} (the paper's is 10; the solver slows down steeply), got {c['M_max']}"
+    theorem, rule, top = {"optimal-ess": (5, "2B-1", (M_MAX_LIMIT + 1) // 2), "optimal-tv": (4, "B", M_MAX_LIMIT)}.get(
+        c["weights"], (None, None, math.inf))        # the uniform schemes do not use M_max
+    if c["algo"] == "geppo" and c["B"] > top:
+        return (f"B must be at most {top} with --weights {c['weights']}: Theorem {theorem} needs M_max >= {rule}, "
+                f"and M_max is at most {M_MAX_LIMIT}; got {c['B']}")
     if c["n"] < c["minibatches"]:
         return f"n {c['n']} gives fewer samples than --minibatches {c['minibatches']}: raise --n or lower --minibatches"
     if c["total_steps"] < 2 * c["n"]:
@@ -688,7 +701,10 @@ def evaluate_run(parser, args):
         except ImportError:
             parser.error("--video needs imageio: pip install imageio")
     ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0}, env_id=cfg.env)
-    act = load_policy(args.evaluate, ckpt)
+    try:
+        act = load_policy(args.evaluate, ckpt)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
     if ckpt["obs_mean"].size != env.observation_space.shape[0]:
         parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_mean'].size}, and {cfg.env} "
@@ -713,8 +729,10 @@ def main(argv=None):
         parser.error("--video records an evaluation: give it with --evaluate RUN_DIR")
     for flag, allowed in (("report", ()), ("evaluate", ("episodes", "video")), ("resume", ("total_steps",))):
         run_dir = getattr(args, flag)
-        if not run_dir:
+        if run_dir is None:
             continue
+        if not run_dir:      # an unset $DIR in a script: it would otherwise start a new run
+            parser.error(f"--{flag} got an empty directory name; give the directory of a run started by geppo.py")
         if not os.path.exists(os.path.join(run_dir, "config.json")):
             parser.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
         ignored = [k for k, v in vars(args).items() if k not in (flag, *allowed) and v != parser.get_default(k)]

@@ -32,7 +32,8 @@ import numpy as np
 from geppo import ALGOS
 
 BIN = 10_000
-SETTINGS = ("n", "B", "weights", "M", "eps", "hidden_pi", "hidden_v", "dtype", "lr_actor", "total_steps")   # what makes runs comparable
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "checkpoint_every", "eval_every", "episodes",
+                "resume_exact")     # config.json's bookkeeping: every other key must agree for runs to be seeds of one setting
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
 BASELINES = ("ppo", "ppo-adapt")
 WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py, --window)
@@ -123,19 +124,29 @@ def mean_se(x):
 
 
 def load_run(d):
-    cfg = json.load(open(os.path.join(d, "config.json")))
+    """A run directory's config.json and progress.csv, or an error naming the directory."""
+    try:
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        lacking = [k for k in ("env", "algo", "seed", "n", "total_steps", "eps") if k not in cfg]
+        if not isinstance(cfg, dict) or lacking:
+            raise ValueError("config.json " + (f"has no '{lacking[0]}'" if isinstance(cfg, dict) else "is not an object"))
+        with open(os.path.join(d, "progress.csv")) as f:
+            rows = list(csv.DictReader(f))
+        col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+        minutes = float(rows[-1]["time"]) / 60 if rows else np.nan
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: {d} is not a run geppo.py wrote ({type(e).__name__}: {e}); "
+                         "move it out from under the root, or plot a root that holds runs only")
     if "hidden" in cfg:                  # a run from before --hidden-pi/--hidden-v: one size for both
         cfg["hidden_pi"] = cfg["hidden_v"] = cfg.pop("hidden")
-    with open(os.path.join(d, "progress.csv")) as f:
-        rows = list(csv.DictReader(f))
-    col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+    cfg.setdefault("env_kwargs", {})     # a run from before --env-kwargs
     steps = int(col["steps"][-1]) if rows else 0
-    settings = tuple(str(cfg.get(k)) for k in SETTINGS)
+    settings = {k: json.dumps(v, sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
-            "minutes": float(rows[-1]["time"]) / 60 if rows else np.nan,
-            "curve": binned_curve(col["steps"], col["return_mean"]), "tv": binned_curve(col["steps"], col["tv"])}
+            "minutes": minutes, "curve": binned_curve(col["steps"], col["return_mean"]),
+            "tv": binned_curve(col["steps"], col["tv"])}
 
 
 def summarise(root, partial=False, only=None):
@@ -162,10 +173,13 @@ def summarise(root, partial=False, only=None):
             groups.setdefault((r["env"], r["algo"]), []).append(r)
     for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
         seeds = [r["seed"] for r in rs]
-        if len(set(seeds)) < len(seeds) or len({r["settings"] for r in rs}) > 1:
+        differ = sorted(k for k in set().union(*(r["settings"] for r in rs))
+                        if len({r["settings"].get(k) for r in rs}) > 1)
+        if len(set(seeds)) < len(seeds) or differ:
             dirs = ", ".join(r["dir"] for r in rs)
             raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
-                             f"({dirs}); plot runs of different {', '.join(SETTINGS)} under separate roots")
+                             f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
+                             + "); plot runs of different settings under separate roots")
     table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
                    "final": [np.nanmean(r["curve"][-5:]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}

@@ -812,6 +812,10 @@ def test_bound_terms_match_a_direct_computation():
     assert np.isclose(out["surrogate_after"], nu_k @ by_age(r * adv))                     # eq. (23), surrogate
     assert np.isclose(out["surrogate_before"], nu_k @ by_age(r_k * adv))
     assert np.isclose(out["ess"], n / np.sum(nu_k ** 2))                                 # eq. (36)
+    rho = r / r_k                                     # KL(pi_k || pi) over each age's samples, averaged with nu
+    assert np.isclose(out["approx_kl"], nu_k @ by_age(r_k * (rho - 1 - np.log(rho)))) and out["approx_kl"] > 0
+    assert np.isclose(out["clip_frac"], np.mean([abs(r[j] - r_k[j]) >= eps for j in range(k * n)]))
+    assert 0 < out["clip_frac"] < 1
     full = geppo.bound_terms(np.ones(20), np.ones(20), adv[:1].repeat(20), 4 * nu[np.repeat(np.arange(4)[::-1], 5)],
                              np.repeat(np.arange(4)[::-1], 5), nu, eps)
     assert np.isclose(full["ess"], 5 * weights.effective_sample_size(nu)) and full["approx_kl"] == 0
@@ -1282,7 +1286,10 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--eps", "-0.1"], "--eps must be positive"),
     (["--lr-actor", "0"], "--lr-actor must be positive"),
     (["--n", "16"], "fewer samples than --minibatches"),
-    (["--B", "3", "--M-max", "4"], "--M-max"),
+    (["--B", "3", "--M-max", "4"], "Theorem 5 needs M_max >= 2B-1 = 5 for B=3; raise M_max"),
+    (["--B", "51"], "--B must be at most 50 with --weights optimal-ess"),
+    (["--se", "3"], "unrecognized arguments: --se"),         # no abbreviations: sweep.py must see the flags it sets
+    (["--evaluate", ""], "--evaluate got an empty directory name"), (["--resume", ""], "--resume got an empty"),
     (["--total-steps", "1000"], "--total-steps"),
     (["--hidden", "64", "0"], "--hidden-pi sizes must be positive"),
     (["--hidden-v", "0"], "--hidden-v sizes must be positive"),
@@ -1547,7 +1554,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     open(ckpt_path, "wb").write(good_ckpt)
     for text in ("[1, 2]", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
         open(cfg_path, "w").write(text)
-        with pytest.raises(SystemExit, match="config.json is unreadable"):
+        with pytest.raises(ValueError, match="config.json is unreadable"):
             geppo.load_policy(out)
     open(cfg_path, "w").write(good_cfg)
     log = os.path.join(out, "progress.csv")
@@ -1855,6 +1862,15 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
     # a checkpoint from before the action bounds were saved: they come from the env
     np.savez(os.path.join(out, "checkpoint.npz"), **{k: v for k, v in c.items() if k not in ("act_low", "act_high")})
     np.testing.assert_array_equal(geppo.load_policy(out)(o * 10), act(o * 10))
+    # errors a script can catch (not SystemExit): no run there, or a damaged one
+    with pytest.raises(FileNotFoundError, match="config.json does not exist"):
+        geppo.load_policy(str(tmp_path / "nowhere"))
+    open(os.path.join(out, "checkpoint.npz"), "wb").write(b"not a zip")
+    with pytest.raises(ValueError, match="checkpoint.npz is corrupt or unreadable"):
+        geppo.load_policy(out)
+    os.remove(os.path.join(out, "checkpoint.npz"))
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        geppo.load_policy(out)
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -2296,7 +2312,19 @@ def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
 def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
     fake_run(tmp_path / "a", "Hopper-v4", "geppo", 0, [1.0] * 6)
     fake_run(tmp_path / "b", "Hopper-v4", "geppo", 0, [2.0] * 6)          # the same seed again
-    with pytest.raises(SystemExit, match="distinct seeds"):
+    with pytest.raises(SystemExit, match="distinct seeds .*a seed repeats"):
+        plot.summarise(str(tmp_path))
+    cfg = os.path.join(tmp_path, "b", "nested", "Hopper-v4__geppo__0", "config.json")
+    json.dump({**json.load(open(cfg)), "seed": 1, "gamma": 0.99}, open(cfg, "w"))       # another setting, not a seed
+    with pytest.raises(SystemExit, match="distinct seeds .*they differ in gamma\\)"):
+        plot.summarise(str(tmp_path))
+    json.dump({k: v for k, v in json.load(open(cfg)).items() if k != "gamma"} | {"env_kwargs": {}}, open(cfg, "w"))
+    assert [r["seed"] for r in plot.summarise(str(tmp_path))["groups"][("Hopper-v4", "geppo")]["runs"]] == [0, 1]   # env_kwargs {} as absent
+    open(cfg, "w").write('{"env": "Hopper-v4"')
+    with pytest.raises(SystemExit, match="Hopper-v4__geppo__0 is not a run geppo.py wrote \\(JSONDecodeError"):
+        plot.summarise(str(tmp_path))
+    open(cfg, "w").write("{}")
+    with pytest.raises(SystemExit, match="not a run geppo.py wrote \\(ValueError: config.json has no 'env'\\)"):
         plot.summarise(str(tmp_path))
     with pytest.raises(SystemExit, match="not a directory"):
         plot.summarise(str(tmp_path / "missing"))
