@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from geppo import ALGOS
+from geppo import ALGOS, parse_args
 from runs import try_lock
 
 try:
@@ -112,6 +112,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if any(x.split("=")[0] in OWN_FLAGS for x in extra):
         p.error(f"the sweep sets {', '.join(OWN_FLAGS)} itself; give only other geppo.py flags after --")
+    parse_args(extra)             # a flag geppo.py does not know stops here, not in every run of the queue
     total = total_steps_flag(extra)
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
     if args.index is not None:

@@ -2351,6 +2351,12 @@ def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
     assert len(picked) == 1 and picked[0].startswith("[5] new:") and "A__ppo__1" in picked[0]
     with pytest.raises(SystemExit):
         sweep.main(["--envs", "A", "--algos", "ppo", "--seeds", "0", "--index", "1", "--dry-run"])
+    for extra, message in ((["--seed", "5"], "the sweep sets --env, --algo, --seed"),
+                           (["--se", "5"], "unrecognized arguments: --se 5"),     # an abbreviation of --seed
+                           (["--n", "x"], "argument --n: invalid int value: 'x'")):
+        with pytest.raises(SystemExit):
+            sweep.main(["--envs", "A", "--root", str(tmp_path), "--dry-run", "--", *extra])
+        assert message in capsys.readouterr().err
 
 
 def test_finished_unfinished_new(tmp_path, capsys):
