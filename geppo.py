@@ -244,7 +244,9 @@ def train(cfg, out, resume=False):
             ep.update(ret=0.0, G=0.0)
             buf["done"][-1] = True
 
-    def save():
+    def save(logf=None):
+        if logf:                          # the log on disk first: a power cut never leaves a checkpoint ahead of it
+            os.fsync(logf.fileno())
         st = checkpoint_state()           # never a checkpoint that a resume could not continue from
         check_finite(f"step {steps}: the checkpoint", ckpt_path if steps > n or resume else None,
                      **{key: x for key, x in st.items() if np.asarray(x).dtype.kind == "f"})
@@ -255,9 +257,10 @@ def train(cfg, out, resume=False):
         st = load_checkpoint(ckpt_path, like=checkpoint_state(), env_id=cfg.env)
         check_counters(st, ckpt_path, n, M)
         restore_state(st)
-        if not env_state_saveable(env) and steps + n <= cfg.total_steps:
-            record_inexact_resume(cfg, steps)
-        write_config(out, vars(cfg))           # a new --total-steps or inexact resume, from now on
+        if steps + n <= cfg.total_steps:       # it goes on: from which step, under which packages
+            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": steps, "versions": package_versions()}]
+            if not env_state_saveable(env):
+                record_inexact_resume(cfg, steps)
     start_update = update
     if steps == 0:
         # Warm-up: one batch with the initial policy, only to start the normalisers
@@ -271,6 +274,8 @@ def train(cfg, out, resume=False):
     eval_env = make_env(cfg.env, cfg.env_kwargs) if cfg.eval_every else None
     eval_act = policy_act(pi, log_std, obs_stats, low, high)     # reads obs_stats as it is at each evaluation
     logf, log = open_log(os.path.join(out, "progress.csv"), columns(M), update)
+    if resume:
+        write_config(out, vars(cfg))           # once the log is known good: a new --total-steps, the resume's record
     last_print, last_ckpt = 0.0, steps
     try:
         while steps + n <= cfg.total_steps and not Interrupt.requested:
@@ -351,10 +356,11 @@ def train(cfg, out, resume=False):
                    **bound_terms(r, r_k, adv, w, np.repeat(np.arange(batches)[::-1], n), nu, eps)}
             log(row)
             if steps - last_ckpt >= cfg.checkpoint_every:
-                last_ckpt = save()
+                last_ckpt = save(logf)
             if now - last_print > 5 or steps + n > cfg.total_steps:
                 last_print = print_progress(row, finished, cfg, now)
     finally:
+        os.fsync(logf.fileno())
         logf.close()
     save()
     Interrupt.stopped_early = steps + n <= cfg.total_steps     # False when the signal came in the last update

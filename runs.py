@@ -6,6 +6,7 @@ deep inside NumPy. None of this is the algorithm: geppo.py is.
 """
 import csv
 import difflib
+import io
 import json
 import os
 import sys
@@ -19,15 +20,38 @@ except ImportError:
 import numpy as np
 
 
-def save_checkpoint(path, state):
-    """Write then rename, so an interruption never leaves a half-written file."""
-    tmp = path + ".tmp.npz"
+def write_atomic(path, write):
+    """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
+    a full disk or a power cut leaves the old file or the new one, whole, and no .tmp."""
+    tmp = path + ".tmp"
     try:
-        np.savez(tmp, **state)
+        with open(tmp, "w+b") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())          # the data first: a rename could otherwise reach the disk before it
         os.replace(tmp, path)
+        sync_dir(os.path.dirname(path))
     finally:
-        if os.path.exists(tmp):           # a failed write (a full disk): the last checkpoint stays whole
+        if os.path.exists(tmp):           # a failed write: the last file stays as it was
             os.remove(tmp)
+
+
+def sync_dir(d):
+    """Put the directory's entries (a rename) on disk, where the system allows it."""
+    try:
+        fd = os.open(d or ".", os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass                              # not every system syncs a directory
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(path, state):
+    write_atomic(path, lambda f: np.savez(f, **state))
 
 
 OPTIONAL_KEYS = ("gym_id",)       # keys that checkpoints of earlier versions lack
@@ -293,11 +317,11 @@ def open_log(path, fields, update):
     where the state does; the kept rows are written aside and renamed, never lost.
     Returns the file and a function that writes and flushes one row."""
     rows = read_progress(path, update, fields) if update else []
-    with open(path + ".tmp", "w", newline="") as f:
-        kept = csv.DictWriter(f, fieldnames=fields)
-        kept.writeheader()
-        kept.writerows(rows)
-    os.replace(path + ".tmp", path)
+    text = io.StringIO(newline="")
+    kept = csv.DictWriter(text, fieldnames=fields)
+    kept.writeheader()
+    kept.writerows(rows)
+    write_atomic(path, lambda f: f.write(text.getvalue().encode()))
     logf = open(path, "a", newline="")
     writer = csv.DictWriter(logf, fieldnames=fields)
 
@@ -360,9 +384,7 @@ def record_inexact_resume(cfg, steps):
 
 
 def write_config(out, config):
-    with open(os.path.join(out, "config.json.tmp"), "w") as f:
-        json.dump(config, f, indent=2)
-    os.replace(os.path.join(out, "config.json.tmp"), os.path.join(out, "config.json"))
+    write_atomic(os.path.join(out, "config.json"), lambda f: f.write(json.dumps(config, indent=2).encode()))
 
 
 def package_versions():

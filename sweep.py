@@ -55,15 +55,18 @@ def total_steps_flag(extra):
 
 
 def run_status(run_dir, total=None):
-    """("done" | "resume" | "new" | "logs", steps): done when the checkpoint leaves no room
-    for another batch of n (steps + n > total_steps); a config.json without a checkpoint
-    or a logged update means the run died before its first checkpoint, so it starts
-    afresh; logged updates without a checkpoint ("logs") are left alone."""
+    """("done" | "resume" | "new" | "logs" | "damaged", steps): done when the checkpoint
+    leaves no room for another batch of n (steps + n > total_steps); a config.json
+    without a checkpoint or a logged update means the run died before its first
+    checkpoint, so it starts afresh; logged updates without a checkpoint ("logs") and a
+    checkpoint without config.json ("damaged") are left alone."""
     cfg_path, ckpt = os.path.join(run_dir, "config.json"), os.path.join(run_dir, "checkpoint.npz")
     log = os.path.join(run_dir, "progress.csv")
     if os.path.exists(log) and not os.path.exists(ckpt) and sum(1 for _ in open(log, "rb")) > 1:
         return "logs", 0          # logged updates but no checkpoint (shipped results): never overwritten
-    if not (os.path.exists(cfg_path) and os.path.exists(ckpt)):
+    if os.path.exists(ckpt) and not os.path.exists(cfg_path):
+        return "damaged", 0       # a run's checkpoint, and perhaps its log: never started over
+    if not os.path.exists(ckpt):
         return "new", 0
     try:
         cfg = json.load(open(cfg_path))
@@ -75,12 +78,19 @@ def run_status(run_dir, total=None):
     return ("done" if steps + n > total else "resume"), steps
 
 
-def owned_by_no_one(out):
-    """True unless a geppo.py holds the run directory's own lock (runs.lock_run_dir)."""
+def clear_dead_run(out):
+    """Remove what a run that died before its first checkpoint left (config.json, a
+    progress.csv of its header alone; geppo.py refuses a directory that holds them),
+    under the run directory's own lock (runs.lock_run_dir). False when a geppo.py holds
+    that lock: one started by hand, in its warm-up."""
     fd = try_lock(out)
-    if fd is not None:
-        os.close(fd)              # closing releases it: the child takes it next
-    return fd is not None
+    if fd is None:
+        return False
+    for name in ("config.json", "progress.csv"):
+        if os.path.exists(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
+    os.close(fd)                  # closing releases it: the child takes it next
+    return True
 
 
 def command(run, out, extra):
@@ -94,6 +104,33 @@ def command(run, out, extra):
     else:
         cmd += ["--env", env, "--algo", algo, "--seed", str(seed), "--out", out] + extra
     return status, steps, cmd
+
+
+def run_dir(root, run):
+    """The directory of run (env, algo, seed) under root, named as geppo.py names its own."""
+    env, algo, seed = run
+    return os.path.join(root, "{}__{}__{}".format(env.replace(":", "_").replace("/", "_"), algo, seed))
+
+
+def other_setting(out, extra):
+    """The first flag after -- that the run in out was not started with, as (flag, its
+    value there, the value given), or None. --total-steps may differ: a resume extends it.
+    Only a run with a checkpoint counts: one without starts afresh with the flags given."""
+    if not os.path.exists(os.path.join(out, "checkpoint.npz")):
+        return None
+    try:
+        cfg = json.load(open(os.path.join(out, "config.json")))
+    except (OSError, ValueError):
+        return None               # no run there yet, or geppo.py --resume names the damage
+    args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
+    flags = {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")} - {"total_steps"}
+    given = {k: args[k] for k in flags}
+    if "hidden" in given:
+        given.update(hidden_pi=given["hidden"], hidden_v=given.pop("hidden"))
+    for k, v in given.items():
+        if not isinstance(cfg, dict) or cfg.get(k) != v:
+            return "--" + k.replace("_", "-"), cfg.get(k) if isinstance(cfg, dict) else None, v
+    return None
 
 
 def main(argv=None):
@@ -115,6 +152,12 @@ def main(argv=None):
     parse_args(extra)             # a flag geppo.py does not know stops here, not in every run of the queue
     total = total_steps_flag(extra)
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
+    for _, run in queue:          # a root holds one setting: a resume would keep the old one beside new runs
+        other = other_setting(run_dir(args.root, run), extra)
+        if other:
+            p.error(f"{run_dir(args.root, run)} was started with {other[0]} {other[1]}, and the flags after -- "
+                    f"give {other[2]}; sweep the new setting under another --root, or give the flags the root's "
+                    "runs were started with")
     if args.index is not None:
         if not 0 <= args.index < len(queue):
             p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")
@@ -128,8 +171,7 @@ def main(argv=None):
     while (queue and not stops[0]) or running:
         while queue and not stops[0] and len(running) < max(args.jobs, 1):
             i, run = queue.pop(0)
-            out, lock = os.path.join(args.root, "{}__{}__{}".format(run[0].replace(":", "_").replace("/", "_"),
-                                                                     *run[1:])), None   # as geppo.py names it
+            out, lock = run_dir(args.root, run), None
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
                 os.makedirs(out, exist_ok=True)
                 lock = open(os.path.join(out, "sweep.lock"), "w")
@@ -141,22 +183,21 @@ def main(argv=None):
                     lock.close()
                     continue
             status, steps, cmd = command(run, out, extra)
-            if status in ("done", "logs") or args.dry_run:
-                print(f"[{i}] skip {out}: finished at {steps:,} steps" if status == "done" else
-                      f"[{i}] skip {out}: it holds a log but no checkpoint; move it away to run it again"
-                      if status == "logs" else f"[{i}] {status}: {' '.join(cmd)}", flush=True)
+            skip = {"done": f"finished at {steps:,} steps",
+                    "logs": "it holds a log but no checkpoint; move it away to run it again",
+                    "damaged": "it holds a checkpoint but no config.json; restore config.json, or move the "
+                               "directory away to run it again"}
+            if status in skip or args.dry_run:
+                print(f"[{i}] skip {out}: {skip[status]}" if status in skip else f"[{i}] {status}: {' '.join(cmd)}",
+                      flush=True)
                 results[i] = "skipped"
                 lock and lock.close()
                 continue
-            if status == "new" and not owned_by_no_one(out):     # a geppo.py started by hand, in its warm-up
+            if status == "new" and not clear_dead_run(out):
                 print(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
                 results[i] = "busy"
                 lock.close()
                 continue
-            if status == "new":       # what a run that died before its first checkpoint left: geppo.py refuses it
-                for name in ("config.json", "progress.csv"):
-                    if os.path.exists(os.path.join(out, name)):
-                        os.remove(os.path.join(out, name))
             log = open(os.path.join(out, "stdout.txt"), "a")
             print(f"\n$ {' '.join(cmd)}", file=log, flush=True)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,

@@ -1142,7 +1142,8 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     whole = run(tmp_path, "whole", "--total-steps", "2048", "--env", env)
     part = run(tmp_path, "part", "--total-steps", "1024", "--env", env)
     geppo.main(["--resume", part, "--total-steps", "2048"])
-    assert json.load(open(os.path.join(part, "config.json")))["total_steps"] == 2048
+    cfg = json.load(open(os.path.join(part, "config.json")))
+    assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": runs.package_versions()}]
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
     for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
@@ -1495,7 +1496,9 @@ def test_resume_refuses_a_log_that_lost_rows(tmp_path, capsys):
         open(log, "w").write(text)
         with pytest.raises(SystemExit, match=re.escape(messages[name])):
             geppo.main(["--resume", part, "--total-steps", "1536"])
-        assert open(log).read() == text, name                    # nothing rewritten
+        assert open(log).read() == text, name                    # nothing rewritten, config.json neither
+        assert "resumes" not in json.load(open(os.path.join(part, "config.json"))), name
+        assert json.load(open(os.path.join(part, "config.json")))["total_steps"] == 1280, name
     os.remove(log)
     with pytest.raises(SystemExit, match="progress.csv is missing, but the checkpoint is at update 4"):
         geppo.main(["--resume", part, "--total-steps", "1536"])
@@ -1609,6 +1612,29 @@ def test_a_full_disk_stops_with_a_message_and_no_half_written_file(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 1 and "error: cannot write" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not [f for f in os.listdir(out) if "tmp" in f]
+
+
+def test_files_reach_the_disk_before_their_rename_and_the_log_before_the_checkpoint(tmp_path, monkeypatch):
+    """write_atomic: the data synced, then renamed, then the directory synced; a write
+    that fails leaves the old file and no .tmp. In train, each checkpoint comes after
+    the log is synced, so a power cut cannot leave a checkpoint ahead of its log."""
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+    name = lambda fd: os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", name(fd))), real_fsync(fd)))
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", os.path.basename(b))), real_replace(a, b)))
+    path = str(tmp_path / "f.txt")
+    runs.write_atomic(path, lambda f: f.write(b"new"))
+    assert events == [("fsync", "f.txt.tmp"), ("replace", "f.txt"), ("fsync", tmp_path.name)]
+    def fails(f):
+        f.write(b"half")
+        raise OSError("No space left on device")
+    with pytest.raises(OSError):
+        runs.write_atomic(path, fails)
+    assert open(path, "rb").read() == b"new" and os.listdir(tmp_path) == ["f.txt"]
+    events.clear()
+    run(tmp_path, "sync", "--total-steps", "1280", "--checkpoint-every", "512")
+    files = [f for kind, f in events if kind == "fsync" and f in ("progress.csv", "checkpoint.npz.tmp")]
+    assert files == ["checkpoint.npz.tmp"] + ["progress.csv", "checkpoint.npz.tmp"] * 3    # warm-up; 768, 1,280, the end
 
 
 def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
@@ -2364,7 +2390,7 @@ def test_finished_unfinished_new(tmp_path, capsys):
         d = tmp_path / f"E__{algo}__0"
         d.mkdir()
         if config:
-            (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4096}))
+            (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4096, "epochs": 2}))
         if steps is not None:
             np.savez(d / "checkpoint.npz", steps=steps)
         return str(d)
@@ -2388,6 +2414,22 @@ def test_finished_unfinished_new(tmp_path, capsys):
     lines = dry_run(capsys, *argv, "--", "--total-steps=8192", "--epochs", "2")
     assert lines[0].endswith(f"--resume {done} --total-steps 8192")   # only --total-steps goes with --resume
     assert lines[2].endswith("--total-steps=8192 --epochs 2")
+    with pytest.raises(SystemExit):                       # a new setting would sit beside the old one's runs
+        sweep.main(["--dry-run", *argv, "--", "--epochs=3"])
+    assert f"{done} was started with --epochs 2, and the flags after -- give 3" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(["--dry-run", *argv, "--", "--hidden", "8", "8"])
+    assert "was started with --hidden-pi None, and the flags after -- give [8, 8]" in capsys.readouterr().err
+    os.remove(os.path.join(part, "config.json"))          # a checkpoint without its config.json: left alone
+    assert sweep.run_status(part) == ("damaged", 0)
+    assert dry_run(capsys, *argv)[1] == f"[1] skip {part}: it holds a checkpoint but no config.json; " \
+                                        "restore config.json, or move the directory away to run it again"
+    with open(os.path.join(died, "progress.csv"), "w") as f:
+        f.write("steps,update\n")
+    assert sweep.clear_dead_run(died) and os.listdir(died) == []          # what geppo.py would refuse, removed
+    fd = runs.try_lock(done)
+    assert not sweep.clear_dead_run(done) and os.path.exists(os.path.join(done, "config.json"))   # a live run's
+    os.close(fd)
 
 
 def test_tiny_sweep_end_to_end_then_skips(tmp_path):
