@@ -2248,6 +2248,18 @@ def test_bootstrap_interval_by_enumeration():
     assert plot.bootstrap_improvement(g, b) == plot.bootstrap_improvement(g, b)      # reproducible call to call
 
 
+def test_bootstrap_interval_is_too_narrow_at_few_seeds_as_the_readme_says():
+    """The README's warning, measured: with equal algorithms (normal per-seed returns, sd
+    10 % of the mean) the 95 % percentile interval leaves 0 out in about a third of the
+    comparisons at two seeds a side, a fifth at three and a tenth at five, not 5 %."""
+    rng = np.random.default_rng(0)
+    for k, (low, high) in {2: (0.27, 0.37), 3: (0.16, 0.25), 5: (0.08, 0.14)}.items():
+        g, b = rng.normal(1000, 100, (2, 1000, k))
+        left_out = np.mean([not lo <= 0 <= hi for lo, hi in
+                            (plot.bootstrap_improvement(x, y, seed=i) for i, (x, y) in enumerate(zip(g, b)))])
+        assert low < left_out < high, (k, left_out)
+
+
 def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_path, capsys):
     root = str(tmp_path)
     make_fake_sweep(root)
