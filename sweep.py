@@ -121,7 +121,7 @@ def other_setting(out, extra):
     try:
         cfg = json.load(open(os.path.join(out, "config.json")))
     except (OSError, ValueError):
-        return None               # no run there yet, or geppo.py --resume names the damage
+        return None               # unreadable: geppo.py --resume names the damage
     args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
     flags = {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")} - {"total_steps"}
     given = {k: args[k] for k in flags}
