@@ -38,7 +38,7 @@ import weights
 from runs import (save_checkpoint, load_checkpoint, check_counters, set_rng_state, check_finite, check_env_output, make_env, check_renders,
                   dict_layout, env_state_saveable, time_limit, get_env_state, set_env_state, columns, open_log,
                   print_progress, report, record_inexact_resume, write_config, package_versions, RUN_FILES,
-                  lock_run_dir, check_memory)
+                  lock_run_dir, check_memory, run_name, upgrade_config)
 
 ALGOS = ("geppo", "ppo", "ppo-adapt")
 
@@ -435,13 +435,13 @@ def load_policy(run_dir, ckpt=None):
     ckpt: the checkpoint's arrays, when the caller has read them already. A run_dir
     without a run is a FileNotFoundError, a damaged or foreign one a ValueError."""
     try:
-        cfg = json.load(open(os.path.join(run_dir, "config.json")))
-        hidden = cfg.get("hidden_pi", cfg.get("hidden"))
+        cfg = upgrade_config(json.load(open(os.path.join(run_dir, "config.json"))))
+        hidden = cfg.get("hidden_pi")
         if not (isinstance(hidden, list) and hidden and all(isinstance(h, int) and h > 0 for h in hidden)):
             raise ValueError(f"its hidden_pi is {hidden!r}")
     except FileNotFoundError:
         raise FileNotFoundError(f"{run_dir}/config.json does not exist; give the directory of a run started by geppo.py")
-    except (OSError, ValueError, AttributeError) as e:
+    except (OSError, ValueError, AttributeError, TypeError) as e:
         raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
     try:
         st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz")) if ckpt is None else ckpt
@@ -487,10 +487,7 @@ def read_config(parser, run_dir):
             raise ValueError("not a JSON object")
     except (OSError, ValueError) as e:
         parser.error(f"{path} is unreadable ({e}); give the directory of a run started by geppo.py")
-    if "hidden" in c:                    # a run from before --hidden-pi/--hidden-v: one size for both
-        c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
-    c.setdefault("env_kwargs", {})       # a run from before --env-kwargs
-    c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    upgrade_config(c)
     cli_only = ("resume", "evaluate", "report", "out", "hidden", "video")
     needed = [k for k in vars(parser.parse_args([])) if k not in cli_only]
     missing = [k for k in needed + ["nu", "M", "adaptive_lr"] if k not in c]
@@ -779,8 +776,7 @@ def main(argv=None):
     check_memory(parser, cfg, env.observation_space.shape[0], env.action_space.shape[0])
     cfg.resume_exact = env_state_saveable(env)
     env.close()
-    name = cfg.env.replace(":", "_").replace("/", "_")     # module:EnvId, namespace/EnvId
-    out = cfg.out or os.path.join("runs", f"{name}__{cfg.algo}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
+    out = cfg.out or os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
     if os.path.exists(out) and not os.path.isdir(out):
         parser.error(f"--out {out} is a file; give a directory")
     try:

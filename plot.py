@@ -30,6 +30,7 @@ import re
 import numpy as np
 
 from geppo import ALGOS
+from runs import upgrade_config
 
 BIN = 10_000
 NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "checkpoint_every", "eval_every", "episodes",
@@ -137,9 +138,7 @@ def load_run(d):
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"error: {d} is not a run geppo.py wrote ({type(e).__name__}: {e}); "
                          "move it out from under the root, or plot a root that holds runs only")
-    if "hidden" in cfg:                  # a run from before --hidden-pi/--hidden-v: one size for both
-        cfg["hidden_pi"] = cfg["hidden_v"] = cfg.pop("hidden")
-    cfg.setdefault("env_kwargs", {})     # a run from before --env-kwargs
+    upgrade_config(cfg)
     steps = int(col["steps"][-1]) if rows else 0
     settings = {k: json.dumps(v, sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,

@@ -383,6 +383,20 @@ def record_inexact_resume(cfg, steps):
     cfg.inexact_resumes = [*getattr(cfg, "inexact_resumes", []), steps]
 
 
+def run_name(env_id, algo, seed):
+    """A run directory's name, env__algo__seed, with module:EnvId and namespace/EnvId made file names."""
+    return "{}__{}__{}".format(env_id.replace(":", "_").replace("/", "_"), algo, seed)
+
+
+def upgrade_config(c):
+    """A config.json of an earlier version in today's keys (the dict itself, changed)."""
+    if "hidden" in c:                    # from before --hidden-pi/--hidden-v: one size for both
+        c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
+    c.setdefault("env_kwargs", {})       # from before --env-kwargs
+    c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    return c
+
+
 def write_config(out, config):
     write_atomic(os.path.join(out, "config.json"), lambda f: f.write(json.dumps(config, indent=2).encode()))
 

@@ -36,7 +36,7 @@ import time
 import numpy as np
 
 from geppo import ALGOS, parse_args
-from runs import try_lock
+from runs import try_lock, run_name, upgrade_config
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -108,8 +108,7 @@ def command(run, out, extra):
 
 def run_dir(root, run):
     """The directory of run (env, algo, seed) under root, named as geppo.py names its own."""
-    env, algo, seed = run
-    return os.path.join(root, "{}__{}__{}".format(env.replace(":", "_").replace("/", "_"), algo, seed))
+    return os.path.join(root, run_name(*run))
 
 
 def other_setting(out, extra):
@@ -119,8 +118,8 @@ def other_setting(out, extra):
     if not os.path.exists(os.path.join(out, "checkpoint.npz")):
         return None
     try:
-        cfg = json.load(open(os.path.join(out, "config.json")))
-    except (OSError, ValueError):
+        cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
+    except (OSError, ValueError, AttributeError, TypeError):
         return None               # unreadable: geppo.py --resume names the damage
     args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
     flags = {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")} - {"total_steps"}
@@ -128,8 +127,8 @@ def other_setting(out, extra):
     if "hidden" in given:
         given.update(hidden_pi=given["hidden"], hidden_v=given.pop("hidden"))
     for k, v in given.items():
-        if not isinstance(cfg, dict) or cfg.get(k) != v:
-            return "--" + k.replace("_", "-"), cfg.get(k) if isinstance(cfg, dict) else None, v
+        if cfg.get(k) != v:
+            return "--" + k.replace("_", "-"), cfg.get(k), v
     return None
 
 

@@ -1555,7 +1555,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     assert "--total-steps 300 must cover the warm-up batch and one update" in capsys.readouterr().err
     assert json.load(open(cfg_path))["total_steps"] == 768
     open(ckpt_path, "wb").write(good_ckpt)
-    for text in ("[1, 2]", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
+    for text in ("[1, 2]", "3", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
         open(cfg_path, "w").write(text)
         with pytest.raises(ValueError, match="config.json is unreadable"):
             geppo.load_policy(out)
