@@ -47,11 +47,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate", "--report")
 
 
-def total_steps_flag(extra):
-    """The value of --total-steps among geppo.py's flags, or None."""
-    q = argparse.ArgumentParser(prog="sweep.py ... --", add_help=False, allow_abbrev=False)
-    q.add_argument("--total-steps", type=int)
-    return q.parse_known_args(extra)[0].total_steps
+def given_flags(extra):
+    """geppo.py's flags after --, checked by its parser (an unknown one stops the sweep
+    here, not in every run), as {key: value} for those given; --hidden as both sizes."""
+    args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
+    given = {k: args[k] for k in {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")}}
+    if "hidden" in given:
+        given.update(hidden_pi=given["hidden"], hidden_v=given.pop("hidden"))
+    return given
 
 
 def run_status(run_dir, total=None):
@@ -93,10 +96,9 @@ def clear_dead_run(out):
     return True
 
 
-def command(run, out, extra):
-    """The geppo.py command of one run, after run_status's decision."""
+def command(run, out, extra, total=None):
+    """The geppo.py command of one run, after run_status's decision (total: --total-steps)."""
     env, algo, seed = run
-    total = total_steps_flag(extra)
     status, steps = run_status(out, total)
     cmd = [sys.executable, os.path.join(HERE, "geppo.py")]
     if status == "resume":
@@ -111,9 +113,9 @@ def run_dir(root, run):
     return os.path.join(root, run_name(*run))
 
 
-def other_setting(out, extra):
-    """The first flag after -- that the run in out was not started with, as (flag, its
-    value there, the value given), or None. --total-steps may differ: a resume extends it.
+def other_setting(out, given):
+    """The first flag of given (given_flags) that the run in out was not started with, as
+    (flag, its value there, the value given), or None. --total-steps may differ: a resume extends it.
     Only a run with a checkpoint counts: one without starts afresh with the flags given."""
     if not os.path.exists(os.path.join(out, "checkpoint.npz")):
         return None
@@ -121,13 +123,8 @@ def other_setting(out, extra):
         cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
     except (OSError, ValueError, AttributeError, TypeError):
         return None               # unreadable: geppo.py --resume names the damage
-    args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
-    flags = {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")} - {"total_steps"}
-    given = {k: args[k] for k in flags}
-    if "hidden" in given:
-        given.update(hidden_pi=given["hidden"], hidden_v=given.pop("hidden"))
     for k, v in given.items():
-        if cfg.get(k) != v:
+        if k != "total_steps" and cfg.get(k) != v:
             return "--" + k.replace("_", "-"), cfg.get(k), v
     return None
 
@@ -148,11 +145,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     if any(x.split("=")[0] in OWN_FLAGS for x in extra):
         p.error(f"the sweep sets {', '.join(OWN_FLAGS)} itself; give only other geppo.py flags after --")
-    parse_args(extra)             # a flag geppo.py does not know stops here, not in every run of the queue
-    total = total_steps_flag(extra)
+    given = given_flags(extra)
+    total = given.get("total_steps")
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
     for _, run in queue:          # a root holds one setting: a resume would keep the old one beside new runs
-        other = other_setting(run_dir(args.root, run), extra)
+        other = other_setting(run_dir(args.root, run), given)
         if other:
             p.error(f"{run_dir(args.root, run)} was started with {other[0]} {other[1]}, and the flags after -- "
                     f"give {other[2]}; sweep the new setting under another --root, or give the flags the root's "
@@ -181,7 +178,7 @@ def main(argv=None):
                     results[i] = "busy"
                     lock.close()
                     continue
-            status, steps, cmd = command(run, out, extra)
+            status, steps, cmd = command(run, out, extra, total)
             skip = {"done": f"finished at {steps:,} steps",
                     "logs": "it holds a log but no checkpoint; move it away to run it again",
                     "damaged": "it holds a checkpoint but no config.json; restore config.json, or move the "
