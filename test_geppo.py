@@ -204,6 +204,22 @@ def test_adam_first_steps_by_hand():
     assert st["t"] == 2
 
 
+def test_adam_groups_are_separate_adam_steps():
+    """lr as ((size, rate), ...), train's form (eta for theta, the critic's rate for phi),
+    is Adam on each group alone with its own rate, bias corrections included."""
+    rng = np.random.default_rng(0)
+    theta, gs = rng.standard_normal(7), rng.standard_normal((3, 7))
+    parts = [theta[:4].copy(), theta[4:].copy()]
+    st, st_parts = nets.adam_init(theta), [nets.adam_init(x) for x in parts]
+    for t, (g, (r1, r2)) in enumerate(zip(gs, [(0.1, 0.02), (0.05, 0.02), (0.2, 0.01)])):
+        nets.adam_step(theta, g, st, ((4, r1), (3, r2)))
+        nets.adam_step(parts[0], g[:4], st_parts[0], r1)
+        nets.adam_step(parts[1], g[4:], st_parts[1], r2)
+        np.testing.assert_allclose(theta, np.concatenate(parts), rtol=1e-14)
+    with pytest.raises(AssertionError, match="do not cover theta"):
+        nets.adam_step(theta, gs[0], st, ((4, 0.1), (2, 0.1)))
+
+
 def test_clip_grad_norm():
     small = np.array([0.3, -0.4])
     assert np.isclose(nets.clip_grad_norm(small, 0.5), 0.5) and np.allclose(small, [0.3, -0.4])
@@ -822,8 +838,9 @@ def test_bound_terms_match_a_direct_computation():
 
 
 def test_ratio_stays_finite_in_float32():
-    r = geppo.ratio(np.float32([0.0, 200.0]), np.float32([0.0, 0.0]))
-    assert r.dtype == np.float32 and r[0] == 1 and np.isfinite(r[1])
+    r = geppo.ratio(np.float32([0.0, 200.0, 79.0, -200.0]), np.float32([0.0, 0.0, 0.0, 0.0]))
+    assert r.dtype == np.float32 and r[0] == 1 and np.isfinite(r[1]) and r[3] == 0
+    assert r[1] == np.exp(np.float32(80)) and r[2] == np.exp(np.float32(79))     # capped at 80, not below
 
 
 # ----------------------------------------------------------------------------
@@ -999,11 +1016,22 @@ def test_train_feeds_vtrace_the_truncated_ratio_and_the_losses_the_age_weights(t
         if k > 1:                                    # older batches: r_k on both sides of c_bar
             assert (r_k > 1.05).any() and (r_k < 1).any()
         np.testing.assert_array_equal(c, np.minimum(1.05, r_k))
-        ws = [args["w"] for name, args, _ in calls[i + 1:] if name == "policy_loss"][:epochs * mb]
-        assert len(ws) == epochs * mb
+        mbs = [args for name, args, _ in calls[i + 1:] if name == "policy_loss"][:epochs * mb]
+        assert len(mbs) == epochs * mb and all(args["eps"] == cfg["eps"] for args in mbs)    # Lemma 4's eps, not PPO's
+        w = geppo.age_weights(nu, k, n)
         for e in range(epochs):                      # one epoch's minibatches hold every sample once
-            np.testing.assert_allclose(np.sort(np.concatenate(ws[e * mb:(e + 1) * mb])),
-                                       np.sort(geppo.age_weights(nu, k, n)), rtol=1e-6)
+            np.testing.assert_allclose(np.sort(np.concatenate([x["w"] for x in mbs[e * mb:(e + 1) * mb]])),
+                                       np.sort(w), rtol=1e-6)
+        # and each row's fields stay together through the shuffle: a sample is found by its advantage
+        adv, logp_beh = calls[i][2][0], calls[i - 1][1]["logp_beh"]
+        order = np.argsort(adv)
+        assert np.unique(adv).size == adv.size
+        for x in mbs:
+            j = order[np.searchsorted(adv[order], x["adv"])]
+            np.testing.assert_array_equal(x["adv"], adv[j])
+            np.testing.assert_array_equal(x["r_k"], r_k[j])
+            np.testing.assert_array_equal(x["logp_beh"], logp_beh[j])
+            np.testing.assert_allclose(x["w"], w[j], rtol=1e-6)
 
 
 def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(tmp_path, monkeypatch):
@@ -1037,6 +1065,63 @@ def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(t
                                    rtol=1e-9)
         if k > 1:                                                     # pi / pi_k would differ from pi / pi_{k-i}
             assert np.abs(x["r_k"][:-n] - 1).max() > 1e-2
+
+
+def test_vtrace_gets_the_scaled_rewards_the_values_and_both_kinds_of_ending(tmp_path, monkeypatch):
+    """V-trace's inputs, eqs. (41)-(42), recomputed from the saved state: rewards
+    divided by the return scale and values V(s), V(s') under the critic and the
+    statistics of the last update (the normalisers take in the newest batch after
+    the update); terminated for the bootstrap, the episode ends (time limits,
+    rollout cuts and the buffer's last row) for the recursion; gamma and lambda."""
+    vt, saved = record(monkeypatch, vtrace, "vtrace"), record(monkeypatch, geppo, "save_checkpoint")
+    out = run(tmp_path, "vt", "--total-steps", "1280", "--dtype", "float64", "--checkpoint-every", "256")
+    cfg = json.load(open(os.path.join(out, "config.json")))
+    n, M = cfg["n"], cfg["M"]
+    ckpts = [c["in"]["state"] for c in saved]
+    assert len(vt) == 4 and len(ckpts) == 6
+    kinds = []
+    for u, call in enumerate(vt, start=1):
+        x, before, after, m = call["in"], ckpts[u - 1], ckpts[u], min(u, M - 1) * n
+        obs = {"mean": before["obs_mean"], "var": before["obs_var"]}
+        critic = nets.views(before["phi"], nets.layer_shapes([after["buf_s"].shape[1], 64, 64, 1]))
+        np.testing.assert_allclose(x["rewards"][-m:], nets.scale({"var": before["ret_var"]}, after["buf_r"][-m:]),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(x["values"][-m:], nets.value(critic, nets.normalize(obs, after["buf_s"][-m:])),
+                                   rtol=1e-10)
+        np.testing.assert_allclose(x["next_values"][-m:],
+                                   nets.value(critic, nets.normalize(obs, after["buf_s2"][-m:])), rtol=1e-10)
+        np.testing.assert_array_equal(x["terminated"][-m:], after["buf_term"][-m:])
+        ends = after["buf_done"][-m:].copy()
+        ends[-1] = True
+        np.testing.assert_array_equal(x["ends"][-m:], ends)
+        assert (x["gamma"], x["lam"]) == (cfg["gamma"], cfg["lam"]) and cfg["gamma"] != cfg["lam"]
+        kinds.append((x["terminated"].any(), (x["ends"] & ~x["terminated"]).any()))
+    assert np.any(kinds, axis=0).all()               # terminations, and ends that are not: a swap would show
+
+
+@pytest.mark.parametrize("algo", ["geppo", "ppo-adapt"])
+def test_adam_gets_the_adaptive_rate_of_the_last_update_and_the_critic_its_own(tmp_path, monkeypatch, algo):
+    """Each update's Adam steps use eta for theta as the last update's adapt_lr left it,
+    from the TV step against the algorithm's own eps (0.1 for GePPO, Lemma 4; 0.2
+    for PPO-Adapt), and lr_critic for phi. A large eta puts the TV step on both
+    sides of the targets, so the rule's branches, and which eps it reads, show."""
+    adam = record(monkeypatch, nets, "adam_step")
+    out = run(tmp_path, algo, "--algo", algo, "--total-steps", "3072", "--lr-actor", "3e-3")
+    cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
+    per_update = cfg["epochs"] * cfg["minibatches"]
+    tv = [float(row["tv"]) for row in log]             # the log's 6 digits: too few for the rate, enough for the rule
+    assert len(adam) == len(tv) * per_update and len(tv) >= 8
+    lrs = [cfg["lr_actor"]]
+    for u, t in enumerate(tv):
+        for call in adam[u * per_update:(u + 1) * per_update]:
+            (size_theta, eta), (size_phi, lr_critic) = call["in"]["lr"]
+            assert eta == lrs[u] and lr_critic == cfg["lr_critic"] and size_theta + size_phi == call["in"]["theta"].size
+        lrs.append(geppo.adapt_lr(lrs[u], t, cfg["eps"], cfg["alpha"], cfg["beta"]))
+        assert float(log[u]["lr_actor"]) == pytest.approx(lrs[-1], rel=1e-5)
+    other = 0.2 if algo == "geppo" else 0.1                   # the other algorithm's eps would act otherwise here
+    assert any(geppo.adapt_lr(1.0, t, other, cfg["alpha"], cfg["beta"]) !=
+               geppo.adapt_lr(1.0, t, cfg["eps"], cfg["alpha"], cfg["beta"]) for t in tv)
+    assert max(tv) > cfg["eps"] / 2 and len(set(lrs)) > 2       # the rate came down as well as up
 
 
 def test_the_clip_sees_the_policy_gradient_and_the_critic_regresses_on_vtrace_targets(tmp_path, monkeypatch):
@@ -1294,7 +1379,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--B", "51"], "--B must be at most 50 with --weights optimal-ess"),
     (["--se", "3"], "unrecognized arguments: --se"),         # no abbreviations: sweep.py must see the flags it sets
     (["--evaluate", ""], "--evaluate got an empty directory name"), (["--resume", ""], "--resume got an empty"),
-    (["--total-steps", "1000"], "--total-steps"),
+    (["--total-steps", "1000"], "--total-steps 1000 must cover the warm-up batch and one update: at least 2 * n"),
     (["--hidden", "64", "0"], "--hidden-pi sizes must be positive"),
     (["--hidden-v", "0"], "--hidden-v sizes must be positive"),
     (["--hidden", "64", "--hidden-pi", "400", "300"], "--hidden sets both networks"),
