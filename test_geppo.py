@@ -1099,6 +1099,49 @@ def test_vtrace_gets_the_scaled_rewards_the_values_and_both_kinds_of_ending(tmp_
     assert np.any(kinds, axis=0).all()               # terminations, and ends that are not: a swap would show
 
 
+def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_that_step(tmp_path, monkeypatch):
+    """--eval-every: the logged eval_return is, episode seeds and all, evaluate() of the
+    policy and the observation statistics as the checkpoint of the same step holds them
+    (after the update and the normalisers' step 6), not of the first ones."""
+    saved = record(monkeypatch, geppo, "save_checkpoint")
+    out = run(tmp_path, "ev", "--total-steps", "1536", "--checkpoint-every", "256", "--eval-every", "512",
+              "--episodes", "2", "--dtype", "float64")
+    cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
+    by_step = {int(c["in"]["state"]["steps"]): c["in"]["state"] for c in saved}
+    env = geppo.make_env(cfg["env"], {})
+    low, high, dims = env.action_space.low, env.action_space.high, [env.observation_space.shape[0], 64, 64, 3]
+    evaluated = [row for row in log if row["eval_return"]]
+    assert [int(row["steps"]) for row in evaluated] == [512, 1024, 1536]
+    returns = []
+    for row in evaluated:
+        st = by_step[int(row["steps"])]
+        *p, log_std = nets.views(st["theta"], nets.policy_shapes(dims))
+        act = geppo.policy_act(p, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high)
+        returns.append(geppo.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
+        assert float(row["eval_return"]) == pytest.approx(returns[-1], rel=1e-5)
+    assert len(set(returns)) == 3
+
+
+def test_the_logged_diagnostics_are_what_their_names_say(tmp_path, monkeypatch):
+    """progress.csv's critic_loss (the mean of the update's minibatch losses),
+    explained_var (1 - Var[V_hat - V] / Var[V_hat], V-trace's targets against the values
+    it was given), entropy (of the updated policy's std) and tv_target (eps / 2)."""
+    vt, critic = record(monkeypatch, vtrace, "vtrace"), record(monkeypatch, nets, "value_loss")
+    saved = record(monkeypatch, geppo, "save_checkpoint")
+    out = run(tmp_path, "diag", "--total-steps", "1280", "--checkpoint-every", "256", "--dtype", "float64")
+    cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
+    per_update = cfg["epochs"] * cfg["minibatches"]
+    assert len(log) == len(vt) == 4 and len(critic) == 4 * per_update
+    for u, (row, call) in enumerate(zip(log, vt)):
+        v, v_target = call["in"]["values"], call["out"][1]
+        log_std = saved[u + 1]["in"]["state"]["theta"][-3:]
+        expected = {"critic_loss": np.mean([c["out"] for c in critic[u * per_update:(u + 1) * per_update]]),
+                    "explained_var": 1 - np.var(v_target - v) / np.var(v_target),
+                    "entropy": np.sum(log_std + 0.5 * np.log(2 * np.pi * np.e)), "tv_target": cfg["eps"] / 2}
+        for key, x in expected.items():
+            assert float(row[key]) == pytest.approx(x, rel=1e-5), (u, key)
+
+
 @pytest.mark.parametrize("algo", ["geppo", "ppo-adapt"])
 def test_adam_gets_the_adaptive_rate_of_the_last_update_and_the_critic_its_own(tmp_path, monkeypatch, algo):
     """Each update's Adam steps use eta for theta as the last update's adapt_lr left it,
@@ -2549,6 +2592,21 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
         assert plot.load_run(str(d))["finished"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.count("] skip ") == 2 and "2 skipped" in out.stdout, out.stdout
+
+
+def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
+    """A child that exits with an error (here gym.make refuses Pendulum's gravity g for InvertedPendulum) is counted as
+    failed, its stdout.txt named, and the sweep exits 1; the other runs go on."""
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "Pendulum-v1",
+           "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path), "--",
+           "--env-kwargs", '{"g": 9.81}', "--total-steps", "1024", "--n", "512", "--minibatches", "8",
+           "--epochs", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    bad = tmp_path / "InvertedPendulum-v4__ppo__0"
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
+    assert "unexpected keyword argument 'g'" in (bad / "stdout.txt").read_text()
+    assert sweep.run_status(str(tmp_path / "Pendulum-v1__ppo__0"))[0] == "done"
 
 
 def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
