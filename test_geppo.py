@@ -1805,6 +1805,14 @@ def test_report_summarises_a_run(tmp_path, capsys):
     assert f"median {np.median(tv):.4f}" in lines[2]
     ess = np.mean([float(r["ess"]) for r in rows])
     assert f"mean {ess:,.0f} samples" in lines[4]
+    assert lines[0].startswith(f"Hopper-v4 geppo seed 3: 2,048 of 2,048 steps, {len(rows)} updates")
+    assert f"median {np.median([float(r['tv_per_N']) for r in rows]):.4f} against PPO's eps_PPO/2 = 0.1000" in lines[3]
+    lr = [float(r["lr_actor"]) for r in rows]
+    assert lines[5].startswith(f"lr        {lr[0]:.2e} -> ") and f"{lr[-1]:.2e} (at 0, 25" in lines[5]
+    assert f"min {min(lr):.2e}, max {max(lr):.2e}" in lines[5] and lr[-1] != lr[0]
+    returns = [float(r["return_mean"]) for r in rows if r["return_mean"]]
+    assert lines[6] == f"return    {np.mean(returns):.1f} averaged over training, {np.mean(returns[-10:]):.1f} " \
+                       "over the last 10 updates with finished episodes"
     assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out
     with open(os.path.join(out, "progress.csv")) as f:          # a run stopped before its first update
         header = f.readline()
