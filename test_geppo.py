@@ -2471,11 +2471,26 @@ def test_plot_table_cli_needs_no_matplotlib(tmp_path):
 
 
 def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
+    """Each env's two figures, the return and the TV step (eq. (27)) with the targets
+    eps_PPO/2 and eps_GePPO/2 as lines, each curve the group's smoothed one; a policy
+    other than 64-64 named in the title."""
     figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
-    titles = []
-    monkeypatch.setattr(figure.Figure, "savefig", lambda fig, path: titles.append(
-        (os.path.basename(path), fig.axes[0].get_title("left").split("\n")[0])))
-    fake_run(str(tmp_path / "default"), "Hopper-v4", "geppo", 0, [1.0] * 6)
+    titles, drawn = [], {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        titles.append((os.path.basename(path), ax.get_title("left").split("\n")[0]))
+        drawn[path] = [(tuple(line.get_xdata()), tuple(line.get_ydata())) for line in ax.get_lines()]
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    fake_run(str(tmp_path / "default"), "Hopper-v4", "geppo", 0, [5.0, 7.0, 6.0, 9.0, 8.0, 4.0])
+    s = plot.summarise(str(tmp_path / "default"))
+    plot.plot(s, str(tmp_path), window=20000)
+    (g,) = s["groups"].values()
+    for name, what, targets in (("return", "curve", []), ("tv", "tv", [0.1, 0.05])):
+        x, m, _ = plot.group_curve(g["runs"], what, 20000)
+        curve, *lines = drawn[str(tmp_path / f"Hopper-v4_{name}.png")]
+        assert curve == (tuple(x), tuple(m)) and [y[0] for _, y in lines] == targets     # axhline: y twice
+    assert drawn[str(tmp_path / "Hopper-v4_tv.png")][0][1][-1] == pytest.approx((0.05 + 0.06) / 2)
+    titles.clear()
     for seed in (0, 1):
         d = fake_run(str(tmp_path / "wide"), "Hopper-v4", "ppo", seed, [1.0] * 6)
         cfg = json.load(open(os.path.join(d, "config.json")))
