@@ -38,7 +38,7 @@ import weights
 from runs import (save_checkpoint, load_checkpoint, check_counters, set_rng_state, check_finite, check_env_output, make_env, check_renders,
                   dict_layout, env_state_saveable, time_limit, get_env_state, set_env_state, columns, open_log,
                   print_progress, report, record_inexact_resume, write_config, package_versions, RUN_FILES,
-                  lock_run_dir, check_memory, run_name, upgrade_config)
+                  lock_run_dir, check_memory, run_name, upgrade_config, env_failure, died_before_checkpoint)
 
 ALGOS = ("geppo", "ppo", "ppo-adapt")
 
@@ -192,16 +192,21 @@ def train(cfg, out, resume=False):
             s = nets.normalize(obs_stats, o).astype(dt)
             a = nets.policy_mean(pi, s) + noise[t - (M - 1) * n]
             t_step = time.perf_counter()
-            o2, r, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))    # the env sees a clipped copy
-            t_env += time.perf_counter() - t_step
-            ep["ret"] += r
-            ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
-            buf["s"][t], buf["a"][t], buf["r"][t] = o, a, r
-            buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
-            if term or trunc:
-                finished.append(ep["ret"])
-                ep.update(ret=0.0, G=0.0)
-                o2, _ = env.reset()
+            try:
+                o2, r, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))   # the env sees a clipped copy
+                t_env += time.perf_counter() - t_step
+                ep["ret"] += r
+                ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
+                buf["s"][t], buf["a"][t], buf["r"][t] = o, a, r
+                buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
+                if term or trunc:
+                    finished.append(ep["ret"])
+                    ep.update(ret=0.0, G=0.0)
+                    o2, _ = env.reset()
+            except Exception as e:           # the env's own error, or a wrong shape or type of what it returned
+                if isinstance(e, MemoryError):
+                    raise
+                raise env_failure(cfg.env, e, steps + t - (M - 1) * n + 1, ckpt_path, out) from e
             o = o2
         episodes += len(finished)
         return finished, t_env
@@ -389,8 +394,13 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1):
         while not done and t < cap:
             if frames is not None and t % frame_every == 0:
                 frames.append(env.render())
-            o, r, term, trunc, _ = env.step(act(o))
-            total, t = total + r, t + 1
+            try:
+                o, r, term, trunc, _ = env.step(act(o))
+                total, t = total + float(r), t + 1
+            except Exception as e:
+                if isinstance(e, MemoryError):
+                    raise
+                raise env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e) from e
             done = term or trunc
         returns.append(total)
         capped += not done
@@ -786,6 +796,12 @@ def main(argv=None):
     lock = lock_run_dir(parser, out)
     try:
         present = [f for f in RUN_FILES if os.path.exists(os.path.join(out, f))]
+        if died_before_checkpoint(out):          # its config.json alone: nothing to lose, so the same command retries
+            print(f"note: {out} held {' and '.join(present)} of a run that stopped before its first checkpoint; "
+                  "starting afresh")
+            for f in present:
+                os.remove(os.path.join(out, f))
+            present = []
         if "checkpoint.npz" in present:
             parser.error(f"--out {out} holds a run already: continue it with --resume {out}, or choose another --out")
         if present:      # a finished run's logs, or a run whose checkpoint is gone: never overwritten

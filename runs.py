@@ -63,11 +63,14 @@ def load_checkpoint(path, like=None, env_id=None):
     With env_id (config.json's env), the agent must have been trained on it: another
     version of the same task has the same shapes and would otherwise pass."""
     if not os.path.exists(path):
-        logged = os.path.exists(os.path.join(os.path.dirname(path), "progress.csv"))
+        d = os.path.dirname(path)
         raise SystemExit(f"error: no checkpoint at {path}: " + (
+            "the run there stopped before its first checkpoint, so there is nothing to continue or evaluate; "
+            "run its command again (config.json's \"command\"): it starts afresh in that directory"
+            if died_before_checkpoint(d) else
             "this directory holds a run's logs only (the shipped results keep config.json and progress.csv): "
-            "plot.py and --report read it; to evaluate or continue that run, train it again" if logged else
-            "was the run started with this --out directory?"))
+            "plot.py and --report read it; to evaluate or continue that run, train it again"
+            if os.path.exists(os.path.join(d, "progress.csv")) else "was the run started with this --out directory?"))
     try:
         f = np.load(path)
         if not isinstance(f, np.lib.npyio.NpzFile):
@@ -142,6 +145,26 @@ def check_env_output(env_id, steps, buf, n, ckpt_path, o):
             f"{env_id} returned a non-finite {name} at environment step {steps + t + 1:,}: {x[t]}; "
             "GePPO cannot learn from it (check the env) " +
             (f"and the last good checkpoint is {ckpt_path}" if ckpt_path else "and no checkpoint was written"))
+
+
+def env_failure(env_id, e, step=None, ckpt_path=None, out=None):
+    """The error for an exception raised by the env (or by an observation or reward of
+    the wrong shape or type), in place of a traceback from inside the env or NumPy:
+    where it happened, and how to go on from the last checkpoint."""
+    where = " in an evaluation episode" if step is None else f" at environment step {step:,}"
+    go_on = (f"the last good checkpoint is {ckpt_path}: fix the env, then continue with python geppo.py --resume {out}"
+             if ckpt_path and os.path.exists(ckpt_path) else "fix the env, then run the command again")
+    return SystemExit(f"error: {env_id} failed{where}: {type(e).__name__}: {e} (env.step must return an observation "
+                      f"of its observation_space's shape and a number as reward); {go_on}")
+
+
+def died_before_checkpoint(out):
+    """True when out holds what a run that stopped before its first checkpoint leaves:
+    config.json, perhaps a progress.csv of its header alone, no checkpoint. Nothing of
+    it can be resumed, so starting there afresh loses nothing."""
+    log = os.path.join(out, "progress.csv")
+    return (os.path.exists(os.path.join(out, "config.json")) and not os.path.exists(os.path.join(out, "checkpoint.npz"))
+            and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
 
 
 def make_env(env_id, env_kwargs=None, render_mode=None):

@@ -1838,7 +1838,8 @@ class CountEnv(gym.Env):
     position (the step count) is nowhere geppo.py could save it from."""
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None):
+    def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None,
+                 fail_at=None, bad_obs_at=None):
         box = lambda shape, dtype=np.float32: gym.spaces.Box(-5.0, 5.0, shape, dtype)
         image = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
         self.observation_space = {"box": box((3,)), "box2d": box((4, 4)), "image": image,
@@ -1847,6 +1848,7 @@ class CountEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, tuple(action_shape), np.float32)
         self.metadata = {**self.metadata, "render_fps": fps}
         self.length, self.render_error, self.render_mode, self.t = length, render_error, render_mode, 0
+        self.fail_at, self.bad_obs_at, self.steps = fail_at, bad_obs_at, 0     # counted over all episodes
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
@@ -1855,8 +1857,11 @@ class CountEnv(gym.Env):
         return self.observation_space.sample(), {}
 
     def step(self, action):
-        self.t += 1
-        return self.observation_space.sample(), 1.0, False, self.t >= self.length, {}
+        self.t, self.steps = self.t + 1, self.steps + 1
+        if self.steps == self.fail_at:
+            raise RuntimeError("the simulation diverged")
+        o = self.observation_space.sample()
+        return (o[:2] if self.steps == self.bad_obs_at else o), 1.0, False, self.t >= self.length, {}
 
     def render(self):
         if self.render_error:
@@ -1881,6 +1886,37 @@ def count_env(tmp_path, monkeypatch):
     yield f"{module}:{env_id}"
     gym.registry.pop(env_id, None)
     sys.modules.pop(module, None)
+
+
+def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path, count_env, capsys):
+    """An exception from env.step, or an observation of the wrong shape, mid-run: an
+    error naming the env, the step and the cause, and the checkpoint to --resume from,
+    not a traceback from inside the env or NumPy. Failing in the warm-up, before the first
+    checkpoint, it leaves config.json alone, and the same command then starts afresh."""
+    argv = ["--env", count_env, "--total-steps", "1536", "--checkpoint-every", "256"]
+    for kwargs, cause in (('{"fail_at": 600}', "at environment step 600: RuntimeError: the simulation diverged"),
+                          ('{"bad_obs_at": 700}', "at environment step 700: ValueError: could not broadcast")):
+        out = str(tmp_path / kwargs[2:6])
+        with pytest.raises(SystemExit) as e:
+            geppo.main(SMOKE + argv + ["--env-kwargs", kwargs, "--out", out])
+        assert f"error: {count_env} failed {cause}" in str(e.value.code)
+        assert str(e.value.code).endswith(f"the last good checkpoint is {out}/checkpoint.npz: fix the env, then "
+                                          f"continue with python geppo.py --resume {out}")
+        assert load(out)["steps"] == 512 and len(read_log(out)) == 1       # what came before is whole
+    out = str(tmp_path / "warm")
+    command = SMOKE + argv + ["--env-kwargs", '{"fail_at": 100}', "--out", out]
+    with pytest.raises(SystemExit, match="failed at environment step 100: .*run the command again"):
+        geppo.main(command)
+    assert os.listdir(out) == ["config.json"]
+    with pytest.raises(SystemExit, match="stopped before its first checkpoint, so there is nothing to continue"):
+        geppo.main(["--resume", out])
+    capsys.readouterr()
+    geppo.main([*command[:-4], "--out", out])                            # the same run without the failure
+    assert "held config.json of a run that stopped before its first checkpoint; starting afresh" in \
+        capsys.readouterr().out
+    assert load(out)["steps"] == 1536
+    with pytest.raises(SystemExit, match="in an evaluation episode: RuntimeError: the simulation diverged"):
+        geppo.evaluate(geppo.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
 
 
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
