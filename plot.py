@@ -30,12 +30,9 @@ import re
 import numpy as np
 
 from geppo import ALGOS
-from runs import upgrade_config
+from runs import upgrade_config, NOT_SETTINGS
 
 BIN = 10_000
-# config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
-NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "checkpoint_every", "eval_every", "episodes",
-                "resume_exact", "resume_note", "resumes", "inexact_resumes")
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
 BASELINES = ("ppo", "ppo-adapt")
 WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py, --window)

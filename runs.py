@@ -411,6 +411,11 @@ def run_name(env_id, algo, seed):
     return "{}__{}__{}".format(env_id.replace(":", "_").replace("/", "_"), algo, seed)
 
 
+# config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "checkpoint_every", "eval_every", "episodes",
+                "resume_exact", "resume_note", "resumes", "inexact_resumes")
+
+
 def upgrade_config(c):
     """A config.json of an earlier version in today's keys (the dict itself, changed)."""
     if "hidden" in c:                    # from before --hidden-pi/--hidden-v: one size for both

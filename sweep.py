@@ -26,6 +26,7 @@ resubmit the same array to continue.) With Ray, wrap subprocess.run of each
 `--index I` command in a `@ray.remote(num_cpus=1)` task.
 """
 import argparse
+import glob
 import json
 import os
 import signal
@@ -35,8 +36,8 @@ import time
 
 import numpy as np
 
-from geppo import ALGOS, parse_args
-from runs import try_lock, run_name, upgrade_config
+from geppo import ALGOS, parse_args, configure
+from runs import try_lock, run_name, upgrade_config, make_env, NOT_SETTINGS
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -45,16 +46,6 @@ except ImportError:
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate", "--report")
-
-
-def given_flags(extra):
-    """geppo.py's flags after --, checked by its parser (an unknown one stops the sweep
-    here, not in every run), as {key: value} for those given; --hidden as both sizes."""
-    args = vars(parse_args(extra)[1])      # geppo.py takes no abbreviations: each --flag names its key
-    given = {k: args[k] for k in {x.split("=")[0][2:].replace("-", "_") for x in extra if x.startswith("--")}}
-    if "hidden" in given:
-        given.update(hidden_pi=given["hidden"], hidden_v=given.pop("hidden"))
-    return given
 
 
 def run_status(run_dir, total=None):
@@ -83,7 +74,7 @@ def run_status(run_dir, total=None):
 
 def clear_dead_run(out):
     """Remove what a run that died before its first checkpoint left (config.json, a
-    progress.csv of its header alone; geppo.py refuses a directory that holds them),
+    progress.csv of its header alone; geppo.py would replace them too: runs.died_before_checkpoint),
     under the run directory's own lock (runs.lock_run_dir). False when a geppo.py holds
     that lock: one started by hand, in its warm-up."""
     fd = try_lock(out)
@@ -113,19 +104,34 @@ def run_dir(root, run):
     return os.path.join(root, run_name(*run))
 
 
-def other_setting(out, given):
-    """The first flag of given (given_flags) that the run in out was not started with, as
-    (flag, its value there, the value given), or None. --total-steps may differ: a resume extends it.
-    Only a run with a checkpoint counts: one without starts afresh with the flags given."""
+def run_settings(p, env, algo, extra):
+    """geppo.py's settings (config.json's keys) for the runs of (env, algo) with the flags
+    after --, checked as geppo.py checks them, flags and env, so that a setting no run
+    could start with stops the sweep before any run starts."""
+    parser, args = parse_args(["--env", env, "--algo", algo, *extra])
+    parser.error = lambda message: p.error(f"the runs of {env} {algo}: {message}")
+    settings = vars(configure(parser, args))
+    try:
+        make_env(env, settings["env_kwargs"]).close()
+    except SystemExit as e:
+        p.error(f"the runs of {env} {algo}: {str(e.code).removeprefix('error: ')}")
+    return settings
+
+
+def other_setting(out, settings):
+    """The first setting (run_settings) that the run in out was not started with, as
+    (flag, its value there, the value now), or None; bookkeeping and --total-steps (a
+    resume extends it) may differ. Only a run with a checkpoint counts: one without
+    starts afresh with the settings given."""
     if not os.path.exists(os.path.join(out, "checkpoint.npz")):
         return None
     try:
         cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
     except (OSError, ValueError, AttributeError, TypeError):
         return None               # unreadable: geppo.py --resume names the damage
-    for k, v in given.items():
-        if k != "total_steps" and cfg.get(k) != v:
-            return "--" + k.replace("_", "-"), cfg.get(k), v
+    for k, v in settings.items():
+        if k in cfg and k not in (*NOT_SETTINGS, "total_steps") and cfg[k] != v:
+            return "--" + k.replace("_", "-"), cfg[k], v
     return None
 
 
@@ -145,15 +151,24 @@ def main(argv=None):
     args = p.parse_args(argv)
     if any(x.split("=")[0] in OWN_FLAGS for x in extra):
         p.error(f"the sweep sets {', '.join(OWN_FLAGS)} itself; give only other geppo.py flags after --")
-    given = given_flags(extra)
-    total = given.get("total_steps")
+    if args.jobs < 1:
+        p.error(f"--jobs must be at least 1, got {args.jobs}")
+    if min(args.seeds) < 0:
+        p.error(f"--seeds must be integers >= 0, got {min(args.seeds)}")
+    if os.path.exists(args.root) and not os.path.isdir(args.root):
+        p.error(f"--root {args.root} is a file; give a directory")
+    total = parse_args(extra)[1].total_steps       # None unless given: a resume keeps its own
+    settings = {(e, a): run_settings(p, e, a, extra) for e in dict.fromkeys(args.envs) for a in dict.fromkeys(args.algos)}
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
-    for _, run in queue:          # a root holds one setting: a resume would keep the old one beside new runs
-        other = other_setting(run_dir(args.root, run), given)
-        if other:
-            p.error(f"{run_dir(args.root, run)} was started with {other[0]} {other[1]}, and the flags after -- "
-                    f"give {other[2]}; sweep the new setting under another --root, or give the flags the root's "
-                    "runs were started with")
+    # a root holds one setting: a resume would keep the old one beside new runs, so every
+    # run of (env, algo) under the root, queued or not, must have the settings this sweep gives
+    for (env, algo), setting in settings.items():
+        for out in sorted(glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*")))):
+            other = other_setting(out, setting)
+            if other:
+                p.error(f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
+                        "sweep the new setting under another --root, or give the flags the root's runs were "
+                        "started with")
     if args.index is not None:
         if not 0 <= args.index < len(queue):
             p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")

@@ -2567,32 +2567,32 @@ def dry_run(capsys, *argv):
 
 
 def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
-    lines = dry_run(capsys, "--envs", "A", "B", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
+    lines = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
                     "--", "--n", "512")
     outs = [line.split("--out ")[1].split()[0] for line in lines]
-    assert [os.path.basename(o) for o in outs] == ["A__geppo__0", "A__ppo__0", "B__geppo__0", "B__ppo__0",
-                                                    "A__geppo__1", "A__ppo__1", "B__geppo__1", "B__ppo__1"]
+    assert [os.path.basename(o) for o in outs] == [f"{e}__{a}__{s}" for s in (0, 1) for e in ("Pendulum-v1", "MountainCarContinuous-v0")
+                                                    for a in ("geppo", "ppo")]
     assert all(line.endswith("--n 512") and " new: " in line for line in lines)
-    assert "--env B --algo ppo --seed 1" in lines[7]
-    picked = dry_run(capsys, "--envs", "A", "B", "--algos", "geppo", "ppo", "--seeds", "0", "1",
+    assert "--env MountainCarContinuous-v0 --algo ppo --seed 1" in lines[7]
+    picked = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1",
                      "--root", str(tmp_path), "--index", "5")
-    assert len(picked) == 1 and picked[0].startswith("[5] new:") and "A__ppo__1" in picked[0]
+    assert len(picked) == 1 and picked[0].startswith("[5] new:") and "Pendulum-v1__ppo__1" in picked[0]
     with pytest.raises(SystemExit):
-        sweep.main(["--envs", "A", "--algos", "ppo", "--seeds", "0", "--index", "1", "--dry-run"])
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--index", "1", "--dry-run"])
     for extra, message in ((["--seed", "5"], "the sweep sets --env, --algo, --seed"),
                            (["--se", "5"], "unrecognized arguments: --se 5"),     # an abbreviation of --seed
                            (["--n", "x"], "argument --n: invalid int value: 'x'")):
         with pytest.raises(SystemExit):
-            sweep.main(["--envs", "A", "--root", str(tmp_path), "--dry-run", "--", *extra])
+            sweep.main(["--envs", "Pendulum-v1", "--root", str(tmp_path), "--dry-run", "--", *extra])
         assert message in capsys.readouterr().err
 
 
 def test_finished_unfinished_new(tmp_path, capsys):
     def run_dir(algo, steps=None, config=True):
-        d = tmp_path / f"E__{algo}__0"
+        d = tmp_path / f"Pendulum-v1__{algo}__0"
         d.mkdir()
         if config:
-            (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4096, "epochs": 2}))
+            (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4096, "epochs": 2, "hidden_pi": [64, 64]}))
         if steps is not None:
             np.savez(d / "checkpoint.npz", steps=steps)
         return str(d)
@@ -2608,23 +2608,23 @@ def test_finished_unfinished_new(tmp_path, capsys):
     (shipped / "progress.csv").write_text("steps,update\n")          # only the header: died before its checkpoint
     assert sweep.run_status(str(shipped)) == ("new", 0)
     assert sweep.run_status(done, total=8192) == ("resume", 4096)
-    argv = ["--envs", "E", "--algos", "geppo", "ppo", "ppo-adapt", "--seeds", "0", "--root", str(tmp_path)]
-    lines = dry_run(capsys, *argv)
+    argv = ["--envs", "Pendulum-v1", "--algos", "geppo", "ppo", "ppo-adapt", "--seeds", "0", "--root", str(tmp_path)]
+    lines = dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")      # the settings of the runs there
     assert lines[0].startswith("[0] skip") and "finished at 4,096 steps" in lines[0]
     assert lines[1].startswith("[1] resume:") and lines[1].endswith(f"--resume {part}")
     assert lines[2].startswith("[2] new:") and f"--out {died}" in lines[2]
-    lines = dry_run(capsys, *argv, "--", "--total-steps=8192", "--epochs", "2")
+    lines = dry_run(capsys, *argv, "--", "--n", "512", "--total-steps=8192", "--epochs", "2")
     assert lines[0].endswith(f"--resume {done} --total-steps 8192")   # only --total-steps goes with --resume
     assert lines[2].endswith("--total-steps=8192 --epochs 2")
     with pytest.raises(SystemExit):                       # a new setting would sit beside the old one's runs
-        sweep.main(["--dry-run", *argv, "--", "--epochs=3"])
-    assert f"{done} was started with --epochs 2, and the flags after -- give 3" in capsys.readouterr().err
+        sweep.main(["--dry-run", *argv, "--", "--n", "512", "--epochs=3"])
+    assert f"{done} was started with --epochs 2, and the flags after -- make it 3" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        sweep.main(["--dry-run", *argv, "--", "--hidden", "8", "8"])
-    assert "was started with --hidden-pi None, and the flags after -- give [8, 8]" in capsys.readouterr().err
+        sweep.main(["--dry-run", *argv, "--", "--n", "512", "--epochs", "2", "--hidden", "8", "8"])
+    assert "was started with --hidden-pi [64, 64], and the flags after -- make it [8, 8]" in capsys.readouterr().err
     os.remove(os.path.join(part, "config.json"))          # a checkpoint without its config.json: left alone
     assert sweep.run_status(part) == ("damaged", 0)
-    assert dry_run(capsys, *argv)[1] == f"[1] skip {part}: it holds a checkpoint but no config.json; " \
+    assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[1] == f"[1] skip {part}: it holds a checkpoint but no config.json; " \
                                         "restore config.json, or move the directory away to run it again"
     with open(os.path.join(died, "progress.csv"), "w") as f:
         f.write("steps,update\n")
@@ -2654,18 +2654,49 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
 
 
 def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
-    """A child that exits with an error (here gym.make refuses Pendulum's gravity g for InvertedPendulum) is counted as
+    """A child that exits with an error (here its env raises at step 600) is counted as
     failed, its stdout.txt named, and the sweep exits 1; the other runs go on."""
-    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "Pendulum-v1",
-           "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path), "--",
-           "--env-kwargs", '{"g": 9.81}', "--total-steps", "1024", "--n", "512", "--minibatches", "8",
-           "--epochs", "1"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    bad = tmp_path / "InvertedPendulum-v4__ppo__0"
+    (tmp_path / "failing.py").write_text(ENV_MODULE.replace("ENV_ID", "Fine-v0") + '\ngym.register(id="Fails-v0", '
+                                         'entry_point=__name__ + ":CountEnv", kwargs={"fail_at": 600})\n')
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "failing:Fails-v0", "failing:Fine-v0",
+           "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path / "root"), "--",
+           "--total-steps", "1024", "--n", "512", "--minibatches", "8", "--epochs", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    bad = tmp_path / "root" / "failing_Fails-v0__ppo__0"
     assert out.returncode == 1, out.stdout + out.stderr
     assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
-    assert "unexpected keyword argument 'g'" in (bad / "stdout.txt").read_text()
-    assert sweep.run_status(str(tmp_path / "Pendulum-v1__ppo__0"))[0] == "done"
+    assert "failed at environment step 600: RuntimeError: the simulation diverged" in (bad / "stdout.txt").read_text()
+    assert sweep.run_status(str(tmp_path / "root" / "failing_Fine-v0__ppo__0"))[0] == "done"
+
+
+def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys):
+    """The settings of every (env, algo) are checked as geppo.py checks them, env
+    included, before any run starts, and a root holds one setting: a run of the same
+    (env, algo) under it, queued or not, with other settings stops the sweep."""
+    root = str(tmp_path / "root")
+    base = ["--envs", "Pendulum-v1", "--seeds", "0", "--root", root, "--dry-run"]
+    for argv, message in (
+            (["--envs", "Pendulm-v1", "--root", root], "the runs of Pendulm-v1 geppo: unknown environment 'Pendulm-v1'"),
+            (base + ["--", "--weights", "uniform-2b-1"], "the runs of Pendulum-v1 ppo: --weights chooses GePPO's"),
+            (base + ["--", "--gamma", "1.5"], "the runs of Pendulum-v1 geppo: --gamma"),
+            (base + ["--", "--n", "512", "--total-steps", "600"], "--total-steps 600 must cover the warm-up batch"),
+            (base + ["--jobs", "0"], "--jobs must be at least 1, got 0"),
+            (base + ["--seeds", "-1"], "--seeds must be integers >= 0, got -1"),
+            (["--envs", "Pendulum-v1", "--root", __file__], "is a file; give a directory")):
+        with pytest.raises(SystemExit):
+            sweep.main(argv)
+        assert message in capsys.readouterr().err, argv
+    assert not os.path.exists(root)
+    done = os.path.join(root, "Pendulum-v1__ppo__0")
+    geppo.main(["--env", "Pendulum-v1", "--algo", "ppo", "--seed", "0", "--n", "256", "--minibatches", "4",
+                "--epochs", "1", "--total-steps", "512", "--out", done])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):                     # seed 1 with the defaults beside seed 0 with --n 256
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", root, "--dry-run"])
+    assert f"{done} was started with --n 256, and the flags after -- make it 2048" in capsys.readouterr().err
+    lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", root, "--",
+                    "--n", "256", "--minibatches", "4", "--epochs", "1", "--total-steps", "1024")
+    assert lines[0].endswith(f"--resume {done} --total-steps 1024") and " new: " in lines[1]
 
 
 def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
