@@ -278,7 +278,8 @@ def train(cfg, out, resume=False):
         save()                                   # so a run always has a checkpoint to resume from
     eval_env = make_env(cfg.env, cfg.env_kwargs) if cfg.eval_every else None
     eval_act = policy_act(pi, log_std, obs_stats, low, high)     # reads obs_stats as it is at each evaluation
-    logf, log = open_log(os.path.join(out, "progress.csv"), columns(M), update)
+    logf, log = open_log(os.path.join(out, "progress.csv"), columns(M), update,
+                         {"steps": steps, "episodes": episodes, "tv": tv_hist[-1] if tv_hist else ""})
     if resume:
         write_config(out, vars(cfg))           # once the log is known good: a new --total-steps, the resume's record
     last_print, last_ckpt = 0.0, steps
@@ -738,6 +739,8 @@ def evaluate_run(parser, args):
 
 def main(argv=None):
     parser, args = parse_args(argv)
+    typed = {x.split("=")[0][2:].replace("-", "_") for x in (sys.argv[1:] if argv is None else argv)
+             if x.startswith("--")}                  # flags given, even at their default values
     if args.video and not args.evaluate:
         parser.error("--video records an evaluation: give it with --evaluate RUN_DIR")
     for flag, allowed in (("report", ()), ("evaluate", ("episodes", "video")), ("resume", ("total_steps",))):
@@ -748,7 +751,8 @@ def main(argv=None):
             parser.error(f"--{flag} got an empty directory name; give the directory of a run started by geppo.py")
         if not os.path.exists(os.path.join(run_dir, "config.json")):
             parser.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
-        ignored = [k for k, v in vars(args).items() if k not in (flag, *allowed) and v != parser.get_default(k)]
+        ignored = [k for k, v in vars(args).items()
+                   if k not in (flag, *allowed) and (k in typed or v != parser.get_default(k))]
         if ignored:
             parser.error(f"--{flag} uses the run's own config.json; it takes "
                          + (" ".join("--" + a.replace("_", "-") for a in allowed) or "no other flag")
@@ -769,6 +773,9 @@ def main(argv=None):
                 done = int(load_checkpoint(os.path.join(args.resume, "checkpoint.npz"), like={"steps": 0})["steps"])
                 if args.total_steps < done:
                     parser.error(f"--total-steps {args.total_steps} is below the {done:,} steps this run has taken")
+                if args.total_steps < done + cfg.n:
+                    parser.error(f"--total-steps {args.total_steps} leaves no room for another batch of n = {cfg.n} "
+                                 f"after the {done:,} steps this run has taken; give at least {done + cfg.n:,}")
                 problem = check_settings({**vars(cfg), "total_steps": args.total_steps})
                 if problem:
                     parser.error(as_flag(problem))

@@ -30,7 +30,7 @@ import re
 import numpy as np
 
 from geppo import ALGOS
-from runs import upgrade_config, NOT_SETTINGS
+from runs import upgrade_config, file_name, NOT_SETTINGS
 
 BIN = 10_000
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
@@ -386,9 +386,10 @@ def plot(s, out, window=WINDOW):
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
             ax.legend(fontsize=8)
             fig.tight_layout()
-            fig.savefig(os.path.join(out, f"{env}_{name}.png"))
+            path = os.path.join(out, f"{file_name(env)}_{name}.png")
+            fig.savefig(path)
             plt.close(fig)
-            print(f"wrote {os.path.join(out, f'{env}_{name}.png')}")
+            print(f"wrote {path}")
 
 
 def main(argv=None):
@@ -409,6 +410,8 @@ def main(argv=None):
                    "runs they name, and exit")
     args = p.parse_args(argv)
     if args.readme:
+        if not os.path.isfile(args.readme):
+            p.error(f"--readme {args.readme}: no such file")
         text = open(args.readme).read()
         refilled = readme_blocks(text)             # all of it first: an error leaves the file as it was
         with open(args.readme + ".tmp", "w") as f:
@@ -417,6 +420,9 @@ def main(argv=None):
         return print(f"{args.readme}: {len(README_BLOCK.findall(text))} results blocks refilled")
     if not args.root:
         p.error("give ROOT, the directory of the runs (or --readme FILE)")
+    for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
+        if path and os.path.exists(path) and not os.path.isdir(path):
+            p.error(f"{flag} {path} is a file; give a directory")
     if args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
@@ -428,6 +434,7 @@ def main(argv=None):
         text = table(s, args.title)
         print(text)
         path = args.md or os.path.join(args.root, "results.md")
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         with open(path, "w") as f:
             f.write(text)
         print(f"wrote {path}")

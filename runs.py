@@ -334,12 +334,28 @@ def read_progress(path, updates=None, fields=None):
     return rows
 
 
-def open_log(path, fields, update):
+def log_value(x):
+    """A value as progress.csv holds it: floats to 6 significant digits."""
+    return f"{x:.6g}" if isinstance(x, (float, np.floating)) else x
+
+
+def open_log(path, fields, update, last=None):
     """progress.csv, opened to append one row per update after `update` (the
-    checkpoint's): rows logged after the checkpoint are dropped, so the log goes on
-    where the state does; the kept rows are written aside and renamed, never lost.
-    Returns the file and a function that writes and flushes one row."""
+    checkpoint's; `last`: what the checkpoint knows of that update's row, which the
+    log must show): rows logged after the checkpoint are dropped, and said so, as the
+    run logs those updates anew; the kept rows are written aside and renamed, never
+    lost. Returns the file and a function that writes and flushes one row."""
     rows = read_progress(path, update, fields) if update else []
+    differ = [f"{k} {rows[-1][k]} against {log_value(v)}" for k, v in (last or {}).items()
+              if rows and rows[-1][k] != str(log_value(v))]
+    if differ:
+        raise SystemExit(f"error: {path} and the checkpoint are of different runs: at update {update} the log has "
+                         f"{', '.join(differ)} in the checkpoint; restore this run's progress.csv from a copy, or "
+                         "start a new run")
+    later = sum(1 for _ in open(path, "rb")) - 1 - update if update else 0
+    if later > 0:
+        print(f"note: {path} goes on from the checkpoint's update {update}; the {later} row{'s' * (later > 1)} "
+              "logged after it are dropped: the run logs those updates anew")
     text = io.StringIO(newline="")
     kept = csv.DictWriter(text, fieldnames=fields)
     kept.writeheader()
@@ -349,7 +365,7 @@ def open_log(path, fields, update):
     writer = csv.DictWriter(logf, fieldnames=fields)
 
     def log(row):
-        writer.writerow({c: (f"{row[c]:.6g}" if isinstance(row[c], (float, np.floating)) else row[c]) for c in fields})
+        writer.writerow({c: log_value(row[c]) for c in fields})
         logf.flush()
     return logf, log
 
@@ -406,9 +422,14 @@ def record_inexact_resume(cfg, steps):
     cfg.inexact_resumes = [*getattr(cfg, "inexact_resumes", []), steps]
 
 
+def file_name(env_id):
+    """An env id as part of a file name: module:EnvId and namespace/EnvId with _."""
+    return env_id.replace(":", "_").replace("/", "_")
+
+
 def run_name(env_id, algo, seed):
-    """A run directory's name, env__algo__seed, with module:EnvId and namespace/EnvId made file names."""
-    return "{}__{}__{}".format(env_id.replace(":", "_").replace("/", "_"), algo, seed)
+    """A run directory's name, env__algo__seed."""
+    return f"{file_name(env_id)}__{algo}__{seed}"
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting

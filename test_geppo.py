@@ -11,6 +11,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -1445,12 +1446,35 @@ def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
     assert not os.path.exists(tmp_path / "bad")              # nothing written for a run that cannot start
 
 
+def test_a_resume_says_which_rows_it_drops_and_refuses_another_runs_log(tmp_path, capsys):
+    """Rows logged after the checkpoint (here: an older checkpoint put back) are dropped,
+    and said so; a progress.csv whose row at the checkpoint's update shows other steps or
+    episodes than the checkpoint is another run's, and the resume stops naming both."""
+    out, other = run(tmp_path, "r", "--total-steps", "768"), run(tmp_path, "o", "--total-steps", "1536", "--seed", "4")
+    shutil.copy(os.path.join(out, "checkpoint.npz"), tmp_path / "old.npz")
+    geppo.main(["--resume", out, "--total-steps", "1536"])
+    shutil.copy(tmp_path / "old.npz", os.path.join(out, "checkpoint.npz"))
+    capsys.readouterr()
+    geppo.main(["--resume", out, "--total-steps", "1024"])
+    assert "goes on from the checkpoint's update 2; the 3 rows logged after it are dropped" in capsys.readouterr().out
+    assert [int(r["steps"]) for r in read_log(out)] == [512, 768, 1024]
+    shutil.copy(os.path.join(other, "progress.csv"), os.path.join(out, "progress.csv"))
+    with pytest.raises(SystemExit, match=r"progress.csv and the checkpoint are of different runs: at update 3 the log "
+                                         r"has (episodes \d+ against \d+, )?tv 0.0\d+ against 0.0\d+ in the checkpoint"):
+        geppo.main(["--resume", out, "--total-steps", "1536"])
+
+
 def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch):
     out = run(tmp_path, "m", "--total-steps", "768")
     cases = [(SMOKE + ["--out", out], "holds a run already"),                    # never overwrite a run
              (["--resume", out, "--eval-every", "100"], "takes --total-steps, not --eval-every"),
              (["--resume", out, "--total-steps", "256"], "below the 768 steps"),
-             (["--evaluate", out, "--episodes", "0"], "--episodes must be positive")]
+             (["--evaluate", out, "--episodes", "0"], "--episodes must be positive"),
+             (["--resume", out, "--epochs", "10"], "takes --total-steps, not --epochs"),      # 10: the default
+             (["--evaluate", out, "--seed", "0"], "takes --episodes --video, not --seed"),     # 0: the default
+             (["--resume", out, "--total-steps", "900"], "--total-steps 900 leaves no room for another batch of "
+                                                          "n = 256 after the 768 steps this run has taken; give at "
+                                                          "least 1,024")]
     for argv, message in cases:
         with pytest.raises(SystemExit):
             geppo.main(argv)
@@ -1782,8 +1806,8 @@ def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
     for argv in (["--evaluate", out], ["--resume", out, "--total-steps", "2048"]):   # as a shipped result
         with pytest.raises(SystemExit, match="holds a run's logs only .* plot.py and --report read it"):
             geppo.main(argv)
-    os.remove(os.path.join(out, "progress.csv"))
-    with pytest.raises(SystemExit, match="was the run started with this --out directory"):
+    os.remove(os.path.join(out, "progress.csv"))         # config.json alone: a run that stopped in its warm-up
+    with pytest.raises(SystemExit, match="stopped before its first checkpoint, so there is nothing to continue"):
         geppo.main(["--evaluate", out])
 
 
@@ -2471,6 +2495,14 @@ def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_pa
     assert text.index("| Hopper-v4 | 2 |") < text.index("| Ant-v5 |") and "+50.0 % [-33.3, +300.0]" in text
     assert "| **mean over envs without Ant-v5** | | | | | **+50.0 %** (1 env) | **+175.0 %** (1 env) |" in text
     assert not (tmp_path / "results.md").exists()
+    plot.main([root, "--table", "--no-plots", "--md", str(tmp_path / "new" / "dir" / "t.md")])   # its directory made
+    assert (tmp_path / "new" / "dir" / "t.md").read_text().startswith("# Results: ")
+    for argv, message in (([root, "--out", str(md)], f"--out {md} is a file; give a directory"),
+                          ([root, "--table", "--md", str(md / "t.md")], f"--md {md} is a file; give a directory"),
+                          (["--readme", str(tmp_path / "nothing.md")], "nothing.md: no such file")):
+        with pytest.raises(SystemExit):
+            plot.main(argv)
+        assert message in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no runs of Walker2d-v4 under .*envs there: Ant-v5, HalfCheetah-v4"):
         plot.summarise(root, only=["Hopper-v4", "Walker2d-v4"])
 
@@ -2526,6 +2558,9 @@ def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
         curve, *lines = drawn[str(tmp_path / f"Hopper-v4_{name}.png")]
         assert curve == (tuple(x), tuple(m)) and [y[0] for _, y in lines] == targets     # axhline: y twice
     assert drawn[str(tmp_path / "Hopper-v4_tv.png")][0][1][-1] == pytest.approx((0.05 + 0.06) / 2)
+    fake_run(str(tmp_path / "own"), "mymodule:My/Env-v0", "geppo", 0, [1.0] * 6)     # a file name, not a path
+    plot.plot(plot.summarise(str(tmp_path / "own")), str(tmp_path))
+    assert str(tmp_path / "mymodule_My_Env-v0_tv.png") in drawn
     titles.clear()
     for seed in (0, 1):
         d = fake_run(str(tmp_path / "wide"), "Hopper-v4", "ppo", seed, [1.0] * 6)
