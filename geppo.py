@@ -783,6 +783,8 @@ def main(argv=None):
             return train_interruptibly(cfg, args.resume, resume=True)
         finally:
             os.close(lock)
+    if args.out == "":        # as for --resume: an unset $DIR in a script
+        parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
     cfg = configure(parser, args)
     env = make_env(cfg.env, cfg.env_kwargs)      # an unknown env or unsupported spaces fail here, before anything is written
     try:                                         # and an env that cannot take its first step

@@ -116,13 +116,24 @@ def check_counters(st, path, n, M):
                          "it was damaged: start a new run, or restore a copy")
 
 
+# the checkpoint's keys, as a user knows them (check_finite)
+QUANTITIES = {"theta": "policy parameters theta", "phi": "value parameters phi", "adam_m": "Adam's first moments",
+              "adam_v": "Adam's second moments", "lr": "policy learning rate", "tv_hist": "TV steps of the last updates",
+              "ep": "return of the episode under way", "o": "observation", "buf_a": "sampled actions",
+              "buf_logp": "log-probabilities of the sampled actions", "buf_ret": "discounted returns",
+              "obs_mean": "observation mean", "obs_var": "observation variance", "ret_var": "return scale"}
+
+
 def check_finite(where, ckpt_path, **quantities):
     """Stop the run, naming the quantity, as soon as one is NaN or infinite
     (ckpt_path: the last good checkpoint, None before the first)."""
     for name, x in quantities.items():
         if not np.all(np.isfinite(x)):
-            raise FloatingPointError(f"{where}: the {name.replace('_', ' ')} became non-finite; " + (
-                f"the last good checkpoint is {ckpt_path}" if ckpt_path else "no checkpoint was written"))
+            raise FloatingPointError(
+                f"{where}: the {QUANTITIES.get(name, name.replace('_', ' '))} became non-finite, as numbers too "
+                "large overflow (lower --lr-actor, --lr-critic or --std-mult, or check the env's rewards and "
+                "observations); " + (f"the last good checkpoint is {ckpt_path}" if ckpt_path else
+                                      "no checkpoint was written"))
 
 
 def check_env_output(env_id, steps, buf, n, ckpt_path, o):

@@ -1470,6 +1470,7 @@ def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch)
              (["--resume", out, "--eval-every", "100"], "takes --total-steps, not --eval-every"),
              (["--resume", out, "--total-steps", "256"], "below the 768 steps"),
              (["--evaluate", out, "--episodes", "0"], "--episodes must be positive"),
+             (SMOKE + ["--out", ""], "--out got an empty directory name"),
              (["--resume", out, "--epochs", "10"], "takes --total-steps, not --epochs"),      # 10: the default
              (["--evaluate", out, "--seed", "0"], "takes --episodes --video, not --seed"),     # 0: the default
              (["--resume", out, "--total-steps", "900"], "--total-steps 900 leaves no room for another batch of "
@@ -1625,7 +1626,8 @@ def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeyp
     out = run(tmp_path, "ok", "--total-steps", "768")
     before = files_of(out)["checkpoint.npz"]
     monkeypatch.setattr(geppo, "adapt_lr", lambda *a: math.nan)
-    with pytest.raises(FloatingPointError, match="step 1024: the checkpoint: the lr became non-finite"):
+    with pytest.raises(FloatingPointError, match="step 1024: the checkpoint: the policy learning rate became "
+                                                 "non-finite, as numbers too large overflow \\(lower --lr-actor"):
         geppo.main(["--resume", out, "--total-steps", "1024"])
     assert files_of(out)["checkpoint.npz"] == before
 
