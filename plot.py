@@ -24,6 +24,7 @@ they are. Only drawing needs matplotlib (pip install matplotlib).
 import argparse
 import csv
 import json
+import math
 import os
 import re
 
@@ -124,16 +125,27 @@ def mean_se(x):
 
 def load_run(d):
     """A run directory's config.json and progress.csv, or an error naming the directory."""
+    count = lambda x, least: isinstance(x, int) and not isinstance(x, bool) and x >= least
+    positive = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+    checks = {"env": lambda x: isinstance(x, str), "algo": lambda x: isinstance(x, str), "seed": lambda x: count(x, 0),
+              "n": lambda x: count(x, 1), "total_steps": lambda x: count(x, 1), "eps": positive}
     try:
         cfg = json.load(open(os.path.join(d, "config.json")))
-        lacking = [k for k in ("env", "algo", "seed", "n", "total_steps", "eps") if k not in cfg]
-        if not isinstance(cfg, dict) or lacking:
-            raise ValueError("config.json " + (f"has no '{lacking[0]}'" if isinstance(cfg, dict) else "is not an object"))
+        if not isinstance(cfg, dict):
+            raise ValueError("config.json is not an object")
+        for k, ok in {**checks, **({"eps_ppo": positive} if "eps_ppo" in cfg else {})}.items():
+            if not ok(cfg.get(k)):
+                raise ValueError(f"config.json's '{k}' is " + (f"{cfg[k]!r}" if k in cfg else "missing"))
         with open(os.path.join(d, "progress.csv")) as f:
             rows = list(csv.DictReader(f))
+        if rows and None in rows[-1].values():      # a last line cut short by a crash: not yet logged
+            rows.pop()
         col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+        if not (np.isfinite(col["steps"]).all() and (np.diff(col["steps"]) > 0).all() and col["steps"].max(initial=0) < 1e15):
+            raise ValueError("progress.csv's steps are not increasing whole numbers")
         minutes = float(rows[-1]["time"]) / 60 if rows else np.nan
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        curve, tv = binned_curve(col["steps"], col["return_mean"]), binned_curve(col["steps"], col["tv"])
+    except (OSError, ValueError, KeyError, TypeError, csv.Error) as e:
         raise SystemExit(f"error: {d} is not a run geppo.py wrote ({type(e).__name__}: {e}); "
                          "move it out from under the root, or plot a root that holds runs only")
     upgrade_config(cfg)
@@ -142,8 +154,7 @@ def load_run(d):
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
-            "minutes": minutes, "curve": binned_curve(col["steps"], col["return_mean"]),
-            "tv": binned_curve(col["steps"], col["tv"])}
+            "minutes": minutes, "curve": curve, "tv": tv}
 
 
 def summarise(root, partial=False, only=None):

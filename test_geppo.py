@@ -2589,8 +2589,23 @@ def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
     with pytest.raises(SystemExit, match="Hopper-v4__geppo__0 is not a run geppo.py wrote \\(JSONDecodeError"):
         plot.summarise(str(tmp_path))
     open(cfg, "w").write("{}")
-    with pytest.raises(SystemExit, match="not a run geppo.py wrote \\(ValueError: config.json has no 'env'\\)"):
+    with pytest.raises(SystemExit, match="not a run geppo.py wrote \\(ValueError: config.json's 'env' is missing\\)"):
         plot.summarise(str(tmp_path))
+    good = {"env": "Hopper-v4", "algo": "geppo", "seed": 1, "n": 10000, "total_steps": 60000, "eps": 0.1}
+    for key, value in (("n", "256"), ("total_steps", None), ("seed", [1]), ("seed", True), ("eps", "x"),
+                       ("eps_ppo", None), ("env", 5)):
+        json.dump({**good, key: value}, open(cfg, "w"))
+        with pytest.raises(SystemExit, match=f"not a run geppo.py wrote \\(ValueError: config.json's '{key}' is "):
+            plot.summarise(str(tmp_path))
+    json.dump(good, open(cfg, "w"))
+    log = os.path.join(os.path.dirname(cfg), "progress.csv")
+    text = open(log).read()
+    open(log, "w").write(text + "70000,7,0")                   # a last line cut short by a crash: not logged yet
+    assert plot.load_run(os.path.dirname(cfg))["steps"] == 60000
+    for steps in ("nan", "1e30", "", "50000"):                 # the last row's steps garbled, or going back
+        open(log, "w").write(text + steps + text.splitlines()[-1][text.splitlines()[-1].index(","):] + "\n")
+        with pytest.raises(SystemExit, match="progress.csv's steps are not increasing whole numbers"):
+            plot.summarise(str(tmp_path))
     with pytest.raises(SystemExit, match="not a directory"):
         plot.summarise(str(tmp_path / "missing"))
 
