@@ -324,11 +324,15 @@ def read_progress(path, updates=None, fields=None):
             reader = csv.DictReader(f)
             if fields is not None and reader.fieldnames != fields:
                 raise ValueError(f"its columns are not this run's ({len(reader.fieldnames or [])} of {len(fields)})")
+            cut = None
             for line, row in enumerate(reader, start=2):
                 if updates is not None and len(rows) == updates:
                     break                      # rows logged after the checkpoint, a cut one among them
+                if cut:
+                    raise ValueError(f"line {cut} is cut short or has extra fields")
                 if None in row or None in row.values():
-                    raise ValueError(f"line {line} is cut short or has extra fields")
+                    cut = line                 # the last line, cut by a crash, is not logged yet; another is damage
+                    continue
                 try:
                     [float(v) for v in row.values() if v != ""]
                 except ValueError:
@@ -336,6 +340,8 @@ def read_progress(path, updates=None, fields=None):
                 if row["update"] != str(len(rows) + 1):           # as geppo.py writes it: an integer
                     raise ValueError(f"line {line} logs update {row['update']} where {len(rows) + 1} belongs")
                 rows.append(row)
+            if cut and updates is not None and len(rows) < updates:
+                raise ValueError(f"line {cut} is cut short or has extra fields")     # a row the checkpoint needs
     except (ValueError, csv.Error, KeyError) as e:       # UnicodeDecodeError is a ValueError
         raise SystemExit(f"error: {path} is damaged: {e}; restore it from a copy, or start a new run")
     if updates is not None and len(rows) < updates:
@@ -395,9 +401,13 @@ def report(run_dir):
     """A plain-text summary of a run: weights, eps, how well the TV step kept to
     its target, the ESS and the learning-rate trajectory (no plotting library)."""
     cfg = json.load(open(os.path.join(run_dir, "config.json")))
-    rows = read_progress(os.path.join(run_dir, "progress.csv"))
+    path = os.path.join(run_dir, "progress.csv")
+    rows = read_progress(path)
     if not rows:
-        raise SystemExit(f"error: {run_dir}/progress.csv has no updates yet")
+        raise SystemExit(f"error: {path} has no updates yet")
+    lacking = [c for c in ("steps", "time", "tv", "lr_actor", "return_mean") if c not in rows[0]]
+    if lacking:
+        raise SystemExit(f"error: {path} has no column {lacking[0]}: it is not a log geppo.py wrote")
     col = lambda c: np.array([float(r[c]) for r in rows if r.get(c, "") != ""])
     tv, lr, eps = col("tv"), col("lr_actor"), cfg["eps"]
     band = (tv >= cfg["beta"] * eps / 2) & (tv <= eps / 2)

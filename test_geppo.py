@@ -1709,7 +1709,8 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     np.savez(ckpt_path[:-4], **{**c, "steps": 256})         # as a run stopped after its warm-up
     with pytest.raises(SystemExit):                          # a new total must still cover the warm-up and one update
         geppo.main(["--resume", out, "--total-steps", "300"])
-    assert "--total-steps 300 must cover the warm-up batch and one update" in capsys.readouterr().err
+    assert "--total-steps 300 leaves no room for another batch of n = 256 after the 256 steps this run has taken; " \
+           "give at least 512" in capsys.readouterr().err
     assert json.load(open(cfg_path))["total_steps"] == 768
     open(ckpt_path, "wb").write(good_ckpt)
     for text in ("[1, 2]", "3", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
@@ -1719,7 +1720,8 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     open(cfg_path, "w").write(good_cfg)
     log = os.path.join(out, "progress.csv")
     text = open(log).read()
-    open(log, "w").write(text + "\x00garbage\n")
+    head, *rows = text.splitlines(keepends=True)
+    open(log, "w").write(head + "\x00garbage\n" + "".join(rows))        # at the end, it would be a cut line
     with pytest.raises(SystemExit, match="progress.csv is damaged"):
         geppo.main(["--report", out])
     os.remove(log)
@@ -1846,6 +1848,14 @@ def test_report_summarises_a_run(tmp_path, capsys):
         f.write(header)
     with pytest.raises(SystemExit, match="has no updates yet"):
         geppo.main(["--report", out])
+    rows_text = open(os.path.join(run(tmp_path, "rep2", "--total-steps", "1024"), "progress.csv")).read()
+    log = os.path.join(tmp_path, "rep2", "progress.csv")
+    open(log, "w").write(rows_text + "1280,4,3")                # a crash cut the last line: the rest is reported
+    assert geppo.main(["--report", str(tmp_path / "rep2")])[0].startswith("Hopper-v4 geppo seed 3: 1,024 of 1,024 "
+                                                                         "steps, 3 updates, ")
+    open(log, "w").write(rows_text.replace("lr_actor", "lr", 1))
+    with pytest.raises(SystemExit, match="has no column lr_actor: it is not a log geppo.py wrote"):
+        geppo.main(["--report", str(tmp_path / "rep2")])
 
 
 # ----------------------------------------------------------------------------
