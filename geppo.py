@@ -509,7 +509,8 @@ def read_config(parser, run_dir):
         wrong = [k for k, kind in kinds.items() if not isinstance(c[k], kind)]
         problem = f"'{wrong[0]}' is {c[wrong[0]]!r}" if wrong else None
     if not problem and (c["algo"] not in ALGOS or c["dtype"] not in ("float32", "float64") or c["M"] != len(c["nu"])
-                        or not all(isinstance(x, (int, float)) and x > 0 for x in c["nu"])):
+                        or not all(isinstance(x, (int, float)) and x > 0 for x in c["nu"])
+                        or abs(sum(c["nu"]) - 1) > 1e-9):          # a distribution over the policies' ages
         problem = "its algo, dtype, nu or M is not one geppo.py writes"
     if problem:
         parser.error(f"{path}: {problem}; restore the file as geppo.py wrote it, or start a new run")
@@ -710,6 +711,8 @@ def evaluate_run(parser, args):
     if args.video:
         if not args.video.lower().endswith(".gif"):
             parser.error(f"--video {args.video}: the video is a GIF, give a file name ending in .gif")
+        if not os.path.isdir(os.path.dirname(args.video) or "."):
+            parser.error(f"--video {args.video}: no directory {os.path.dirname(args.video)} to write it in")
         try:
             import imageio.v3 as iio
         except ImportError:

@@ -193,8 +193,12 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     except (gym.error.UnregisteredEnv, gym.error.DeprecatedEnv) as e:      # the id; its module, if any, was imported
         module, _, name = env_id.rpartition(":")
         prefix = f"{module}:" if module else ""          # the module is needed again in a new process
-        close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.5)
-        hint = f" Did you mean {', '.join(prefix + c for c in close)}?" if close else f" ({e})"
+        ids = [k for k, spec in gym.registry.items()     # a module's own ids: those whose entry point it holds
+               if not module or str(spec.entry_point).split(":")[0].split(".")[0] == module.split(".")[0]]
+        close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)
+        hint = (f" Did you mean {', '.join(prefix + c for c in close)}?" if close else
+                f" The module {module} was imported, but registers no env of that name: give the id it passes to "
+                "gym.register" if module else f" ({e})")
         raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
     except Exception as e:  # a missing simulator, a bad install, a keyword the env does not take: say which env and why
         where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
@@ -226,7 +230,10 @@ def check_renders(env, env_id, command):
         frame = f"{type(e).__name__}: {e}"
     if not isinstance(frame, np.ndarray):
         gl = os.environ.get("MUJOCO_GL")
-        advice = (f"MUJOCO_GL={gl} does not work here, try egl or osmesa; when neither works, no OpenGL renderer "
+        advice = ("install what it names" if "not installed" in frame else
+                  "its render() must return an RGB image in render_mode 'rgb_array'"
+                  if "mujoco" not in type(env.unwrapped).__module__ and "GL" not in frame else
+                  f"MUJOCO_GL={gl} does not work here, try egl or osmesa; when neither works, no OpenGL renderer "
                   "is installed (e.g. libegl1 or libosmesa6)" if gl else
                   f"without a display set MUJOCO_GL=egl (or osmesa): MUJOCO_GL=egl {command}")
         raise SystemExit(f"error: could not render {env_id} ({frame}); {advice}")

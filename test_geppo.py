@@ -652,8 +652,9 @@ def test_weights_pruning_keeps_a_weight_at_the_threshold(monkeypatch):
     (lambda: weights.optimal_weights(2, prune=-0.1), r"prune must be in \[0, 1\)"),
     (lambda: weights.optimal_weights(2, prune=0.5), r"prune=0.5 removes every weight"),
     (lambda: weights.optimal_weights(2, objective="kl"), r"objective must be 'ess'"),
-    (lambda: weights.clip_epsilon(0.0, [1.0]), r"eps_ppo must be > 0"),
-    (lambda: weights.clip_epsilon(-0.2, [1.0]), r"eps_ppo must be > 0"),
+    (lambda: weights.clip_epsilon(0.0, [1.0]), r"eps_ppo must be positive and finite"),
+    (lambda: weights.clip_epsilon(-0.2, [1.0]), r"eps_ppo must be positive and finite"),
+    (lambda: weights.clip_epsilon(math.inf, [1.0]), r"eps_ppo must be positive and finite"),
     (lambda: weights.effective_sample_size([0.5, 0.6]), r"sum nu_i = 1"),
     (lambda: weights.tv_change_factor([1.0], 0), r"B must be an integer >= 1"),
     (lambda: weights.uniform_weights(0), r"M must be an integer >= 1"),
@@ -1673,6 +1674,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     good_cfg, good_ckpt = open(cfg_path).read(), open(ckpt_path, "rb").read()
     edits = [({"gamma": 5.0}, "gamma must lie in (0, 1], got 5.0"), ({"n": "256"}, "n must be positive, got '256'"),
              ({"hidden_pi": [64, 0]}, "hidden_pi sizes must be positive"), ({"nu": [0.5]}, "nu or M"),
+             ({"nu": [5.0, 5.0, 5.0, 5.0]}, "nu or M"),
              ({"algo": 3}, "'algo' is 3"), ({"eps": None}, "'eps' is None"), (None, "it has no 'lam'")]
     for edit, message in edits:
         cfg = json.loads(good_cfg)
@@ -1955,6 +1957,17 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
         geppo.evaluate(geppo.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
 
 
+def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, capsys):
+    """module:EnvId where the module imports but registers no EnvId: the ids it does
+    register are suggested, never Gymnasium's own under the module's name."""
+    module = count_env.split(":")[0]
+    for env_id, message in ((f"{module}:CountEnvv-v0", f"Did you mean {count_env}?"),
+                            (f"{module}:Nothing-v0", f"The module {module} was imported, but registers no env of "
+                                                     "that name")):
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            geppo.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
+
+
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
     """--env module:EnvId imports the module that registers EnvId; --env-kwargs reach
     gym.make; config.json records both and --evaluate and --report use them again."""
@@ -2139,6 +2152,7 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
     json.dump(cfg, open(cfg_path, "w"))
     cases = [(None, ["--evaluate", out, "--video", gif], "without a display set MUJOCO_GL=egl"),
              ("osmesa", ["--evaluate", out, "--video", gif], "MUJOCO_GL=osmesa does not work here, try egl"),
+             (None, ["--evaluate", out, "--video", str(tmp_path / "no" / "a.gif")], f"no directory {tmp_path / 'no'}"),
              (None, ["--evaluate", out, "--video", str(tmp_path / "agent.mp4")], "ending in .gif"),
              (None, SMOKE + ["--video", gif], "give it with --evaluate")]
     for gl, argv, message in cases:
@@ -2148,6 +2162,18 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
         with pytest.raises(SystemExit) as e:
             geppo.main(argv)
         assert message in str(e.value.code) + capsys.readouterr().err, argv
+
+
+def test_a_renderer_that_needs_a_package_says_install_it():
+    """Classic control draws with pygame: without it, the advice is to install it, not MUJOCO_GL."""
+    try:
+        import pygame  # noqa: F401
+        pytest.skip("pygame is installed here, so Pendulum renders")
+    except ImportError:
+        pass
+    env = geppo.make_env("Pendulum-v1", render_mode="rgb_array")
+    with pytest.raises(SystemExit, match="could not render Pendulum-v1 .*pygame.*; install what it names$"):
+        runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
 
 
 def test_video_of_a_mujoco_agent(tmp_path):

@@ -10,6 +10,7 @@ this module solves with scipy.optimize (SLSQP), verifying the result.
     python weights.py --B 2      # the numbers behind Figure 3 and Table 2
 """
 import argparse
+import math
 
 import numpy as np
 
@@ -131,8 +132,8 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
 
 def clip_epsilon(eps_ppo, nu):
     """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], PPO's worst-case penalty per update."""
-    if not eps_ppo > 0:
-        raise ValueError(f"eps_ppo must be > 0 (PPO's clip, paper: 0.2), got {eps_ppo!r}")
+    if not 0 < eps_ppo < math.inf:
+        raise ValueError(f"eps_ppo must be positive and finite (PPO's clip, paper: 0.2), got {eps_ppo!r}")
     return eps_ppo / _mean_age(_check_nu(nu))
 
 
