@@ -4,6 +4,7 @@ V-trace against a literal reading of eqs. (41)-(42), the policy weights against
 Theorems 2-5, whole runs by a fixed seed, and the sweep and plot scripts (which
 never import matplotlib here)."""
 import csv
+import importlib.util
 import inspect
 import itertools
 import json
@@ -2166,11 +2167,8 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
 
 def test_a_renderer_that_needs_a_package_says_install_it():
     """Classic control draws with pygame: without it, the advice is to install it, not MUJOCO_GL."""
-    try:
-        import pygame  # noqa: F401
+    if importlib.util.find_spec("pygame"):
         pytest.skip("pygame is installed here, so Pendulum renders")
-    except ImportError:
-        pass
     env = geppo.make_env("Pendulum-v1", render_mode="rgb_array")
     with pytest.raises(SystemExit, match="could not render Pendulum-v1 .*pygame.*; install what it names$"):
         runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
