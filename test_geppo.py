@@ -1500,11 +1500,13 @@ def files_of(out):
 
 def test_out_never_overwrites_a_directory_with_any_run_file(tmp_path, capsys):
     """--out refuses a directory that holds any of config.json, progress.csv and
-    checkpoint.npz (a shipped result has the first two only), and a file."""
+    checkpoint.npz (a shipped result has the first two only), and a file; config.json
+    alone is a run that stopped before its first checkpoint, which --out replaces
+    (test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on)."""
     out = run(tmp_path, "m", "--total-steps", "768")
     os.remove(os.path.join(out, "checkpoint.npz"))          # as a shipped result, or a deleted corrupt checkpoint
     saved = files_of(out)
-    for keep in (("config.json", "progress.csv"), ("progress.csv",), ("config.json",)):
+    for keep in (("config.json", "progress.csv"), ("progress.csv",)):
         for f in os.listdir(out):
             os.remove(os.path.join(out, f))
         for f in keep:
