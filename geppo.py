@@ -592,9 +592,8 @@ def parse_args(argv=None):
 # Every number a run reads, what it must be (NaN fails every comparison, so it is refused too)
 INTEGERS = {"n": 1, "epochs": 1, "minibatches": 1, "total_steps": 1, "checkpoint_every": 1, "episodes": 1, "B": 1,
             "M_max": 1, "seed": 0, "eval_every": 0}                        # the smallest value allowed
-# (low, high]; a clip eps past 2 cannot bind: the TV distance it bounds by eps/2 is at most 1
-RANGES = {"eps_ppo": (0, 2), "eps": (0, 2), "lr_actor": (0, math.inf), "lr_critic": (0, math.inf),
-          "c_bar": (0, math.inf), "std_mult": (0, math.inf), "gamma": (0, 1), "lam": (0, 1)}
+RANGES = {"eps_ppo": (0, math.inf), "eps": (0, math.inf), "lr_actor": (0, math.inf), "lr_critic": (0, math.inf),
+          "c_bar": (0, math.inf), "std_mult": (0, math.inf), "gamma": (0, 1), "lam": (0, 1)}   # (low, high]
 M_MAX_LIMIT = 100      # the weight programs take about a second at 100 and minutes at 400
 
 
@@ -609,7 +608,7 @@ def check_settings(c):
         if x is None and name == "eps":             # not given: Lemma 4 sets it
             continue
         if not (isinstance(x, (int, float)) and not isinstance(x, bool) and low < x <= high and math.isfinite(x)):
-            return (f"{name} must lie in (0, {high}], got {x!r}" if high < math.inf else
+            return (f"{name} must lie in (0, 1], got {x!r}" if high == 1 else
                     f"{name} must be positive and finite, got {x!r}")
     checks = [("alpha", lambda x: 0 <= x < math.inf, ">= 0 and finite"), ("beta", lambda x: 0 <= x <= 1, "in [0, 1]"),
               ("max_grad_norm", lambda x: x > 0, "positive (inf: no clip)"), ("prune", lambda x: 0 <= x < 1, "in [0, 1)")]

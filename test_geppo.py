@@ -1418,7 +1418,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--n", "0"], "--n must be positive"),
     (["--gamma", "1.5"], "--gamma must lie in (0, 1]"),
     (["--lam", "0"], "--lam must lie in (0, 1]"),
-    (["--eps", "-0.1"], "--eps must lie in (0, 2], got -0.1"), (["--eps-ppo", "1e300"], "--eps-ppo must lie in (0, 2]"),
+    (["--eps", "-0.1"], "--eps must be positive"),
     (["--lr-actor", "0"], "--lr-actor must be positive"),
     (["--n", "16"], "fewer samples than --minibatches"),
     (["--B", "3", "--M-max", "4"], "Theorem 5 needs M_max >= 2B-1 = 5 for B=3; raise M_max"),
@@ -1431,8 +1431,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--hidden", "64", "--hidden-pi", "400", "300"], "--hidden sets both networks"),
     (["--algo", "ppo", "--weights", "uniform-2b-1"], "--weights chooses GePPO's weights"),
     *[([flag, bad], f"{flag} must be positive and finite, got {bad}")
-      for flag in ("--lr-actor", "--lr-critic", "--c-bar", "--std-mult") for bad in ("nan", "inf")],
-    *[([flag, bad], f"{flag} must lie in (0, 2], got {bad}") for flag in ("--eps", "--eps-ppo") for bad in ("nan", "inf")],
+      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar", "--std-mult") for bad in ("nan", "inf")],
     (["--alpha", "nan"], "--alpha must be >= 0 and finite"), (["--alpha", "inf"], "--alpha must be >= 0 and finite"),
     (["--max-grad-norm", "nan"], "--max-grad-norm must be positive (inf: no clip), got nan"),
     (["--beta", "nan"], "--beta must be in [0, 1]"), (["--prune", "nan"], "--prune must be in [0, 1)"),
