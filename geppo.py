@@ -181,6 +181,12 @@ def train(cfg, out, resume=False):
     env.action_space.seed(int(rng.integers(2**31)))
     o, _ = env.reset(seed=int(rng.integers(2**31)))
 
+    def check_shape(x, what):
+        """An observation must have the space's shape: a single entry would broadcast
+        into the buffer unseen."""
+        if np.shape(x) != (obs_dim,):
+            raise ValueError(f"an {what} of shape {np.shape(x)}, where its observation_space has {(obs_dim,)}")
+
     def rollout(n):
         """Collect n steps with the current policy; episodes continue across calls.
         The batch is written into the last n rows of buf (raw inputs, unclipped actions)."""
@@ -197,12 +203,14 @@ def train(cfg, out, resume=False):
                 t_env += time.perf_counter() - t_step
                 ep["ret"] += r
                 ep["G"] = gamma * ep["G"] + r           # forward discounted return, for the reward scale (README)
+                check_shape(o2, "observation")
                 buf["s"][t], buf["a"][t], buf["r"][t] = o, a, r
                 buf["s2"][t], buf["ret"][t], buf["term"][t], buf["done"][t] = o2, ep["G"], term, term or trunc
                 if term or trunc:
                     finished.append(ep["ret"])
                     ep.update(ret=0.0, G=0.0)
                     o2, _ = env.reset()
+                    check_shape(o2, "observation of a reset")
             except Exception as e:           # the env's own error, or a wrong shape or type of what it returned
                 if isinstance(e, MemoryError):
                     raise
@@ -349,7 +357,8 @@ def train(cfg, out, resume=False):
 
             # Diagnostics and the bound audit; log, checkpoint, print
             due = cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every
-            eval_return = evaluate(eval_env, eval_act, cfg.episodes, cfg.seed + 10**6 + update)[0] if due else ""
+            eval_return = evaluate(eval_env, eval_act, cfg.episodes, cfg.seed + 10**6 + update,
+                                   failure=lambda e: env_failure(cfg.env, e, None, ckpt_path, out))[0] if due else ""
             now = time.time()
             row = {"steps": steps, "update": update, "episodes": episodes,
                    "return_mean": np.mean(finished) if finished else "", "eval_return": eval_return,
@@ -383,11 +392,12 @@ def train(cfg, out, resume=False):
 EVAL_CAP = 1000     # steps of an evaluation episode on an env without a time limit (MuJoCo's own is 1000)
 
 
-def evaluate(env, act, episodes, seed, frames=None, frame_every=1):
+def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None):
     """Mean and std of the undiscounted return of act(o) (policy_act's mean action),
     each episode reset with its own seed so evaluations never touch the training stream,
     and how many episodes were cut at EVAL_CAP steps (only on an env without a time limit).
-    With a list `frames`, every frame_every-th image of env.render() is appended to it."""
+    With a list `frames`, every frame_every-th image of env.render() is appended to it.
+    failure(e): the error to raise when the env raises e (default: env_failure's)."""
     returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
     for j in range(episodes):
         o, _ = env.reset(seed=seed + j)
@@ -401,7 +411,8 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1):
             except Exception as e:
                 if isinstance(e, MemoryError):
                     raise
-                raise env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e) from e
+                raise (failure or (lambda e: env_failure(env.spec.id if env.spec else type(env).__name__, e)))(e) \
+                    from e
             done = term or trunc
         returns.append(total)
         capped += not done
@@ -731,7 +742,7 @@ def evaluate_run(parser, args):
         check_renders(env, cfg.env, f"python geppo.py --evaluate {args.evaluate} --video {args.video}")
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
-    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every)
+    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every, lambda e: env_failure(cfg.env, e))
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
           + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))

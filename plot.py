@@ -141,7 +141,9 @@ def load_run(d):
         if rows and None in rows[-1].values():      # a last line cut short by a crash: not yet logged
             rows.pop()
         col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
-        if not (np.isfinite(col["steps"]).all() and (np.diff(col["steps"]) > 0).all() and col["steps"].max(initial=0) < 1e15):
+        steps = col["steps"]
+        if not (np.isfinite(steps).all() and (steps == np.round(steps)).all() and (np.diff(steps) > 0).all()
+                and steps.max(initial=0) < 1e15):
             raise ValueError("progress.csv's steps are not increasing whole numbers")
         minutes = float(rows[-1]["time"]) / 60 if rows else np.nan
         curve, tv = binned_curve(col["steps"], col["return_mean"]), binned_curve(col["steps"], col["tv"])

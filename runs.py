@@ -171,11 +171,18 @@ def env_failure(env_id, e, step=None, ckpt_path=None, out=None):
 
 def died_before_checkpoint(out):
     """True when out holds what a run that stopped before its first checkpoint leaves:
-    config.json, perhaps a progress.csv of its header alone, no checkpoint. Nothing of
-    it can be resumed, so starting there afresh loses nothing."""
+    a config.json geppo.py wrote for this directory and never resumed, perhaps a
+    progress.csv of its header alone, no checkpoint. Nothing of it can be resumed,
+    so starting there afresh loses nothing; anything else in doubt is False."""
     log = os.path.join(out, "progress.csv")
-    return (os.path.exists(os.path.join(out, "config.json")) and not os.path.exists(os.path.join(out, "checkpoint.npz"))
-            and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
+    try:
+        cfg = json.load(open(os.path.join(out, "config.json")))
+        ours = (isinstance(cfg, dict) and {"env", "algo", "nu", "command"} <= set(cfg) and "resumes" not in cfg
+                and os.path.realpath(str(cfg.get("out"))) == os.path.realpath(out))
+        return (ours and not os.path.exists(os.path.join(out, "checkpoint.npz"))
+                and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
+    except (OSError, ValueError):
+        return False
 
 
 def make_env(env_id, env_kwargs=None, render_mode=None):
@@ -193,8 +200,9 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     except (gym.error.UnregisteredEnv, gym.error.DeprecatedEnv) as e:      # the id; its module, if any, was imported
         module, _, name = env_id.rpartition(":")
         prefix = f"{module}:" if module else ""          # the module is needed again in a new process
+        home = lambda spec: getattr(spec.entry_point, "__module__", None) or str(spec.entry_point).split(":")[0]
         ids = [k for k, spec in gym.registry.items()     # a module's own ids: those whose entry point it holds
-               if not module or str(spec.entry_point).split(":")[0].split(".")[0] == module.split(".")[0]]
+               if not module or home(spec).split(".")[0] == module.split(".")[0]]
         close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)
         hint = (f" Did you mean {', '.join(prefix + c for c in close)}?" if close else
                 f" The module {module} was imported, but registers no env of that name: give the id it passes to "
@@ -229,7 +237,7 @@ def check_renders(env, env_id, command):
     except Exception as e:
         frame = f"{type(e).__name__}: {e}"
     if not isinstance(frame, np.ndarray):
-        gl = os.environ.get("MUJOCO_GL")
+        gl, frame = os.environ.get("MUJOCO_GL"), f"render() gave {frame!r}" if not isinstance(frame, str) else frame
         advice = ("install what it names" if "not installed" in frame else
                   "its render() must return an RGB image in render_mode 'rgb_array'"
                   if "mujoco" not in type(env.unwrapped).__module__ and "GL" not in frame else

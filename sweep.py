@@ -28,6 +28,7 @@ resubmit the same array to continue.) With Ray, wrap subprocess.run of each
 import argparse
 import glob
 import json
+import math
 import os
 import signal
 import subprocess
@@ -104,33 +105,41 @@ def run_dir(root, run):
     return os.path.join(root, run_name(*run))
 
 
-def run_settings(p, env, algo, extra):
-    """geppo.py's settings (config.json's keys) for the runs of (env, algo) with the flags
-    after --, checked as geppo.py checks them, flags and env, so that a setting no run
-    could start with stops the sweep before any run starts."""
+def run_settings(p, env, algo, extra, made):
+    """geppo.py's settings for the runs of (env, algo) with the flags after --, as
+    {flag's key: value} (config.json's keys), checked as geppo.py checks them, flags and
+    env (made: the envs made so far), so that a setting no run could start with stops
+    the sweep before any run starts."""
     parser, args = parse_args(["--env", env, "--algo", algo, *extra])
+    flags = [k for k in vars(args) if k not in (*NOT_SETTINGS, "total_steps", "resume", "evaluate", "report", "hidden",
+                                                "video")]
     parser.error = lambda message: p.error(f"the runs of {env} {algo}: {message}")
     settings = vars(configure(parser, args))
-    try:
-        make_env(env, settings["env_kwargs"]).close()
-    except SystemExit as e:
-        p.error(f"the runs of {env} {algo}: {str(e.code).removeprefix('error: ')}")
-    return settings
+    if (env, json.dumps(settings["env_kwargs"])) not in made:
+        try:
+            make_env(env, settings["env_kwargs"]).close()
+        except SystemExit as e:
+            p.error(f"the runs of {env} {algo}: {str(e.code).removeprefix('error: ')}")
+        made.add((env, json.dumps(settings["env_kwargs"])))
+    return {k: settings[k] for k in flags}
 
 
 def other_setting(out, settings):
-    """The first setting (run_settings) that the run in out was not started with, as
-    (flag, its value there, the value now), or None; bookkeeping and --total-steps (a
-    resume extends it) may differ. Only a run with a checkpoint counts: one without
-    starts afresh with the settings given."""
-    if not os.path.exists(os.path.join(out, "checkpoint.npz")):
+    """The first flag's setting (run_settings) that the run in out was not started with,
+    as (flag, its value there, the value now), or None; floats are compared to their
+    round-off (an eps that Lemma 4 set from an earlier version's nu). Runs with a
+    checkpoint or a logged update count: one with neither starts afresh anyway."""
+    status = run_status(out)[0]
+    if status == "new":
         return None
     try:
         cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
     except (OSError, ValueError, AttributeError, TypeError):
-        return None               # unreadable: geppo.py --resume names the damage
+        return None               # unreadable or missing: run_status and geppo.py --resume name the damage
+    same = lambda a, b: math.isclose(a, b, rel_tol=1e-9) if all(
+        isinstance(x, float) for x in (a, b)) else a == b
     for k, v in settings.items():
-        if k in cfg and k not in (*NOT_SETTINGS, "total_steps") and cfg[k] != v:
+        if k in cfg and not same(cfg[k], v):
             return "--" + k.replace("_", "-"), cfg[k], v
     return None
 
@@ -158,23 +167,25 @@ def main(argv=None):
     if os.path.exists(args.root) and not os.path.isdir(args.root):
         p.error(f"--root {args.root} is a file; give a directory")
     total = parse_args(extra)[1].total_steps       # None unless given: a resume keeps its own
-    settings = {(e, a): run_settings(p, e, a, extra) for e in dict.fromkeys(args.envs) for a in dict.fromkeys(args.algos)}
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
-    # a root holds one setting: a resume would keep the old one beside new runs, so every
-    # run of (env, algo) under the root, queued or not, must have the settings this sweep gives
-    for (env, algo), setting in settings.items():
+    if args.index is not None:
+        if not 0 <= args.index < len(queue):
+            p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")
+        queue = [queue[args.index]]          # a job array's task checks its own run only
+    elif args.dry_run:
+        print(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
+    # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
+    # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
+    # must have the settings this sweep gives
+    made = set()
+    for env, algo in dict.fromkeys(run[:2] for _, run in queue):
+        setting = run_settings(p, env, algo, extra, made)
         for out in sorted(glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*")))):
             other = other_setting(out, setting)
             if other:
                 p.error(f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
                         "sweep the new setting under another --root, or give the flags the root's runs were "
                         "started with")
-    if args.index is not None:
-        if not 0 <= args.index < len(queue):
-            p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")
-        queue = [queue[args.index]]
-    elif args.dry_run:
-        print(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
     stops = [0]                   # Ctrl-C / SIGTERM count; the loop forwards each as one SIGINT
     for sig in (signal.SIGINT, signal.SIGTERM) if not args.dry_run else ():
         signal.signal(sig, lambda *_: stops.__setitem__(0, stops[0] + 1))

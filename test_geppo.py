@@ -1464,6 +1464,10 @@ def test_a_resume_says_which_rows_it_drops_and_refuses_another_runs_log(tmp_path
     with pytest.raises(SystemExit, match=r"progress.csv and the checkpoint are of different runs: at update 3 the log "
                                          r"has (episodes \d+ against \d+, )?tv 0.0\d+ against 0.0\d+ in the checkpoint"):
         geppo.main(["--resume", out, "--total-steps", "1536"])
+    shutil.copy(os.path.join(run(tmp_path, "o2", "--total-steps", "2048", "--n", "512"), "progress.csv"),
+                os.path.join(out, "progress.csv"))                           # another n: other steps at update 3
+    with pytest.raises(SystemExit, match=r"at update 3 the log has steps 2048 against 1024, "):
+        geppo.main(["--resume", out, "--total-steps", "1536"])
 
 
 def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch):
@@ -1880,7 +1884,7 @@ class CountEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None,
-                 fail_at=None, bad_obs_at=None):
+                 fail_at=None, bad_obs_at=None, fail_seed=None):
         box = lambda shape, dtype=np.float32: gym.spaces.Box(-5.0, 5.0, shape, dtype)
         image = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
         self.observation_space = {"box": box((3,)), "box2d": box((4, 4)), "image": image,
@@ -1890,19 +1894,20 @@ class CountEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": fps}
         self.length, self.render_error, self.render_mode, self.t = length, render_error, render_mode, 0
         self.fail_at, self.bad_obs_at, self.steps = fail_at, bad_obs_at, 0     # counted over all episodes
+        self.fail_seed = self.doomed = fail_seed                                # fail after reset(seed=fail_seed)
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
         self.observation_space.seed(int(self.np_random.integers(2**31)))
-        self.t = 0
+        self.t, self.doomed = 0, seed is not None and seed == self.fail_seed
         return self.observation_space.sample(), {}
 
     def step(self, action):
         self.t, self.steps = self.t + 1, self.steps + 1
-        if self.steps == self.fail_at:
+        if self.steps == self.fail_at or self.doomed:
             raise RuntimeError("the simulation diverged")
         o = self.observation_space.sample()
-        return (o[:2] if self.steps == self.bad_obs_at else o), 1.0, False, self.t >= self.length, {}
+        return (o[:1] if self.steps == self.bad_obs_at else o), 1.0, False, self.t >= self.length, {}
 
     def render(self):
         if self.render_error:
@@ -1936,7 +1941,8 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
     checkpoint, it leaves config.json alone, and the same command then starts afresh."""
     argv = ["--env", count_env, "--total-steps", "1536", "--checkpoint-every", "256"]
     for kwargs, cause in (('{"fail_at": 600}', "at environment step 600: RuntimeError: the simulation diverged"),
-                          ('{"bad_obs_at": 700}', "at environment step 700: ValueError: could not broadcast")):
+                          ('{"bad_obs_at": 700}', "at environment step 700: ValueError: an observation of shape (1,), "
+                                                  "where its observation_space has (3,)")):
         out = str(tmp_path / kwargs[2:6])
         with pytest.raises(SystemExit) as e:
             geppo.main(SMOKE + argv + ["--env-kwargs", kwargs, "--out", out])
@@ -1958,6 +1964,11 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
     assert load(out)["steps"] == 1536
     with pytest.raises(SystemExit, match="in an evaluation episode: RuntimeError: the simulation diverged"):
         geppo.evaluate(geppo.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
+    with pytest.raises(SystemExit) as e:                 # an evaluation in training: the run's checkpoint to go on from
+        geppo.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
+                            "--total-steps", "1536", "--checkpoint-every", "256", "--out", str(tmp_path / "ev")])
+    assert f"error: {count_env} failed in an evaluation episode: RuntimeError" in str(e.value.code)
+    assert f"then continue with python geppo.py --resume {tmp_path / 'ev'}" in str(e.value.code)
 
 
 def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, capsys):
@@ -2173,6 +2184,14 @@ def test_a_renderer_that_needs_a_package_says_install_it():
         pytest.skip("pygame is installed here, so Pendulum renders")
     env = geppo.make_env("Pendulum-v1", render_mode="rgb_array")
     with pytest.raises(SystemExit, match="could not render Pendulum-v1 .*pygame.*; install what it names$"):
+        runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
+
+
+@pytest.mark.filterwarnings("ignore:.*without specifying any render mode")
+def test_a_render_that_gives_no_image_is_named():
+    env = geppo.make_env("Pendulum-v1")                  # no render_mode: render() gives None
+    with pytest.raises(SystemExit, match=r"could not render Pendulum-v1 \(render\(\) gave None\); its render\(\) must "
+                                         r"return an RGB image in render_mode 'rgb_array'"):
         runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
 
 
@@ -2638,7 +2657,7 @@ def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
     text = open(log).read()
     open(log, "w").write(text + "70000,7,0")                   # a last line cut short by a crash: not logged yet
     assert plot.load_run(os.path.dirname(cfg))["steps"] == 60000
-    for steps in ("nan", "1e30", "", "50000"):                 # the last row's steps garbled, or going back
+    for steps in ("nan", "1e30", "", "50000", "60000.5"):      # the last row's steps garbled, or going back
         open(log, "w").write(text + steps + text.splitlines()[-1][text.splitlines()[-1].index(","):] + "\n")
         with pytest.raises(SystemExit, match="progress.csv's steps are not increasing whole numbers"):
             plot.summarise(str(tmp_path))
@@ -2782,6 +2801,14 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
     with pytest.raises(SystemExit):                     # seed 1 with the defaults beside seed 0 with --n 256
         sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", root, "--dry-run"])
     assert f"{done} was started with --n 256, and the flags after -- make it 2048" in capsys.readouterr().err
+    os.rename(os.path.join(done, "checkpoint.npz"), tmp_path / "ckpt.npz")      # its log alone counts too
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", root, "--dry-run"])
+    assert f"{done} was started with --n 256" in capsys.readouterr().err
+    os.rename(tmp_path / "ckpt.npz", os.path.join(done, "checkpoint.npz"))
+    cfg_path = os.path.join(done, "config.json")              # an earlier version's round-off, and a key since gone
+    json.dump({**json.load(open(cfg_path)), "eps": 0.2 * (1 - 1e-15), "nu": [0.9999999999999996], "old": 1},
+              open(cfg_path, "w"))
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", root, "--",
                     "--n", "256", "--minibatches", "4", "--epochs", "1", "--total-steps", "1024")
     assert lines[0].endswith(f"--resume {done} --total-steps 1024") and " new: " in lines[1]
