@@ -1519,6 +1519,14 @@ def test_out_never_overwrites_a_directory_with_any_run_file(tmp_path, capsys):
             geppo.main(SMOKE + ["--out", out, "--total-steps", "4096"])
         assert f"holds {' and '.join(keep)} of another run" in capsys.readouterr().err
         assert files_of(out) == before
+    for foreign in ({"name": "my app's settings"}, {**json.loads(saved["config.json"]), "resumes": [{"steps": 512}]}):
+        for f in os.listdir(out):                            # not a run's, or a resumed run's: its checkpoint existed
+            os.remove(os.path.join(out, f))
+        open(os.path.join(out, "config.json"), "w").write(json.dumps(foreign))
+        with pytest.raises(SystemExit):
+            geppo.main(SMOKE + ["--out", out, "--total-steps", "4096"])
+        assert "holds config.json of another run" in capsys.readouterr().err
+        assert json.load(open(os.path.join(out, "config.json"))) == foreign
     open(tmp_path / "afile", "w").write("x")
     with pytest.raises(SystemExit):
         geppo.main(SMOKE + ["--out", str(tmp_path / "afile")])
