@@ -211,9 +211,9 @@ def train(cfg, out, resume=False):
                     ep.update(ret=0.0, G=0.0)
                     o2, _ = env.reset()
                     check_shape(o2, "observation of a reset")
+            except MemoryError:
+                raise
             except Exception as e:           # the env's own error, or a wrong shape or type of what it returned
-                if isinstance(e, MemoryError):
-                    raise
                 raise env_failure(cfg.env, e, steps + t - (M - 1) * n + 1, ckpt_path, out) from e
             o = o2
         episodes += len(finished)
@@ -399,6 +399,7 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
     With a list `frames`, every frame_every-th image of env.render() is appended to it.
     failure(e): the error to raise when the env raises e (default: env_failure's)."""
     returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
+    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env).__name__, e))
     for j in range(episodes):
         o, _ = env.reset(seed=seed + j)
         total, done, t = 0.0, False, 0
@@ -408,11 +409,10 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
             try:
                 o, r, term, trunc, _ = env.step(act(o))
                 total, t = total + float(r), t + 1
+            except MemoryError:
+                raise
             except Exception as e:
-                if isinstance(e, MemoryError):
-                    raise
-                raise (failure or (lambda e: env_failure(env.spec.id if env.spec else type(env).__name__, e)))(e) \
-                    from e
+                raise failure(e) from e
             done = term or trunc
         returns.append(total)
         capped += not done
