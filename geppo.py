@@ -41,6 +41,7 @@ from runs import (save_checkpoint, load_checkpoint, check_counters, set_rng_stat
                   lock_run_dir, check_memory, run_name, upgrade_config, env_failure, died_before_checkpoint)
 
 ALGOS = ("geppo", "ppo", "ppo-adapt")
+CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 
 
 # ----------------------------------------------------------------------------
@@ -510,8 +511,7 @@ def read_config(parser, run_dir):
     except (OSError, ValueError) as e:
         parser.error(f"{path} is unreadable ({e}); give the directory of a run started by geppo.py")
     upgrade_config(c)
-    cli_only = ("resume", "evaluate", "report", "out", "hidden", "video")
-    needed = [k for k in vars(parser.parse_args([])) if k not in cli_only]
+    needed = [k for k in vars(parser.parse_args([])) if k not in CLI_ONLY]
     missing = [k for k in needed + ["nu", "M", "adaptive_lr"] if k not in c]
     problem = f"it has no '{missing[0]}'" if missing else check_settings(c)
     if not problem:

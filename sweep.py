@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from geppo import ALGOS, parse_args, configure
+from geppo import ALGOS, CLI_ONLY, parse_args, configure
 from runs import try_lock, run_name, upgrade_config, make_env, NOT_SETTINGS
 
 try:
@@ -111,8 +111,7 @@ def run_settings(p, env, algo, extra, made):
     env (made: the envs made so far), so that a setting no run could start with stops
     the sweep before any run starts."""
     parser, args = parse_args(["--env", env, "--algo", algo, *extra])
-    flags = [k for k in vars(args) if k not in (*NOT_SETTINGS, "total_steps", "resume", "evaluate", "report", "hidden",
-                                                "video")]
+    flags = [k for k in vars(args) if k not in (*NOT_SETTINGS, *CLI_ONLY, "total_steps")]
     parser.error = lambda message: p.error(f"the runs of {env} {algo}: {message}")
     settings = vars(configure(parser, args))
     if (env, json.dumps(settings["env_kwargs"])) not in made:
