@@ -6,7 +6,8 @@
 
 Each run lives in ROOT/ENV__ALGO__SEED, its output appended to stdout.txt there.
 Run the same command again to continue: finished runs are skipped, interrupted
-ones resume from their checkpoint, runs that never saved one start afresh.
+ones resume from their checkpoint, runs that died before their first one start
+afresh (geppo.py replaces what they left; any other files are left alone).
 Ctrl-C (or SIGTERM) asks every run to checkpoint and stop; twice: stop at once.
 The queue is seed-major (for seed: for env: for algo), so a sweep cut short stays
 balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
@@ -38,7 +39,7 @@ import time
 import numpy as np
 
 from geppo import ALGOS, CLI_ONLY, parse_args, configure
-from runs import try_lock, run_name, upgrade_config, make_env, NOT_SETTINGS
+from runs import try_lock, run_name, upgrade_config, make_env, died_before_checkpoint, NOT_SETTINGS
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -50,11 +51,13 @@ OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate", "--
 
 
 def run_status(run_dir, total=None):
-    """("done" | "resume" | "new" | "logs" | "damaged", steps): done when the checkpoint
-    leaves no room for another batch of n (steps + n > total_steps); a config.json
-    without a checkpoint or a logged update means the run died before its first
-    checkpoint, so it starts afresh; logged updates without a checkpoint ("logs") and a
-    checkpoint without config.json ("damaged") are left alone."""
+    """("done" | "resume" | "new" | "logs" | "damaged" | "foreign", steps): done when the
+    checkpoint leaves no room for another batch of n (steps + n > total_steps). With no
+    checkpoint, a directory is new when it is empty of a run's files or holds what
+    geppo.py itself replaces (runs.died_before_checkpoint: its own config.json, never
+    resumed, of a run that died before its first checkpoint); logged updates ("logs"), a
+    checkpoint without config.json ("damaged") and any other config.json ("foreign") are
+    left alone, as geppo.py would leave them."""
     cfg_path, ckpt = os.path.join(run_dir, "config.json"), os.path.join(run_dir, "checkpoint.npz")
     log = os.path.join(run_dir, "progress.csv")
     if os.path.exists(log) and not os.path.exists(ckpt) and sum(1 for _ in open(log, "rb")) > 1:
@@ -62,7 +65,8 @@ def run_status(run_dir, total=None):
     if os.path.exists(ckpt) and not os.path.exists(cfg_path):
         return "damaged", 0       # a run's checkpoint, and perhaps its log: never started over
     if not os.path.exists(ckpt):
-        return "new", 0
+        present = os.path.exists(cfg_path) or os.path.exists(log)
+        return ("foreign" if present and not died_before_checkpoint(run_dir) else "new"), 0
     try:
         cfg = json.load(open(cfg_path))
         n, total = int(cfg["n"]), int(total or cfg["total_steps"])
@@ -73,19 +77,14 @@ def run_status(run_dir, total=None):
     return ("done" if steps + n > total else "resume"), steps
 
 
-def clear_dead_run(out):
-    """Remove what a run that died before its first checkpoint left (config.json, a
-    progress.csv of its header alone; geppo.py would replace them too: runs.died_before_checkpoint),
-    under the run directory's own lock (runs.lock_run_dir). False when a geppo.py holds
-    that lock: one started by hand, in its warm-up."""
+def busy(out):
+    """True when a geppo.py holds the run directory's lock (runs.lock_run_dir): one
+    started by hand, perhaps in its warm-up, that the sweep must not start beside."""
     fd = try_lock(out)
     if fd is None:
-        return False
-    for name in ("config.json", "progress.csv"):
-        if os.path.exists(os.path.join(out, name)):
-            os.remove(os.path.join(out, name))
+        return True
     os.close(fd)                  # closing releases it: the child takes it next
-    return True
+    return False
 
 
 def command(run, out, extra, total=None):
@@ -207,14 +206,17 @@ def main(argv=None):
             skip = {"done": f"finished at {steps:,} steps",
                     "logs": "it holds a log but no checkpoint; move it away to run it again",
                     "damaged": "it holds a checkpoint but no config.json; restore config.json, or move the "
-                               "directory away to run it again"}
+                               "directory away to run it again",
+                    "foreign": "it holds a config.json that geppo.py did not leave there for a run of this "
+                               "directory that died before its first checkpoint (written by hand, or for "
+                               "another directory, or resumed); move the directory away to run it again"}
             if status in skip or args.dry_run:
                 print(f"[{i}] skip {out}: {skip[status]}" if status in skip else f"[{i}] {status}: {' '.join(cmd)}",
                       flush=True)
                 results[i] = "skipped"
                 lock and lock.close()
                 continue
-            if status == "new" and not clear_dead_run(out):
+            if status == "new" and busy(out):    # geppo.py replaces what a dead run left itself
                 print(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
                 results[i] = "busy"
                 lock.close()

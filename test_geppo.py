@@ -2706,22 +2706,30 @@ def test_finished_unfinished_new(tmp_path, capsys):
     def run_dir(algo, steps=None, config=True):
         d = tmp_path / f"Pendulum-v1__{algo}__0"
         d.mkdir()
-        if config:
-            (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4096, "epochs": 2, "hidden_pi": [64, 64]}))
+        if config:      # what geppo.py writes, in part
+            (d / "config.json").write_text(json.dumps({"env": "Pendulum-v1", "algo": algo, "nu": [1.0], "out": str(d),
+                                                       "command": "geppo.py", "n": 512, "total_steps": 4096,
+                                                       "epochs": 2, "hidden_pi": [64, 64]}))
         if steps is not None:
             np.savez(d / "checkpoint.npz", steps=steps)
         return str(d)
     done, part, died = run_dir("geppo", 4096), run_dir("ppo", 3584), run_dir("ppo-adapt")
     assert sweep.run_status(done) == ("done", 4096)
     assert sweep.run_status(part) == ("resume", 3584)               # 3584 + 512 <= 4096: room for one more batch
-    assert sweep.run_status(died) == ("new", 0)                     # config.json but no checkpoint: start afresh
+    assert sweep.run_status(died) == ("new", 0)                     # its own config.json, no checkpoint: afresh
     assert sweep.run_status(str(tmp_path / "nothing")) == ("new", 0)
+    cfg = json.loads(open(os.path.join(died, "config.json")).read())
+    for other in ({**cfg, "out": str(tmp_path / "elsewhere")}, {**cfg, "resumes": [1024]},
+                  {k: v for k, v in cfg.items() if k != "command"}):   # another's, resumed, not geppo.py's
+        (tmp_path / "other").mkdir(exist_ok=True)
+        (tmp_path / "other" / "config.json").write_text(json.dumps(other))
+        assert sweep.run_status(str(tmp_path / "other")) == ("foreign", 0)   # geppo.py would refuse it too
     shipped = tmp_path / "shipped"                                 # logged updates, no checkpoint: left alone
     shipped.mkdir()
     (shipped / "progress.csv").write_text("steps,update\n512,1\n")
     assert sweep.run_status(str(shipped)) == ("logs", 0)
-    (shipped / "progress.csv").write_text("steps,update\n")          # only the header: died before its checkpoint
-    assert sweep.run_status(str(shipped)) == ("new", 0)
+    (shipped / "progress.csv").write_text("steps,update\n")          # a header of no run geppo.py would replace
+    assert sweep.run_status(str(shipped)) == ("foreign", 0)
     assert sweep.run_status(done, total=8192) == ("resume", 4096)
     argv = ["--envs", "Pendulum-v1", "--algos", "geppo", "ppo", "ppo-adapt", "--seeds", "0", "--root", str(tmp_path)]
     lines = dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")      # the settings of the runs there
@@ -2741,12 +2749,15 @@ def test_finished_unfinished_new(tmp_path, capsys):
     assert sweep.run_status(part) == ("damaged", 0)
     assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[1] == f"[1] skip {part}: it holds a checkpoint but no config.json; " \
                                         "restore config.json, or move the directory away to run it again"
-    with open(os.path.join(died, "progress.csv"), "w") as f:
-        f.write("steps,update\n")
-    assert sweep.clear_dead_run(died) and os.listdir(died) == []          # what geppo.py would refuse, removed
+    with open(os.path.join(died, "config.json"), "w") as f:
+        f.write('{"n": 512}')                                             # a config.json geppo.py did not write
+    assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[2] == f"[2] skip {died}: it holds a config.json " \
+        "that geppo.py did not leave there for a run of this directory that died before its first checkpoint " \
+        "(written by hand, or for another directory, or resumed); move the directory away to run it again"
     fd = runs.try_lock(done)
-    assert not sweep.clear_dead_run(done) and os.path.exists(os.path.join(done, "config.json"))   # a live run's
+    assert sweep.busy(done) and not sweep.busy(died)                       # a geppo.py holds done's lock
     os.close(fd)
+    assert not sweep.busy(done)
 
 
 def test_tiny_sweep_end_to_end_then_skips(tmp_path):
@@ -2755,7 +2766,9 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
            "--total-steps", "4096", "--n", "512", "--minibatches", "8", "--epochs", "2"]
     died = tmp_path / "InvertedPendulum-v4__ppo__0"              # a run that died before its first checkpoint
     died.mkdir()
-    (died / "config.json").write_text("{}")
+    (died / "config.json").write_text(json.dumps({"env": "InvertedPendulum-v4", "algo": "ppo", "nu": [1.0],
+                                                  "command": "geppo.py", "out": str(died)}))
+    (died / "progress.csv").write_text("steps,update\n")
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "2 finished" in out.stdout
@@ -2764,6 +2777,7 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
         assert sweep.run_status(str(d)) == ("done", 4096)
         assert "logging to" in (d / "stdout.txt").read_text()
         assert plot.load_run(str(d))["finished"]
+    assert "of a run that stopped before its first checkpoint; starting afresh" in (died / "stdout.txt").read_text()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.count("] skip ") == 2 and "2 skipped" in out.stdout, out.stdout
 
@@ -2845,7 +2859,8 @@ def test_a_sweep_leaves_a_directory_that_a_geppo_process_holds(tmp_path, capsys)
     import fcntl
     d = tmp_path / "InvertedPendulum-v4__geppo__0"
     d.mkdir()
-    (d / "config.json").write_text("{}")
+    started = json.dumps({"env": "InvertedPendulum-v4", "algo": "geppo", "nu": [1.0], "command": "geppo.py", "out": str(d)})
+    (d / "config.json").write_text(started)          # what a dead run would leave too: only the lock tells them apart
     fd = os.open(d, os.O_RDONLY)
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     try:
@@ -2853,7 +2868,7 @@ def test_a_sweep_leaves_a_directory_that_a_geppo_process_holds(tmp_path, capsys)
     finally:
         os.close(fd)
     assert "a geppo.py process is writing to it" in capsys.readouterr().out and code == 0
-    assert (d / "config.json").read_text() == "{}"
+    assert (d / "config.json").read_text() == started
 
 
 def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
