@@ -213,7 +213,7 @@ def main(argv=None):
             if status in skip or args.dry_run:
                 print(f"[{i}] skip {out}: {skip[status]}" if status in skip else f"[{i}] {status}: {' '.join(cmd)}",
                       flush=True)
-                results[i] = "skipped"
+                results[i] = "skipped" if status == "done" or args.dry_run else "left"
                 lock and lock.close()
                 continue
             if status == "new" and busy(out):    # geppo.py replaces what a dead run left itself
@@ -253,8 +253,8 @@ def main(argv=None):
     failed = [r for r in results.values() if r.startswith("failed")]
     count = list(results.values()).count
     print(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
-          f"finished, {count('busy')} busy in another sweep, {count('aborted')} aborted, {len(failed)} failed, "
-          f"{len(queue)} not started")
+          f"finished, {count('left')} left alone (their skip lines say why), {count('busy')} busy in another "
+          f"process, {count('aborted')} aborted, {len(failed)} failed, {len(queue)} not started")
     print("".join(f"  {r}\n" for r in failed), end="")
     return 1 if failed else (130 if stops[0] else 0)
 

@@ -2861,13 +2861,18 @@ def test_a_sweep_leaves_a_directory_that_a_geppo_process_holds(tmp_path, capsys)
     d.mkdir()
     started = json.dumps({"env": "InvertedPendulum-v4", "algo": "geppo", "nu": [1.0], "command": "geppo.py", "out": str(d)})
     (d / "config.json").write_text(started)          # what a dead run would leave too: only the lock tells them apart
+    (tmp_path / "InvertedPendulum-v4__ppo__0").mkdir()
+    (tmp_path / "InvertedPendulum-v4__ppo__0" / "config.json").write_text("{}")     # a foreign one, left alone too
     fd = os.open(d, os.O_RDONLY)
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     try:
-        code = sweep.main(["--envs", "InvertedPendulum-v4", "--algos", "geppo", "--seeds", "0", "--root", str(tmp_path)])
+        code = sweep.main(["--envs", "InvertedPendulum-v4", "--algos", "geppo", "ppo", "--seeds", "0", "--root", str(tmp_path)])
     finally:
         os.close(fd)
-    assert "a geppo.py process is writing to it" in capsys.readouterr().out and code == 0
+    out = capsys.readouterr().out
+    assert "a geppo.py process is writing to it" in out and code == 0
+    assert "0 skipped as already finished, 1 left alone (their skip lines say why), 1 busy in another process" in out
+    assert (tmp_path / "InvertedPendulum-v4__ppo__0" / "config.json").read_text() == "{}"
     assert (d / "config.json").read_text() == started
 
 
