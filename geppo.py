@@ -400,7 +400,7 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
     With a list `frames`, every frame_every-th image of env.render() is appended to it.
     failure(e): the error to raise when the env raises e (default: env_failure's)."""
     returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
-    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env).__name__, e))
+    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e))
     for j in range(episodes):
         o, _ = env.reset(seed=seed + j)
         total, done, t = 0.0, False, 0

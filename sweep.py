@@ -113,12 +113,13 @@ def run_settings(p, env, algo, extra, made):
     flags = [k for k in vars(args) if k not in (*NOT_SETTINGS, *CLI_ONLY, "total_steps")]
     parser.error = lambda message: p.error(f"the runs of {env} {algo}: {message}")
     settings = vars(configure(parser, args))
-    if (env, json.dumps(settings["env_kwargs"])) not in made:
+    key = (env, json.dumps(settings["env_kwargs"]))
+    if key not in made:
         try:
             make_env(env, settings["env_kwargs"]).close()
         except SystemExit as e:
             p.error(f"the runs of {env} {algo}: {str(e.code).removeprefix('error: ')}")
-        made.add((env, json.dumps(settings["env_kwargs"])))
+        made.add(key)
     return {k: settings[k] for k in flags}
 
 

@@ -1972,6 +1972,10 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
     assert load(out)["steps"] == 1536
     with pytest.raises(SystemExit, match="in an evaluation episode: RuntimeError: the simulation diverged"):
         geppo.evaluate(geppo.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
+    inner = geppo.make_env(count_env, {"fail_at": 5}).unwrapped
+    inner.spec = None                                     # an env made without gym.make: named by its own class
+    with pytest.raises(SystemExit, match="^error: CountEnv failed in an evaluation episode"):
+        geppo.evaluate(gym.wrappers.TimeLimit(inner, 10), lambda o: np.zeros(2), 1, 0)
     with pytest.raises(SystemExit) as e:                 # an evaluation in training: the run's checkpoint to go on from
         geppo.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
                             "--total-steps", "1536", "--checkpoint-every", "256", "--out", str(tmp_path / "ev")])
