@@ -37,7 +37,8 @@ import vtrace
 import weights
 from runs import (save_checkpoint, load_checkpoint, check_counters, set_rng_state, check_finite, check_env_output, make_env, check_renders,
                   dict_layout, env_state_saveable, time_limit, get_env_state, set_env_state, columns, open_log,
-                  print_progress, report, record_inexact_resume, write_config, package_versions, RUN_FILES,
+                  print_progress, report, record_inexact_resume, write_config, package_versions, blas_kernels, code_version, command_line,
+                  RUN_FILES,
                   lock_run_dir, check_memory, run_name, upgrade_config, env_failure, died_before_checkpoint)
 
 ALGOS = ("geppo", "ppo", "ppo-adapt")
@@ -272,7 +273,8 @@ def train(cfg, out, resume=False):
         check_counters(st, ckpt_path, n, M)
         restore_state(st)
         if steps + n <= cfg.total_steps:       # it goes on: from which step, under which packages
-            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": steps, "versions": package_versions()}]
+            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": steps, "versions": package_versions(),
+                                                            "blas": blas_kernels(), "code": code_version()}]
             if not env_state_saveable(env):
                 record_inexact_resume(cfg, steps)
     start_update = update
@@ -831,7 +833,8 @@ def main(argv=None):
             parser.error(f"--out {out} holds {' and '.join(present)} of another run; choose another --out, "
                          "or move those files away first")
         config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report", "video")}
-        config.update(out=out, versions=package_versions(), command=" ".join(sys.argv))
+        config.update(out=out, versions=package_versions(), blas=blas_kernels(), code=code_version(),
+                      command=command_line(sys.argv))
         if not cfg.resume_exact:
             config["resume_note"] = (f"the position of {cfg.env} cannot be saved (only that of Gymnasium's MuJoCo and "
                                      "classic-control envs can), so a resume starts a fresh episode and is not "

@@ -469,7 +469,7 @@ def run_name(env_id, algo, seed):
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
-NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "checkpoint_every", "eval_every", "episodes",
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every", "episodes",
                 "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
@@ -495,6 +495,55 @@ def package_versions():
         except PackageNotFoundError:
             out[name] = None
     return out
+
+
+def blas_kernels():
+    """{library: kernel} of each OpenBLAS this process has loaded (numpy's, scipy's):
+    OpenBLAS picks its kernel for the CPU (Haswell, Zen, SkylakeX, ...) and the kernel
+    sets the round-off of every matrix product, so the same seed and package versions
+    give the same run only where the kernel is the same too. {} where it cannot tell
+    (no /proc/self/maps, another BLAS)."""
+    import ctypes
+    try:
+        paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+    except OSError:
+        return {}
+    out = {}
+    for path in sorted(p for p in paths if ".so" in p):
+        for symbol in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
+                       "openblas_get_corename"):
+            try:
+                f = getattr(ctypes.CDLL(path), symbol)
+            except (OSError, AttributeError):
+                continue
+            f.restype = ctypes.c_char_p
+            lib = os.path.basename(os.path.dirname(path)).removesuffix(".libs")    # numpy.libs/...: numpy
+            out[lib] = f().decode()
+            break
+    return out
+
+
+def code_version(here=os.path.dirname(os.path.abspath(__file__))):
+    """{"commit": the git commit of the checkout here (this file's), "modified": its
+    tracked .py files with uncommitted changes}, so that a run's config.json names the
+    code that made it; None for each where there is no git checkout (a copied tree)."""
+    import subprocess
+    git = lambda *a: subprocess.run(["git", "-C", here, *a], capture_output=True, text=True, timeout=30)
+    try:
+        head = git("rev-parse", "HEAD")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", "*.py")
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": None}
+    if head.returncode or changed.returncode:
+        return {"commit": None, "modified": None}
+    return {"commit": head.stdout.strip(), "modified": sorted(line[3:] for line in changed.stdout.splitlines())}
+
+
+def command_line(argv):
+    """The command as a user on another machine would type it: python, then the
+    script's path relative to the working directory, then the flags as given."""
+    import shlex
+    return shlex.join(["python", os.path.relpath(argv[0]) if argv else "geppo.py", *argv[1:]])
 
 
 RUN_FILES = ("config.json", "progress.csv", "checkpoint.npz")

@@ -1239,11 +1239,33 @@ def test_table2_defaults_for_ant_and_humanoid_unless_set():
     assert geppo.configure(p, args).n == 3072            # PPO's N = B n, as the authors size it
 
 
+def test_config_names_the_code_the_blas_kernel_and_a_portable_command(tmp_path, monkeypatch):
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True, text=True)
+    assert runs.code_version(str(tmp_path)) == {"commit": None, "modified": None}     # no checkout: said so
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "notes.txt").write_text("n\n")
+    git("add", "a.py", "notes.txt")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    head = git("rev-parse", "HEAD").stdout.strip()
+    assert runs.code_version(str(tmp_path)) == {"commit": head, "modified": []}
+    (tmp_path / "a.py").write_text("x = 2\n")
+    (tmp_path / "notes.txt").write_text("m\n")          # not code: the run's numbers do not depend on it
+    assert runs.code_version(str(tmp_path)) == {"commit": head, "modified": ["a.py"]}
+    monkeypatch.chdir(tmp_path)
+    assert runs.command_line([str(tmp_path / "geppo.py"), "--out", "my runs/x"]) == "python geppo.py --out 'my runs/x'"
+    if sys.platform.startswith("linux") and any("openblas" in line.lower() for line in open("/proc/self/maps")):
+        kernels = runs.blas_kernels()
+        assert "numpy" in kernels and kernels["numpy"].strip(), kernels   # numpy's wheel ships OpenBLAS
+
+
 @pytest.mark.parametrize("algo", geppo.ALGOS)
 def test_smoke_run_writes_every_file(tmp_path, algo):
     out = run(tmp_path, algo, "--algo", algo, "--total-steps", "1536", "--eval-every", "512", "--episodes", "2")
     cfg = json.load(open(os.path.join(out, "config.json")))
     assert cfg["algo"] == algo and cfg["versions"]["numpy"] == np.__version__
+    assert cfg["blas"] == runs.blas_kernels() and cfg["code"] == runs.code_version()
+    assert cfg["command"].startswith("python ") and os.path.isabs(out) == os.path.isabs(cfg["out"])
     assert cfg["M"] == (4 if algo == "geppo" else 1) and np.isclose(cfg["eps"], 0.1 if algo == "geppo" else 0.2)
     assert cfg["nu"] == ([0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])       # as Table 2 prints it
     rows = read_log(out, drop_time=False)
@@ -1277,7 +1299,8 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     part = run(tmp_path, "part", "--total-steps", "1024", "--env", env)
     geppo.main(["--resume", part, "--total-steps", "2048"])
     cfg = json.load(open(os.path.join(part, "config.json")))
-    assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": runs.package_versions()}]
+    assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": runs.package_versions(),
+                                                                "blas": runs.blas_kernels(), "code": runs.code_version()}]
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
     for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
