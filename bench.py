@@ -196,7 +196,7 @@ def bench_nets(obs_dim, act_dim, rows=128):
 
 
 def bench_minibatch_step(obs_dim, act_dim, rng):
-    """One minibatch step as geppo.train runs it in float32: both losses with their
+    """One minibatch step as geppo.update runs it in float32: both losses with their
     backward passes, on 128 rows (GePPO's 4,096 / 32) and on 8, where the
     arithmetic is 16 times smaller and what remains is NumPy's fixed cost per
     call; then the Adam step over both networks' parameters."""
@@ -240,7 +240,7 @@ def products(sizes, rows):
 
 
 def wide_step(obs_dim, act_dim, hidden_pi, hidden_v, rows_list, rounds, calls):
-    """The minibatch step of geppo.train in float32 (critic loss and backward,
+    """The minibatch step of geppo.update in float32 (critic loss and backward,
     actor loss and backward, the actor's gradient clip, one Adam call over both
     networks) against a bare float32 np.matmul of the same products, in rounds
     that interleave the two, timed in CPU time of this thread (time.thread_time:
@@ -280,7 +280,7 @@ def wide_step(obs_dim, act_dim, hidden_pi, hidden_v, rows_list, rounds, calls):
         nets.value_loss(q, s, v_target, w, gq)
         geppo.policy_loss(p, log_std, s, a, logp_beh, r_k, adv, w, 0.1, g, g_log_std)
 
-    def step(*mb):                                   # geppo.train's inner loop, one minibatch
+    def step(*mb):                                   # geppo.update's inner loop, one minibatch
         losses(*mb)
         nets.clip_grad_norm(grad_theta, 0.5)
         nets.adam_step(params, grad, opt, rates)

@@ -2,8 +2,8 @@
 diagonal Gaussian policy, Adam, and running mean/variance normalisers.
 
 Every network keeps its parameters in one flat vector theta; the layers are
-views into it (`views`). Adam, the global-norm clip, the frozen copy pi_k and
-the checkpoint then each work on a single array, and updating theta in place
+views into it (`views`). Adam, the global-norm clip and the checkpoint then
+each work on a single array, and updating theta in place
 updates every layer. Gradients live in a flat vector of the same layout.
 
 Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
@@ -202,7 +202,8 @@ def value_loss(p, s, target, w, g):
 def adam_init(theta):
     """Adam state: first and second moment estimates, the step count, and room
     for adam_step's intermediate results (so that a step allocates nothing)."""
-    return {"m": np.zeros_like(theta), "v": np.zeros_like(theta), "t": 0, "work": np.empty_like(theta)}
+    return {"m": np.zeros_like(theta), "v": np.zeros_like(theta), "t": 0,
+            "_work": np.empty_like(theta)}          # _: scratch space, not state (a checkpoint leaves it out)
 
 
 def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
@@ -212,9 +213,9 @@ def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
     lr may change between calls (the adaptive learning rate): a number, or one
     rate per consecutive group of parameters as ((size, rate), ...), e.g. the
     policy's and the critic's parts of one vector. Every operation writes into m,
-    v or state["work"], so a step allocates nothing (see the README's Performance)."""
+    v or state["_work"], so a step allocates nothing (see docs/performance.md)."""
     state["t"] += 1
-    m, v, t, work = state["m"], state["v"], state["t"], state["work"]
+    m, v, t, work = state["m"], state["v"], state["t"], state["_work"]
     m *= b1
     m += np.multiply(grad, 1.0 - b1, out=work)
     v *= b2

@@ -8,8 +8,11 @@ import csv
 import difflib
 import io
 import json
+import math
 import os
+import signal
 import sys
+import time
 import zipfile
 
 try:
@@ -55,10 +58,11 @@ def save_checkpoint(path, state):
 
 
 OPTIONAL_KEYS = ("gym_id",)       # keys that checkpoints of earlier versions lack
+RENAMED = {"k": "batches", "buf_r": "buf_rew"}     # keys that checkpoints of earlier versions named so
 
 
 def load_checkpoint(path, like=None, env_id=None):
-    """The arrays of a checkpoint.npz. With `like` (what this run's checkpoint_state
+    """The arrays of a checkpoint.npz. With `like` (what this run's flat_state
     holds), every key must be there with its shape, or the error names the first that is not.
     With env_id (config.json's env), the agent must have been trained on it: another
     version of the same task has the same shapes and would otherwise pass."""
@@ -80,6 +84,11 @@ def load_checkpoint(path, like=None, env_id=None):
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise SystemExit(f"error: the checkpoint {path} is corrupt or unreadable ({type(e).__name__}: {e}); "
                          "delete it and start a new run, or restore a copy")
+    for old, new in RENAMED.items():         # a checkpoint of an earlier version
+        if old in st and new not in st:
+            st[new] = st.pop(old)
+    if "ep" in st and np.shape(st["ep"]) == (2,):
+        st["ep_ret"], st["ep_G"] = st.pop("ep")
     for key, x in (like or {}).items():      # tv_hist holds up to B values, so its length varies
         if key in OPTIONAL_KEYS and key not in st:
             continue
@@ -108,7 +117,7 @@ def set_rng_state(bit_generator, text, key):
 
 def check_counters(st, path, n, M):
     """The checkpoint's counters must be ones a run can have reached."""
-    ok = {"k": 0 <= st["k"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
+    ok = {"batches": 0 <= st["batches"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
           "adam_t": st["adam_t"] >= 0, "episodes": st["episodes"] >= 0, "tv_hist": st["tv_hist"].ndim == 1}
     bad = [key for key, good in ok.items() if not good]
     if bad:
@@ -119,7 +128,8 @@ def check_counters(st, path, n, M):
 # the checkpoint's keys, as a user knows them (check_finite)
 QUANTITIES = {"theta": "policy parameters theta", "phi": "value parameters phi", "adam_m": "Adam's first moments",
               "adam_v": "Adam's second moments", "lr": "policy learning rate", "tv_hist": "TV steps of the last updates",
-              "ep": "return of the episode under way", "o": "observation", "buf_a": "sampled actions",
+              "ep_ret": "return of the episode under way",
+              "ep_G": "discounted return of the episode under way", "o": "observation", "buf_a": "sampled actions",
               "buf_logp": "log-probabilities of the sampled actions", "buf_ret": "discounted returns",
               "obs_mean": "observation mean", "obs_var": "observation variance", "ret_var": "return scale"}
 
@@ -134,28 +144,6 @@ def check_finite(where, ckpt_path, **quantities):
                 "large overflow (lower --lr-actor, --lr-critic or --std-mult, or check the env's rewards and "
                 "observations); " + (f"the last good checkpoint is {ckpt_path}" if ckpt_path else
                                       "no checkpoint was written"))
-
-
-def check_env_output(env_id, steps, buf, n, ckpt_path, o):
-    """Stop before a NaN or infinite observation or reward of the batch just
-    collected reaches the normalisers, the update or a checkpoint, naming the env
-    step that returned it (steps: those taken before the batch; o: the observation
-    the next batch starts from, a reset's after the batch's last step)."""
-    s_next = np.concatenate([buf["s"][-n + 1:], np.asarray(o, float).reshape(1, -1)]) if n > 1 else \
-        np.asarray(o, float).reshape(1, -1)
-    checks = [("observation", buf["s2"][-n:]), ("reward", buf["r"][-n:]),
-              ("observation of the reset after it", s_next)]
-    if steps == 0:
-        checks.insert(0, ("observation of the first reset, before", buf["s"][-n:][:1]))
-    first = [(int(np.argmax(bad)), i) for i, (_, x) in enumerate(checks)
-             for bad in [~np.isfinite(x.reshape(len(x), -1)).all(axis=1)] if bad.any()]
-    if first:                                   # the earliest step, where the trouble began
-        t, i = min(first)
-        name, x = checks[i]
-        raise FloatingPointError(
-            f"{env_id} returned a non-finite {name} at environment step {steps + t + 1:,}: {x[t]}; "
-            "GePPO cannot learn from it (check the env) " +
-            (f"and the last good checkpoint is {ckpt_path}" if ckpt_path else "and no checkpoint was written"))
 
 
 def env_failure(env_id, e, step=None, ckpt_path=None, out=None):
@@ -581,3 +569,316 @@ def check_memory(parser, cfg, obs_dim, act_dim):
     if need > have:
         parser.error(f"a buffer of M n = {cfg.M} x {cfg.n:,} samples needs about {need / 2**30:,.1f} GiB and this "
                      f"machine has {have / 2**30:,.1f} GiB: lower --n or --B")
+
+
+
+# ----------------------------------------------------------------------------
+# The env as the training loop steps it, checked
+# ----------------------------------------------------------------------------
+class CheckedEnv:
+    """An env that the training loop steps like any other, with what it returns
+    checked: an observation of the space's shape (a single entry would broadcast
+    into the buffer unseen), a number as reward, finite values (before they reach
+    the normalisers, the update or a checkpoint). The observation is returned as a
+    float64 copy, so that an env returning one array it keeps changing cannot
+    rewrite what the buffer holds. The env's own errors become messages that name
+    the env, the step and the checkpoint to go on from. It counts the run's
+    environment steps (`steps`; a resume sets it) and sums the seconds spent inside
+    the env (`seconds`, the log's t_env). Everything else is the env's own."""
+
+    def __init__(self, env, env_id, ckpt_path, out):
+        self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
+        self.steps, self.seconds = 0, 0.0
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, **kwargs):
+        step = max(self.steps, 1)
+        o, info = self.call(self.env.reset, step, **kwargs)
+        after = "observation of the reset after it" if self.steps else "observation of the first reset, before"
+        return self.checked(o, "observation of a reset", after, step), info
+
+    def step(self, action):
+        t = time.perf_counter()
+        o, rew, term, trunc, info = self.call(self.env.step, self.steps + 1, action)
+        self.seconds += time.perf_counter() - t
+        self.steps += 1
+        if np.ndim(rew) or not isinstance(np.asarray(rew).item(), (int, float)):
+            raise self.failure(TypeError(f"a reward of type {type(rew).__name__} and shape {np.shape(rew)}"))
+        if not math.isfinite(rew):
+            self.nonfinite("reward", self.steps, rew)
+        return self.checked(o, "observation", "observation", self.steps), rew, term, trunc, info
+
+    def call(self, f, step, *args, **kwargs):
+        try:
+            return f(*args, **kwargs)
+        except MemoryError:
+            raise
+        except Exception as e:           # the env's own error, or the wrong number of values returned
+            raise self.failure(e, step) from e
+
+    def failure(self, e, step=None):
+        return env_failure(self.env_id, e, self.steps if step is None else step, self.ckpt_path, self.out)
+
+    def checked(self, o, what, finite_what, step):
+        if np.shape(o) != self.env.observation_space.shape:
+            raise self.failure(ValueError(f"an {what} of shape {np.shape(o)}, where its observation_space has "
+                                          f"{self.env.observation_space.shape}"), step)
+        try:
+            o = np.array(o, dtype=np.float64)      # exact for float32 and integer observations
+        except (TypeError, ValueError) as e:
+            raise self.failure(e, step) from e
+        if not np.isfinite(o).all():
+            self.nonfinite(finite_what, step, o)
+        return o
+
+    def nonfinite(self, what, step, x):
+        saved = os.path.exists(self.ckpt_path)
+        raise FloatingPointError(
+            f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; GePPO cannot learn "
+            "from it (check the env) " + (f"and the last good checkpoint is {self.ckpt_path}" if saved else
+                                          "and no checkpoint was written"))
+
+    def get_state(self):
+        return get_env_state(self.env)
+
+    def set_state(self, st):
+        set_env_state(self.env, st)
+
+
+# ----------------------------------------------------------------------------
+# The run: checkpoint, log, evaluations, checks and the interrupt, for the loop
+# ----------------------------------------------------------------------------
+class Interrupt:
+    """The first Ctrl-C (or SIGTERM, as a scheduler sends before a time limit)
+    asks the loop to stop after the current update, then it checkpoints and
+    exits (with status 130); a second Ctrl-C stops at once."""
+    requested = stopped_early = False
+    run_dir = None
+
+    @classmethod
+    def handler(cls, signum, frame):
+        cls.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("\ninterrupt: finishing this update, then saving a checkpoint (Ctrl-C again to abort)", flush=True)
+
+
+def flat_state(S):
+    """The checkpoint's arrays of the training state S (a namespace): a dict entry
+    {"m": ...} of "adam" becomes "adam_m" (entries named _x are scratch space, not
+    state), a random Generator its state as JSON, the env its saved position (env_*),
+    a list an array, a number a 0-d array."""
+    out = {}
+
+    def put(name, x):
+        if isinstance(x, dict):
+            for key, v in x.items():
+                if not key.startswith("_"):
+                    put(f"{name}_{key}", v)
+        elif isinstance(x, CheckedEnv):
+            put(name, x.get_state())
+        elif isinstance(x, np.random.Generator):
+            out[name] = json.dumps(x.bit_generator.state)
+        else:
+            out[name] = np.array(x) if isinstance(x, list) else x
+    for key, x in vars(S).items():
+        put(key, x)
+    return out
+
+
+def restore_state(S, st):
+    """flat_state's inverse, from the checkpoint's arrays st: arrays are written in
+    place (the networks' layers and the buffer are views into them), numbers and
+    lists replaced, each as the type it has in S."""
+    def get(holder, key, name, x):
+        if isinstance(x, dict):
+            for k, v in list(x.items()):
+                if not k.startswith("_"):
+                    get(x, k, f"{name}_{k}", v)
+        elif isinstance(x, CheckedEnv):
+            if env_state_saveable(x.env):
+                x.set_state({k: st[f"{name}_{k}"] for k in ("sim", "elapsed", "np_random")})
+        elif isinstance(x, np.random.Generator):
+            set_rng_state(x.bit_generator, st[name], name)
+        elif isinstance(x, np.ndarray):
+            x[...] = st[name]
+        else:
+            value = st[name].tolist() if isinstance(x, list) else type(x)(st[name])
+            holder[key] = value
+    for key, x in vars(S).items():
+        get(vars(S), key, key, x)
+
+
+class Run:
+    """A run directory as the training loop sees it, one line of the loop per
+    concern: restore (a resume), save, log (with the evaluation when one is due
+    and the timings), checkpoint (when one is due), print, going (the stop: the
+    step budget or a Ctrl-C) and finish. `env` is the run's CheckedEnv. Used as
+    `with Run(cfg, out) as run:`, which holds Interrupt's handlers for its length."""
+
+    def __init__(self, cfg, out, resume=False):
+        self.cfg, self.out, self.resume = cfg, out, resume
+        self.ckpt = os.path.join(out, "checkpoint.npz")
+        env = make_env(cfg.env, cfg.env_kwargs)
+        self.env = CheckedEnv(env, cfg.env, self.ckpt, out)
+        self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
+                      **dict_layout(env)}
+        self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
+
+    def __enter__(self):
+        Interrupt.requested, Interrupt.run_dir = False, self.out
+        self.handlers = {sig: signal.signal(sig, Interrupt.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        if self.logf and not self.logf.closed:
+            os.fsync(self.logf.fileno())
+            self.logf.close()
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+    def restore(self, S):
+        """On a resume, S as the checkpoint left it, and the resume recorded in cfg."""
+        if not self.resume:
+            return
+        cfg = self.cfg
+        st = load_checkpoint(self.ckpt, like={**flat_state(S), "wall": 0.0, "gym_id": cfg.env}, env_id=cfg.env)
+        check_counters(st, self.ckpt, cfg.n, cfg.M)
+        restore_state(S, st)
+        self.wall0, self.env.steps = float(st["wall"]), S.steps
+        if not env_state_saveable(self.env.env):
+            # The env's position was not saved (config.json says so): go on from a fresh
+            # episode. The cut one is not counted as finished, and V-trace must not run
+            # across the cut, so its last step ends the piece as a time limit would
+            # (bootstrapping from the true next observation stored with it).
+            S.o, _ = self.env.reset(seed=int(S.rng.integers(2**31)))
+            S.ep.update(ret=0.0, G=0.0)
+            S.buf["done"][-1] = True
+        if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
+            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
+                                                            "blas": blas_kernels(), "code": code_version()}]
+            if not env_state_saveable(self.env.env):
+                record_inexact_resume(cfg, S.steps)
+
+    def save(self, S):
+        """checkpoint.npz of S, never one that a resume could not continue from."""
+        if self.logf and not self.logf.closed:    # the log on disk first: a power cut never leaves a checkpoint ahead of it
+            os.fsync(self.logf.fileno())
+        st = {**flat_state(S), "wall": self.wall0 + time.time() - self.t0, "gym_id": self.cfg.env}
+        check_finite(f"step {S.steps}: the checkpoint", self.ckpt if S.steps > self.cfg.n or self.resume else None,
+                     **{key: x for key, x in st.items() if np.asarray(x).dtype.kind == "f"})
+        save_checkpoint(self.ckpt, {**st, **self.agent})       # the action bounds may be infinite
+        self.last_ckpt = S.steps
+
+    def open_log(self, S, act):
+        """progress.csv, going on from S's update; act: the policy the evaluations run."""
+        cfg = self.cfg
+        self.act, self.start_update, self.last_ckpt, self.last_print = act, S.update, S.steps, 0.0
+        self.eval_env = make_env(cfg.env, cfg.env_kwargs) if cfg.eval_every else None
+        self.logf, self.write = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
+                                         {"steps": S.steps, "episodes": S.episodes,
+                                          "tv": S.tv_hist[-1] if S.tv_hist else ""})
+        if self.resume:
+            write_config(self.out, vars(cfg))    # once the log is known good: a new --total-steps, the resume's record
+
+    def going(self, S):
+        """Whether another batch of n fits the step budget and no Ctrl-C came; starts its clock."""
+        self.t_iter, self.env.seconds = time.time(), 0.0
+        return S.steps + self.cfg.n <= self.cfg.total_steps and not Interrupt.requested
+
+    def lap(self):
+        """The rollout is done: the rest of the iteration is the update's time."""
+        self.t_rollout = time.time() - self.t_iter
+
+    def check_finite(self, where, **quantities):
+        check_finite(where, self.ckpt, **quantities)
+
+    def log(self, row):
+        """One row of progress.csv: row, the evaluation when a multiple of eval_every was
+        crossed, and the timings."""
+        from agent import evaluate
+        cfg, steps, n = self.cfg, row["steps"], self.cfg.n
+        t_update = time.time() - self.t_iter - self.t_rollout
+        due = cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every
+        row["eval_return"] = evaluate(self.eval_env, self.act, cfg.episodes, cfg.seed + 10**6 + row["update"],
+                                      failure=lambda e: env_failure(cfg.env, e, None, self.ckpt, self.out)
+                                      )[0] if due else ""
+        now = time.time()
+        row.update(sps=n / (now - self.t_iter), time=self.wall0 + now - self.t0, t_env=self.env.seconds,
+                   t_policy=self.t_rollout - self.env.seconds, t_update=t_update)
+        self.write(row)
+
+    def checkpoint(self, S):
+        if S.steps - self.last_ckpt >= self.cfg.checkpoint_every:
+            self.save(S)
+
+    def print(self, row, finished):
+        now = time.time()
+        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps:
+            self.last_print = print_progress(row, finished, self.cfg, now)
+
+    def finish(self, S):
+        """The last checkpoint, and what the console should know of how the run ended."""
+        os.fsync(self.logf.fileno())
+        self.logf.close()
+        self.save(S)
+        Interrupt.stopped_early = S.steps + self.cfg.n <= self.cfg.total_steps   # False: the signal came in the last update
+        if Interrupt.stopped_early:
+            print(f"stopped at step {S.steps:,}; continue with: python geppo.py --resume {self.out}")
+        elif self.resume and S.update == self.start_update:
+            print(f"{self.out} has finished: {S.steps:,} of {self.cfg.total_steps:,} steps; raise --total-steps to go on")
+
+
+def new_run_dir(parser, cfg, argv):
+    """The directory of a new run, checked, locked and holding its config.json: cfg.out,
+    or runs/ENV__ALGO__SEED__TIME. The env is made and stepped once first, so that an
+    unknown env or one that cannot step fails before anything is written. Returns the
+    directory and its lock (a descriptor: closing it releases the directory).
+    parser.error(message) reports a problem (and does not return)."""
+    env = make_env(cfg.env, cfg.env_kwargs)
+    try:
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+    except Exception as e:
+        parser.error(f"{cfg.env} fails on its first step: {type(e).__name__}: {e}")
+    check_memory(parser, cfg, env.observation_space.shape[0], env.action_space.shape[0])
+    cfg.resume_exact = env_state_saveable(env)
+    env.close()
+    out = cfg.out or os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    if os.path.exists(out) and not os.path.isdir(out):
+        parser.error(f"--out {out} is a file; give a directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        parser.error(f"cannot create --out {out}: {e.strerror}")
+    lock = lock_run_dir(parser, out)
+    try:
+        present = [f for f in RUN_FILES if os.path.exists(os.path.join(out, f))]
+        if died_before_checkpoint(out):          # its config.json alone: nothing to lose, so the same command retries
+            print(f"note: {out} held {' and '.join(present)} of a run that stopped before its first checkpoint; "
+                  "starting afresh")
+            for f in present:
+                os.remove(os.path.join(out, f))
+            present = []
+        if "checkpoint.npz" in present:
+            parser.error(f"--out {out} holds a run already: continue it with --resume {out}, or choose another --out")
+        if present:      # a finished run's logs, or a run whose checkpoint is gone: never overwritten
+            parser.error(f"--out {out} holds {' and '.join(present)} of another run; choose another --out, "
+                         "or move those files away first")
+        config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report", "video")}
+        config.update(out=out, versions=package_versions(), blas=blas_kernels(), code=code_version(),
+                      command=command_line(argv))
+        if not cfg.resume_exact:
+            config["resume_note"] = (f"the position of {cfg.env} cannot be saved (only that of Gymnasium's MuJoCo and "
+                                     "classic-control envs can), so a resume starts a fresh episode and is not "
+                                     "bit-for-bit the uninterrupted run; the episode it cuts is not counted as "
+                                     "finished; inexact_resumes lists the steps of such resumes")
+            print(f"note: {config['resume_note']}")
+        write_config(out, config)
+    except BaseException:
+        os.close(lock)
+        raise
+    print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}, eps {cfg.eps:.4g}; "
+          f"logging to {out}")
+    return out, lock

@@ -38,7 +38,8 @@ import time
 
 import numpy as np
 
-from geppo import ALGOS, CLI_ONLY, parse_args, configure
+from geppo import ALGOS
+from cli import CLI_ONLY, parse_args, configure
 from runs import try_lock, run_name, upgrade_config, make_env, died_before_checkpoint, NOT_SETTINGS
 
 try:

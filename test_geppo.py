@@ -24,6 +24,8 @@ import numpy as np
 import pytest
 import scipy.optimize
 
+import agent
+import cli
 import geppo
 import nets
 import plot
@@ -935,8 +937,8 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
     def make_env(env_id, *args, **kwargs):
         envs.append(StepLog(gym.wrappers.TimeLimit(PushedPoint(), max_episode_steps=20)))
         return envs[-1]
-    monkeypatch.setattr(geppo, "make_env", make_env)
-    saved = record(monkeypatch, geppo, "save_checkpoint")
+    monkeypatch.setattr(runs, "make_env", make_env)
+    saved = record(monkeypatch, runs, "save_checkpoint")
     out = run(tmp_path, "rollout", "--env", "Point-v0", "--total-steps", "1280", "--dtype", "float64",
               "--checkpoint-every", "256")
     cfg, log = json.load(open(os.path.join(out, "config.json"))), envs[-1]
@@ -945,11 +947,11 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
     assert len(ckpts) == 6 and len(log.steps) == 5 * n
     # batch j (0: the warm-up) is the newest n rows of the buffer saved at the end of iteration j
     rec = {x: np.concatenate([c[f"buf_{x}"][-n:] for c in ckpts[:5]])
-           for x in ("s", "s2", "a", "logp", "r", "ret", "term", "done")}
+           for x in ("s", "s2", "a", "logp", "rew", "ret", "term", "done")}
     sent = lambda x: np.array([step[x] for step in log.steps])
     assert (np.abs(rec["a"]) > 1).any()                  # samples outside the action space are stored as drawn
     np.testing.assert_array_equal(sent("a"), np.clip(rec["a"], -1, 1))
-    np.testing.assert_array_equal(rec["r"], sent("r"))
+    np.testing.assert_array_equal(rec["rew"], sent("r"))
     np.testing.assert_array_equal(rec["s2"], sent("o2"))
     term, trunc = sent("term"), sent("trunc")
     assert (term & ~trunc).any() and (trunc & ~term).any()
@@ -961,7 +963,7 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
     np.testing.assert_array_equal(rec["s"][ends + 1], [log.resets[t + 1] for t in ends])
     assert not np.all(rec["s"][ends + 1] == rec["s2"][ends], axis=1).any()   # final and reset observations differ
     G, ret = 0.0, []
-    for r, done in zip(rec["r"], rec["done"]):
+    for r, done in zip(rec["rew"], rec["done"]):
         G = gamma * G + r
         ret.append(G)
         G = 0.0 if done else G
@@ -1044,7 +1046,7 @@ def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(t
     age 0 on the newest batch, k - 1 on the oldest; w = M nu_i by those ages, nu cut
     to the k ages present while the buffer fills; the V-trace advantage; nu and eps."""
     audit, vt = record(monkeypatch, geppo, "bound_terms"), record(monkeypatch, vtrace, "vtrace")
-    saved = record(monkeypatch, geppo, "save_checkpoint")
+    saved = record(monkeypatch, runs, "save_checkpoint")
     out = run(tmp_path, "audit", "--total-steps", "1280", "--dtype", "float64", "--checkpoint-every", "256")
     cfg = json.load(open(os.path.join(out, "config.json")))
     nu, n, M = np.array(cfg["nu"]), cfg["n"], cfg["M"]
@@ -1076,7 +1078,7 @@ def test_vtrace_gets_the_scaled_rewards_the_values_and_both_kinds_of_ending(tmp_
     statistics of the last update (the normalisers take in the newest batch after
     the update); terminated for the bootstrap, the episode ends (time limits,
     rollout cuts and the buffer's last row) for the recursion; gamma and lambda."""
-    vt, saved = record(monkeypatch, vtrace, "vtrace"), record(monkeypatch, geppo, "save_checkpoint")
+    vt, saved = record(monkeypatch, vtrace, "vtrace"), record(monkeypatch, runs, "save_checkpoint")
     out = run(tmp_path, "vt", "--total-steps", "1280", "--dtype", "float64", "--checkpoint-every", "256")
     cfg = json.load(open(os.path.join(out, "config.json")))
     n, M = cfg["n"], cfg["M"]
@@ -1087,7 +1089,7 @@ def test_vtrace_gets_the_scaled_rewards_the_values_and_both_kinds_of_ending(tmp_
         x, before, after, m = call["in"], ckpts[u - 1], ckpts[u], min(u, M - 1) * n
         obs = {"mean": before["obs_mean"], "var": before["obs_var"]}
         critic = nets.views(before["phi"], nets.layer_shapes([after["buf_s"].shape[1], 64, 64, 1]))
-        np.testing.assert_allclose(x["rewards"][-m:], nets.scale({"var": before["ret_var"]}, after["buf_r"][-m:]),
+        np.testing.assert_allclose(x["rewards"][-m:], nets.scale({"var": before["ret_var"]}, after["buf_rew"][-m:]),
                                    rtol=1e-12)
         np.testing.assert_allclose(x["values"][-m:], nets.value(critic, nets.normalize(obs, after["buf_s"][-m:])),
                                    rtol=1e-10)
@@ -1106,12 +1108,12 @@ def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_t
     """--eval-every: the logged eval_return is, episode seeds and all, evaluate() of the
     policy and the observation statistics as the checkpoint of the same step holds them
     (after the update and the normalisers' step 6), not of the first ones."""
-    saved = record(monkeypatch, geppo, "save_checkpoint")
+    saved = record(monkeypatch, runs, "save_checkpoint")
     out = run(tmp_path, "ev", "--total-steps", "1536", "--checkpoint-every", "256", "--eval-every", "512",
               "--episodes", "2", "--dtype", "float64")
     cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
     by_step = {int(c["in"]["state"]["steps"]): c["in"]["state"] for c in saved}
-    env = geppo.make_env(cfg["env"], {})
+    env = runs.make_env(cfg["env"], {})
     low, high, dims = env.action_space.low, env.action_space.high, [env.observation_space.shape[0], 64, 64, 3]
     evaluated = [row for row in log if row["eval_return"]]
     assert [int(row["steps"]) for row in evaluated] == [512, 1024, 1536]
@@ -1119,8 +1121,8 @@ def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_t
     for row in evaluated:
         st = by_step[int(row["steps"])]
         *p, log_std = nets.views(st["theta"], nets.policy_shapes(dims))
-        act = geppo.policy_act(p, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high)
-        returns.append(geppo.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
+        act = agent.policy_act(p, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high)
+        returns.append(agent.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
         assert float(row["eval_return"]) == pytest.approx(returns[-1], rel=1e-5)
     assert len(set(returns)) == 3
 
@@ -1130,7 +1132,7 @@ def test_the_logged_diagnostics_are_what_their_names_say(tmp_path, monkeypatch):
     explained_var (1 - Var[V_hat - V] / Var[V_hat], V-trace's targets against the values
     it was given), entropy (of the updated policy's std) and tv_target (eps / 2)."""
     vt, critic = record(monkeypatch, vtrace, "vtrace"), record(monkeypatch, nets, "value_loss")
-    saved = record(monkeypatch, geppo, "save_checkpoint")
+    saved = record(monkeypatch, runs, "save_checkpoint")
     out = run(tmp_path, "diag", "--total-steps", "1280", "--checkpoint-every", "256", "--dtype", "float64")
     cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
     per_update = cfg["epochs"] * cfg["minibatches"]
@@ -1185,7 +1187,7 @@ def test_the_clip_sees_the_policy_gradient_and_the_critic_regresses_on_vtrace_ta
     assert len(vt) == 2 and len(critic) == len(actor) == len(clip) == len(adam) == 2 * per_update
     flat = lambda views: np.concatenate([v.ravel() for v in views])
     for c, p, g, o in zip(critic, actor, clip, adam):
-        policy_grad = flat([*p["after"]["grad_pi"], p["after"]["grad_log_std"]])
+        policy_grad = flat([*p["after"]["grad_mu"], p["after"]["grad_log_std"]])
         np.testing.assert_array_equal(g["in"]["grad"], policy_grad)
         assert g["in"]["max_norm"] == cfg["max_grad_norm"] and g["out"] == pytest.approx(np.linalg.norm(policy_grad))
         np.testing.assert_array_equal(o["in"]["grad"], np.concatenate([g["after"]["grad"], flat(c["after"]["g"])]))
@@ -1211,7 +1213,7 @@ SMOKE = ["--env", "Hopper-v4", "--n", "256", "--minibatches", "8", "--epochs", "
 
 def run(tmp_path, name, *extra):
     out = str(tmp_path / name)
-    geppo.main(SMOKE + ["--out", out, *extra])
+    cli.main(SMOKE + ["--out", out, *extra])
     return out
 
 
@@ -1222,21 +1224,60 @@ def read_log(out, drop_time=True):
 
 
 def load(out):
-    return geppo.load_checkpoint(os.path.join(out, "checkpoint.npz"))
+    return runs.load_checkpoint(os.path.join(out, "checkpoint.npz"))
+
+
+def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
+    """geppo.train takes the flags by name, with their defaults and checks, and makes the
+    run the command line makes: the same progress.csv and checkpoint, a config.json
+    whose command makes it again."""
+    monkeypatch.chdir(tmp_path)
+    cmd = run(tmp_path, "cmd", "--total-steps", "768", "--lr-actor", "1e-4", "--hidden-pi", "32", "16")
+    out = geppo.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
+                      epochs=2, lr_actor=1e-4, hidden_pi=(32, 16))
+    assert out == str(tmp_path / "py") and read_log(out) == read_log(cmd) and len(read_log(out)) == 2
+    a, b = load(cmd), load(out)
+    assert all(np.array_equal(a[k], b[k]) for k in a if k != "wall")
+    c = json.load(open(os.path.join(out, "config.json")))
+    again = shlex.split(c["command"])
+    assert again[:2] == ["python", os.path.relpath(os.path.join(HERE, "geppo.py"))]
+    p, args = cli.parse_args(again[2:])
+    remade = vars(cli.configure(p, args))
+    assert len(c.keys() & remade.keys()) > 25 and all(remade[k] == c[k] for k in c.keys() & remade.keys() - {"out"})
+    with pytest.raises(ValueError, match="--gamma must lie in"):
+        geppo.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
+    with pytest.raises(TypeError, match="no setting 'learning_rate'"):
+        geppo.train(env="Hopper-v4", learning_rate=1e-3)
+    assert not os.path.exists(tmp_path / "bad")
+
+
+def test_a_checkpoint_of_the_earlier_key_names_resumes_exactly(tmp_path):
+    """Checkpoints written before 'k' became 'batches', 'buf_r' 'buf_rew' and 'ep' the
+    pair ep_ret, ep_G resume as they did: the same log and state as the whole run."""
+    whole = run(tmp_path, "whole", "--total-steps", "1536")
+    part = run(tmp_path, "part", "--total-steps", "1024")
+    c = dict(np.load(os.path.join(part, "checkpoint.npz")))
+    c["k"], c["buf_r"] = c.pop("batches"), c.pop("buf_rew")
+    c["ep"] = np.array([c.pop("ep_ret"), c.pop("ep_G")])
+    np.savez(os.path.join(part, "checkpoint.npz")[:-4], **c)
+    cli.main(["--resume", part, "--total-steps", "1536"])
+    assert read_log(part) == read_log(whole)
+    a, b = load(whole), load(part)
+    assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a if k != "wall")
 
 
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
-    p, args = geppo.parse_args(["--env", "Ant-v4"])
-    cfg = geppo.configure(p, args)
+    p, args = cli.parse_args(["--env", "Ant-v4"])
+    cfg = cli.configure(p, args)
     assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.adaptive_lr) == (1e-4, 0.5, 1024, 4, True)
-    p, args = geppo.parse_args(["--env", "Humanoid-v5"])
-    cfg = geppo.configure(p, args)
+    p, args = cli.parse_args(["--env", "Humanoid-v5"])
+    cfg = cli.configure(p, args)
     assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.adaptive_lr) == (3e-5, 0.5, 1024, 4, True)
-    p, args = geppo.parse_args(["--env", "Humanoid-v4", "--lr-actor", "3e-4", "--algo", "ppo"])
-    cfg = geppo.configure(p, args)
+    p, args = cli.parse_args(["--env", "Humanoid-v4", "--lr-actor", "3e-4", "--algo", "ppo"])
+    cfg = cli.configure(p, args)
     assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.eps, cfg.adaptive_lr) == (3e-4, 0.5, 2048, 1, 0.2, False)
-    p, args = geppo.parse_args(["--algo", "ppo-adapt", "--B", "3"])
-    assert geppo.configure(p, args).n == 3072            # PPO's N = B n, as the authors size it
+    p, args = cli.parse_args(["--algo", "ppo-adapt", "--B", "3"])
+    assert cli.configure(p, args).n == 3072            # PPO's N = B n, as the authors size it
 
 
 def test_config_names_the_code_the_blas_kernel_and_a_portable_command(tmp_path, monkeypatch):
@@ -1269,7 +1310,7 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     assert cfg["M"] == (4 if algo == "geppo" else 1) and np.isclose(cfg["eps"], 0.1 if algo == "geppo" else 0.2)
     assert cfg["nu"] == ([0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])       # as Table 2 prints it
     rows = read_log(out, drop_time=False)
-    assert list(rows[0]) == geppo.columns(cfg["M"])
+    assert list(rows[0]) == runs.columns(cfg["M"])
     assert [int(r["steps"]) for r in rows] == [512, 768, 1024, 1280, 1536]      # warm-up batch counted
     assert all(np.isfinite(float(r["tv"])) for r in rows)
     assert [r["eval_return"] != "" for r in rows] == [True, False, True, False, True]
@@ -1297,13 +1338,13 @@ def test_same_seed_gives_identical_runs(tmp_path):
 def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     whole = run(tmp_path, "whole", "--total-steps", "2048", "--env", env)
     part = run(tmp_path, "part", "--total-steps", "1024", "--env", env)
-    geppo.main(["--resume", part, "--total-steps", "2048"])
+    cli.main(["--resume", part, "--total-steps", "2048"])
     cfg = json.load(open(os.path.join(part, "config.json")))
     assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": runs.package_versions(),
                                                                 "blas": runs.blas_kernels(), "code": runs.code_version()}]
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
-    for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep"):
+    for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep_ret", "ep_G"):
         assert np.array_equal(cw[key], cp[key]), key
 
 
@@ -1311,15 +1352,15 @@ def test_a_run_stopped_right_after_its_warm_up_resumes_exactly(tmp_path, monkeyp
     """The warm-up checkpoint (no batch in the buffer yet, update 0) is one a resume
     continues from, bit for bit."""
     whole = run(tmp_path, "whole", "--total-steps", "1024")
-    real = geppo.open_log
+    real = runs.open_log
     def open_log(*a):
-        geppo.Interrupt.requested = True                 # as a Ctrl-C during the warm-up batch
+        runs.Interrupt.requested = True                 # as a Ctrl-C during the warm-up batch
         return real(*a)
-    monkeypatch.setattr(geppo, "open_log", open_log)
+    monkeypatch.setattr(runs, "open_log", open_log)
     part = run(tmp_path, "part", "--total-steps", "1024")
-    assert int(load(part)["steps"]) == 256 and int(load(part)["k"]) == 0 and read_log(part) == []
+    assert int(load(part)["steps"]) == 256 and int(load(part)["batches"]) == 0 and read_log(part) == []
     monkeypatch.undo()
-    geppo.main(["--resume", part])
+    cli.main(["--resume", part])
     assert read_log(part) == read_log(whole)
     assert np.array_equal(load(part)["theta"], load(whole)["theta"])
 
@@ -1333,10 +1374,10 @@ def test_separate_network_sizes_resume_and_evaluate(tmp_path, capsys):
     assert (cfg["hidden_pi"], cfg["hidden_v"]) == ([40, 30], [16]) and "hidden" not in cfg
     c = load(part)
     assert c["theta"].size == 11 * 40 + 40 + 40 * 30 + 30 + 30 * 3 + 3 + 3 and c["phi"].size == 11 * 16 + 16 + 16 + 1
-    geppo.main(["--resume", part, "--total-steps", "1024"])
+    cli.main(["--resume", part, "--total-steps", "1024"])
     assert read_log(part) == read_log(whole)
     assert np.array_equal(load(part)["theta"], load(whole)["theta"])
-    geppo.main(["--evaluate", part, "--episodes", "1"])
+    cli.main(["--evaluate", part, "--episodes", "1"])
     assert "over 1 episode (mean action)" in capsys.readouterr().out
 
 
@@ -1351,9 +1392,9 @@ def test_a_run_from_before_hidden_pi_resumes(tmp_path, capsys):
     for key in ("hidden_v", "env_kwargs", "resume_exact"):
         del cfg[key]
     json.dump(cfg, open(path, "w"))
-    geppo.main(["--resume", part, "--total-steps", "1024"])
+    cli.main(["--resume", part, "--total-steps", "1024"])
     assert read_log(part) == read_log(whole)
-    geppo.main(["--evaluate", part, "--episodes", "1"])
+    cli.main(["--evaluate", part, "--episodes", "1"])
     assert "over 1 episode (mean action)" in capsys.readouterr().out
 
 
@@ -1408,7 +1449,7 @@ def test_non_finite_loss_stops_with_a_message(tmp_path, monkeypatch):
     real = nets.value_loss
     monkeypatch.setattr(nets, "value_loss", lambda *args: real(*args) * np.nan)
     with pytest.raises(FloatingPointError, match=r"update 4 \(step 1280\): the critic loss"):
-        geppo.main(["--resume", out, "--total-steps", "2048"])
+        cli.main(["--resume", out, "--total-steps", "2048"])
     assert np.array_equal(load(out)["theta"], before)     # the last good checkpoint is untouched
 
 
@@ -1418,7 +1459,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     to the action space, episodes reset with seeds 10^9 + j."""
     import gymnasium as gym
     out = run(tmp_path, "ev", "--total-steps", "768")
-    geppo.main(["--evaluate", out, "--episodes", "2"])
+    cli.main(["--evaluate", out, "--episodes", "2"])
     printed = capsys.readouterr().out
     c, env = load(out), gym.make("Hopper-v4")
     W1, b1, W2, b2, W3, b3 = nets.views(c["theta"][:-3].astype(np.float64), nets.layer_shapes([11, 64, 64, 3]))
@@ -1465,7 +1506,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
 ])
 def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as e:
-        geppo.main(argv + ["--out", str(tmp_path / "bad")])
+        cli.main(argv + ["--out", str(tmp_path / "bad")])
     text = str(e.value.code) + capsys.readouterr().err
     assert message in text
     assert not os.path.exists(tmp_path / "bad")              # nothing written for a run that cannot start
@@ -1477,20 +1518,20 @@ def test_a_resume_says_which_rows_it_drops_and_refuses_another_runs_log(tmp_path
     episodes than the checkpoint is another run's, and the resume stops naming both."""
     out, other = run(tmp_path, "r", "--total-steps", "768"), run(tmp_path, "o", "--total-steps", "1536", "--seed", "4")
     shutil.copy(os.path.join(out, "checkpoint.npz"), tmp_path / "old.npz")
-    geppo.main(["--resume", out, "--total-steps", "1536"])
+    cli.main(["--resume", out, "--total-steps", "1536"])
     shutil.copy(tmp_path / "old.npz", os.path.join(out, "checkpoint.npz"))
     capsys.readouterr()
-    geppo.main(["--resume", out, "--total-steps", "1024"])
+    cli.main(["--resume", out, "--total-steps", "1024"])
     assert "goes on from the checkpoint's update 2; the 3 rows logged after it are dropped" in capsys.readouterr().out
     assert [int(r["steps"]) for r in read_log(out)] == [512, 768, 1024]
     shutil.copy(os.path.join(other, "progress.csv"), os.path.join(out, "progress.csv"))
     with pytest.raises(SystemExit, match=r"progress.csv and the checkpoint are of different runs: at update 3 the log "
                                          r"has (episodes \d+ against \d+, )?tv 0.0\d+ against 0.0\d+ in the checkpoint"):
-        geppo.main(["--resume", out, "--total-steps", "1536"])
+        cli.main(["--resume", out, "--total-steps", "1536"])
     shutil.copy(os.path.join(run(tmp_path, "o2", "--total-steps", "2048", "--n", "512"), "progress.csv"),
                 os.path.join(out, "progress.csv"))                           # another n: other steps at update 3
     with pytest.raises(SystemExit, match=r"at update 3 the log has steps 2048 against 1024, "):
-        geppo.main(["--resume", out, "--total-steps", "1536"])
+        cli.main(["--resume", out, "--total-steps", "1536"])
 
 
 def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch):
@@ -1507,15 +1548,15 @@ def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch)
                                                           "least 1,024")]
     for argv, message in cases:
         with pytest.raises(SystemExit):
-            geppo.main(argv)
+            cli.main(argv)
         assert message in capsys.readouterr().err, argv
     open(os.path.join(out, "config.json"), "w").write("{not json")
     with pytest.raises(SystemExit):
-        geppo.main(["--report", out])
+        cli.main(["--report", out])
     assert "config.json is unreadable" in capsys.readouterr().err
     monkeypatch.setattr(weights, "optimal_weights", lambda *a: (_ for _ in ()).throw(RuntimeError("SLSQP failed")))
     with pytest.raises(SystemExit):
-        geppo.main(["--out", str(tmp_path / "w")])
+        cli.main(["--out", str(tmp_path / "w")])
     assert "SLSQP failed" in capsys.readouterr().err and not os.path.exists(tmp_path / "w")
 
 
@@ -1539,7 +1580,7 @@ def test_out_never_overwrites_a_directory_with_any_run_file(tmp_path, capsys):
             open(os.path.join(out, f), "wb").write(saved[f])
         before = files_of(out)
         with pytest.raises(SystemExit):
-            geppo.main(SMOKE + ["--out", out, "--total-steps", "4096"])
+            cli.main(SMOKE + ["--out", out, "--total-steps", "4096"])
         assert f"holds {' and '.join(keep)} of another run" in capsys.readouterr().err
         assert files_of(out) == before
     for foreign in ({"name": "my app's settings"}, {**json.loads(saved["config.json"]), "resumes": [{"steps": 512}]}):
@@ -1547,12 +1588,12 @@ def test_out_never_overwrites_a_directory_with_any_run_file(tmp_path, capsys):
             os.remove(os.path.join(out, f))
         open(os.path.join(out, "config.json"), "w").write(json.dumps(foreign))
         with pytest.raises(SystemExit):
-            geppo.main(SMOKE + ["--out", out, "--total-steps", "4096"])
+            cli.main(SMOKE + ["--out", out, "--total-steps", "4096"])
         assert "holds config.json of another run" in capsys.readouterr().err
         assert json.load(open(os.path.join(out, "config.json"))) == foreign
     open(tmp_path / "afile", "w").write("x")
     with pytest.raises(SystemExit):
-        geppo.main(SMOKE + ["--out", str(tmp_path / "afile")])
+        cli.main(SMOKE + ["--out", str(tmp_path / "afile")])
     assert "is a file" in capsys.readouterr().err
 
 
@@ -1564,14 +1605,14 @@ def test_directories_that_cannot_be_written_are_messages(tmp_path, capsys, monke
     before = files_of(out)
     monkeypatch.setattr(os, "access", lambda path, mode: False)
     with pytest.raises(SystemExit):
-        geppo.main(["--resume", out, "--total-steps", "1024"])
+        cli.main(["--resume", out, "--total-steps", "1024"])
     assert f"{out} is not writable" in capsys.readouterr().err and files_of(out) == before
     monkeypatch.undo()
     def makedirs(path, exist_ok=False):
         raise PermissionError(13, "Permission denied", path)
     monkeypatch.setattr(os, "makedirs", makedirs)
     with pytest.raises(SystemExit):
-        geppo.main(SMOKE + ["--out", str(tmp_path / "locked" / "run")])
+        cli.main(SMOKE + ["--out", str(tmp_path / "locked" / "run")])
     assert "cannot create --out" in capsys.readouterr().err and not os.path.exists(tmp_path / "locked")
 
 
@@ -1586,13 +1627,13 @@ def test_a_run_directory_has_one_owner(tmp_path, capsys):
         before = files_of(out)
         for argv in (["--resume", out, "--total-steps", "1024"], SMOKE + ["--out", out]):
             with pytest.raises(SystemExit):
-                geppo.main(argv)
+                cli.main(argv)
             assert "is in use: another geppo.py process is writing to it" in capsys.readouterr().err
             assert files_of(out) == before
     finally:
         os.close(fd)
-    geppo.main(["--resume", out, "--total-steps", "1024"])      # released: it goes on, and so does the lock
-    geppo.main(["--resume", out, "--total-steps", "1280"])
+    cli.main(["--resume", out, "--total-steps", "1024"])      # released: it goes on, and so does the lock
+    cli.main(["--resume", out, "--total-steps", "1280"])
 
 
 def test_two_runs_started_together_on_one_directory(tmp_path):
@@ -1608,7 +1649,7 @@ def test_two_runs_started_together_on_one_directory(tmp_path):
     refused = next(err for rc, err in results if rc == 2)
     assert "is in use" in refused or "of another run" in refused or "holds a run already" in refused
     seed = json.load(open(os.path.join(out, "config.json")))["seed"]
-    geppo.main(["--resume", out, "--total-steps", "1280"])
+    cli.main(["--resume", out, "--total-steps", "1280"])
     again = run(tmp_path, "again", "--seed", str(seed), "--total-steps", "1280")
     assert read_log(out) == read_log(again)                    # one run's files, whole
 
@@ -1638,11 +1679,11 @@ class Poisoned(gym.Wrapper):
 def test_a_non_finite_env_output_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monkeypatch, at, what):
     """An env that returns NaN or inf once: the run stops naming the env, the step and
     the quantity, before it reaches the normalisers; any checkpoint left is finite."""
-    real, envs = geppo.make_env, []
-    monkeypatch.setattr(geppo, "make_env", lambda *a, **kw: envs.append(Poisoned(real(*a, **kw), at, what)) or envs[-1])
+    real, envs = runs.make_env, []
+    monkeypatch.setattr(runs, "make_env", lambda *a, **kw: envs.append(Poisoned(real(*a, **kw), at, what)) or envs[-1])
     out = str(tmp_path / "p")
     with pytest.raises(FloatingPointError) as e:
-        geppo.main(SMOKE + ["--total-steps", "2048", "--checkpoint-every", "256", "--out", out])
+        cli.main(SMOKE + ["--total-steps", "2048", "--checkpoint-every", "256", "--out", out])
     if what == "reset":                                      # named by the step that ended the episode
         at = envs[-1].reset_after
         assert f"returned a non-finite observation of the reset after it at environment step {at}:" in str(e.value)
@@ -1656,8 +1697,8 @@ def test_a_non_finite_env_output_stops_the_run_and_no_checkpoint_holds_it(tmp_pa
         c = load(out)
         assert all(np.isfinite(x).all() for x in c.values() if x.dtype.kind == "f")
         assert int(c["steps"]) == (at - 1) // 256 * 256        # the batch before the bad step
-        monkeypatch.setattr(geppo, "make_env", real)
-        geppo.main(["--resume", out])                          # and a resume with a sound env goes on
+        monkeypatch.setattr(runs, "make_env", real)
+        cli.main(["--resume", out])                          # and a resume with a sound env goes on
 
 
 def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeypatch):
@@ -1667,7 +1708,7 @@ def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeyp
     monkeypatch.setattr(geppo, "adapt_lr", lambda *a: math.nan)
     with pytest.raises(FloatingPointError, match="step 1024: the checkpoint: the policy learning rate became "
                                                  "non-finite, as numbers too large overflow \\(lower --lr-actor"):
-        geppo.main(["--resume", out, "--total-steps", "1024"])
+        cli.main(["--resume", out, "--total-steps", "1024"])
     assert files_of(out)["checkpoint.npz"] == before
 
 
@@ -1691,15 +1732,15 @@ def test_resume_refuses_a_log_that_lost_rows(tmp_path, capsys):
     for name, text in damaged.items():
         open(log, "w").write(text)
         with pytest.raises(SystemExit, match=re.escape(messages[name])):
-            geppo.main(["--resume", part, "--total-steps", "1536"])
+            cli.main(["--resume", part, "--total-steps", "1536"])
         assert open(log).read() == text, name                    # nothing rewritten, config.json neither
         assert "resumes" not in json.load(open(os.path.join(part, "config.json"))), name
         assert json.load(open(os.path.join(part, "config.json")))["total_steps"] == 1280, name
     os.remove(log)
     with pytest.raises(SystemExit, match="progress.csv is missing, but the checkpoint is at update 4"):
-        geppo.main(["--resume", part, "--total-steps", "1536"])
+        cli.main(["--resume", part, "--total-steps", "1536"])
     open(log, "w").write(good + "1536,5,4,12")                  # a row after the checkpoint, cut by a crash
-    geppo.main(["--resume", part, "--total-steps", "1536"])
+    cli.main(["--resume", part, "--total-steps", "1536"])
     assert read_log(part) == read_log(whole)
 
 
@@ -1720,35 +1761,35 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
         open(cfg_path, "w").write(json.dumps(cfg))
         for flag in ("--resume", "--evaluate", "--report"):
             with pytest.raises(SystemExit):
-                geppo.main([flag, out])
+                cli.main([flag, out])
             assert message in capsys.readouterr().err, (edit, flag)
     cfg = json.loads(good_cfg)
     cfg["env"] = "Hopper-v5"                                     # the same shapes: it would silently go on
     open(cfg_path, "w").write(json.dumps(cfg))
     with pytest.raises(SystemExit, match="was trained on Hopper-v4, but config.json says Hopper-v5"):
-        geppo.main(["--resume", out])
+        cli.main(["--resume", out])
     open(cfg_path, "w").write(good_cfg)
     np.save(ckpt_path, np.zeros(3))                               # np.save adds .npy: write the bytes instead
     os.replace(ckpt_path + ".npy", ckpt_path)
     for flag in ("--resume", "--evaluate"):
         with pytest.raises(SystemExit, match="corrupt or unreadable"):
-            geppo.main([flag, out])
+            cli.main([flag, out])
     c = {k: v for k, v in np.load(io_bytes(good_ckpt)).items()}
     for key, value, message in (("adam_v", c["adam_v"] * np.nan, "holds non-finite values ('adam_v')"),
                                 ("rng", "garbage", "'rng' is not a random state"),
                                 ("env_np_random", "[1]", "'env_np_random' is not a random state"),
-                                ("k", -3, "holds 'k' = -3, which no run reaches"),
+                                ("batches", -3, "holds 'batches' = -3, which no run reaches"),
                                 ("update", -1, "holds 'update' = -1")):
         np.savez(ckpt_path[:-4], **{**c, key: value})
         with pytest.raises(SystemExit, match=re.escape(message)):
-            geppo.main(["--resume", out, "--total-steps", "1024"])
+            cli.main(["--resume", out, "--total-steps", "1024"])
     np.savez(ckpt_path[:-4], **{k: v for k, v in c.items() if k != "steps"})
     for argv in (["--resume", out, "--total-steps", "1024"], ["--evaluate", out]):
         with pytest.raises(SystemExit, match="'steps' is missing"):
-            geppo.main(argv)
+            cli.main(argv)
     np.savez(ckpt_path[:-4], **{**c, "steps": 256})         # as a run stopped after its warm-up
     with pytest.raises(SystemExit):                          # a new total must still cover the warm-up and one update
-        geppo.main(["--resume", out, "--total-steps", "300"])
+        cli.main(["--resume", out, "--total-steps", "300"])
     assert "--total-steps 300 leaves no room for another batch of n = 256 after the 256 steps this run has taken; " \
            "give at least 512" in capsys.readouterr().err
     assert json.load(open(cfg_path))["total_steps"] == 768
@@ -1763,10 +1804,10 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     head, *rows = text.splitlines(keepends=True)
     open(log, "w").write(head + "\x00garbage\n" + "".join(rows))        # at the end, it would be a cut line
     with pytest.raises(SystemExit, match="progress.csv is damaged"):
-        geppo.main(["--report", out])
+        cli.main(["--report", out])
     os.remove(log)
     with pytest.raises(SystemExit, match="progress.csv is missing"):
-        geppo.main(["--report", out])
+        cli.main(["--report", out])
 
 
 def io_bytes(b):
@@ -1781,12 +1822,12 @@ def test_a_signal_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch
     for total, stopped in ((1280, False), (2048, True)):
         def stats_update(st, x, total=total):            # step 6, during update 4 (step 1280)
             real(st, x)
-            if geppo.Interrupt.requested is False and st["mean"].ndim and st["count"] >= 1280:
-                geppo.Interrupt.requested = True
+            if runs.Interrupt.requested is False and st["mean"].ndim and st["count"] >= 1280:
+                runs.Interrupt.requested = True
         monkeypatch.setattr(nets, "stats_update", stats_update)
         out = run(tmp_path, f"t{total}", "--total-steps", str(total))
         printed = capsys.readouterr().out
-        assert geppo.Interrupt.stopped_early is stopped and ("continue with" in printed) is stopped
+        assert runs.Interrupt.stopped_early is stopped and ("continue with" in printed) is stopped
         assert int(load(out)["steps"]) == 1280
 
 
@@ -1798,7 +1839,7 @@ def test_report_when_no_episode_has_finished(tmp_path):
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows({**r, "return_mean": ""} for r in rows)
-    assert geppo.main(["--report", out])[-1] == "return    no episode has finished yet"
+    assert cli.main(["--report", out])[-1] == "return    no episode has finished yet"
 
 
 def test_a_full_disk_stops_with_a_message_and_no_half_written_file(tmp_path):
@@ -1838,26 +1879,26 @@ def test_files_reach_the_disk_before_their_rename_and_the_log_before_the_checkpo
 
 def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        geppo.main(["--resume", str(tmp_path)])
+        cli.main(["--resume", str(tmp_path)])
     assert "no config.json" in capsys.readouterr().err
     out = run(tmp_path, "c", "--total-steps", "768")
     with open(os.path.join(out, "checkpoint.npz"), "wb") as f:
         f.write(b"not a checkpoint")
     for argv in (["--resume", out], ["--evaluate", out]):
         with pytest.raises(SystemExit, match="corrupt"):
-            geppo.main(argv)
+            cli.main(argv)
     os.remove(os.path.join(out, "checkpoint.npz"))
     for argv in (["--evaluate", out], ["--resume", out, "--total-steps", "2048"]):   # as a shipped result
         with pytest.raises(SystemExit, match="holds a run's logs only .* plot.py and --report read it"):
-            geppo.main(argv)
+            cli.main(argv)
     os.remove(os.path.join(out, "progress.csv"))         # config.json alone: a run that stopped in its warm-up
     with pytest.raises(SystemExit, match="stopped before its first checkpoint, so there is nothing to continue"):
-        geppo.main(["--evaluate", out])
+        cli.main(["--evaluate", out])
 
 
 def test_geppo_learns_inverted_pendulum(tmp_path):
     out = str(tmp_path / "ip")
-    geppo.main(["--env", "InvertedPendulum-v4", "--total-steps", "40960", "--seed", "1", "--out", out])
+    cli.main(["--env", "InvertedPendulum-v4", "--total-steps", "40960", "--seed", "1", "--out", out])
     returns = [float(r["return_mean"]) for r in read_log(out) if r["return_mean"]]
     print(f"InvertedPendulum: best iteration mean return {max(returns):.0f}, last {returns[-1]:.0f}")
     assert max(returns[-5:]) >= 900
@@ -1865,7 +1906,7 @@ def test_geppo_learns_inverted_pendulum(tmp_path):
 
 def test_report_summarises_a_run(tmp_path, capsys):
     out = run(tmp_path, "rep", "--total-steps", "2048")
-    lines = geppo.main(["--report", out])
+    lines = cli.main(["--report", out])
     rows = read_log(out)
     tv = np.array([float(r["tv"]) for r in rows])
     inside = np.mean((tv >= 0.5 * 0.1 / 2) & (tv <= 0.1 / 2))
@@ -1887,15 +1928,15 @@ def test_report_summarises_a_run(tmp_path, capsys):
     with open(os.path.join(out, "progress.csv"), "w") as f:
         f.write(header)
     with pytest.raises(SystemExit, match="has no updates yet"):
-        geppo.main(["--report", out])
+        cli.main(["--report", out])
     rows_text = open(os.path.join(run(tmp_path, "rep2", "--total-steps", "1024"), "progress.csv")).read()
     log = os.path.join(tmp_path, "rep2", "progress.csv")
     open(log, "w").write(rows_text + "1280,4,3")                # a crash cut the last line: the rest is reported
-    assert geppo.main(["--report", str(tmp_path / "rep2")])[0].startswith("Hopper-v4 geppo seed 3: 1,024 of 1,024 "
+    assert cli.main(["--report", str(tmp_path / "rep2")])[0].startswith("Hopper-v4 geppo seed 3: 1,024 of 1,024 "
                                                                          "steps, 3 updates, ")
     open(log, "w").write(rows_text.replace("lr_actor", "lr", 1))
     with pytest.raises(SystemExit, match="has no column lr_actor: it is not a log geppo.py wrote"):
-        geppo.main(["--report", str(tmp_path / "rep2")])
+        cli.main(["--report", str(tmp_path / "rep2")])
 
 
 # ----------------------------------------------------------------------------
@@ -1976,7 +2017,7 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
                                                   "where its observation_space has (3,)")):
         out = str(tmp_path / kwargs[2:6])
         with pytest.raises(SystemExit) as e:
-            geppo.main(SMOKE + argv + ["--env-kwargs", kwargs, "--out", out])
+            cli.main(SMOKE + argv + ["--env-kwargs", kwargs, "--out", out])
         assert f"error: {count_env} failed {cause}" in str(e.value.code)
         assert str(e.value.code).endswith(f"the last good checkpoint is {out}/checkpoint.npz: fix the env, then "
                                           f"continue with python geppo.py --resume {out}")
@@ -1984,23 +2025,23 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
     out = str(tmp_path / "warm")
     command = SMOKE + argv + ["--env-kwargs", '{"fail_at": 100}', "--out", out]
     with pytest.raises(SystemExit, match="failed at environment step 100: .*run the command again"):
-        geppo.main(command)
+        cli.main(command)
     assert os.listdir(out) == ["config.json"]
     with pytest.raises(SystemExit, match="stopped before its first checkpoint, so there is nothing to continue"):
-        geppo.main(["--resume", out])
+        cli.main(["--resume", out])
     capsys.readouterr()
-    geppo.main([*command[:-4], "--out", out])                            # the same run without the failure
+    cli.main([*command[:-4], "--out", out])                            # the same run without the failure
     assert "held config.json of a run that stopped before its first checkpoint; starting afresh" in \
         capsys.readouterr().out
     assert load(out)["steps"] == 1536
     with pytest.raises(SystemExit, match="in an evaluation episode: RuntimeError: the simulation diverged"):
-        geppo.evaluate(geppo.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
-    inner = geppo.make_env(count_env, {"fail_at": 5}).unwrapped
+        agent.evaluate(runs.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
+    inner = runs.make_env(count_env, {"fail_at": 5}).unwrapped
     inner.spec = None                                     # an env made without gym.make: named by its own class
     with pytest.raises(SystemExit, match="^error: CountEnv failed in an evaluation episode"):
-        geppo.evaluate(gym.wrappers.TimeLimit(inner, 10), lambda o: np.zeros(2), 1, 0)
+        agent.evaluate(gym.wrappers.TimeLimit(inner, 10), lambda o: np.zeros(2), 1, 0)
     with pytest.raises(SystemExit) as e:                 # an evaluation in training: the run's checkpoint to go on from
-        geppo.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
+        cli.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
                             "--total-steps", "1536", "--checkpoint-every", "256", "--out", str(tmp_path / "ev")])
     assert f"error: {count_env} failed in an evaluation episode: RuntimeError" in str(e.value.code)
     assert f"then continue with python geppo.py --resume {tmp_path / 'ev'}" in str(e.value.code)
@@ -2014,7 +2055,7 @@ def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, c
                             (f"{module}:Nothing-v0", f"The module {module} was imported, but registers no env of "
                                                      "that name")):
         with pytest.raises(SystemExit, match=re.escape(message)):
-            geppo.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
+            cli.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
 
 
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
@@ -2026,10 +2067,10 @@ def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
     returns = {float(r["return_mean"]) for r in read_log(out) if r["return_mean"]}
     assert returns == {50.0}                                 # episodes of 50 steps: the env's default is 100
     capsys.readouterr()
-    geppo.main(["--evaluate", out, "--episodes", "2"])
+    cli.main(["--evaluate", out, "--episodes", "2"])
     printed = capsys.readouterr().out
     assert "return 50.0 +- 0.0 over 2 episodes" in printed and "stopped at" not in printed   # ended by the env
-    assert '{"length": 50}' in geppo.main(["--report", out])[0]
+    assert '{"length": 50}' in cli.main(["--report", out])[0]
     typo = count_env.replace("CountEnv", "CountEnf")          # the hint keeps the module, which a new process needs
     cases = [(["--env", typo], f"unknown environment '{typo}'. Did you mean {count_env}"),
              (["--env", count_env, "--env-kwargs", '{"lenght": 5}'], "could not create"),
@@ -2038,7 +2079,7 @@ def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
              (["--env", "nomodule:CountEnv-v0"], "PYTHONPATH")]
     for argv, message in cases:
         with pytest.raises(SystemExit) as e:
-            geppo.main(argv + ["--out", str(tmp_path / "bad")])
+            cli.main(argv + ["--out", str(tmp_path / "bad")])
         assert message in str(e.value.code) + capsys.readouterr().err, argv
         assert not os.path.exists(tmp_path / "bad")
 
@@ -2072,7 +2113,7 @@ def test_an_env_whose_position_cannot_be_saved_resumes_from_a_fresh_episode(tmp_
     assert "not bit-for-bit" in json.load(open(os.path.join(part, "config.json")))["resume_note"]
     c = load(part)
     assert not [k for k in c if k.startswith("env_")]
-    assert {"theta", "phi", "adam_m", "obs_mean", "obs_var", "ret_var", "rng", "buf_s", "ep"} <= set(c)
+    assert {"theta", "phi", "adam_m", "obs_mean", "obs_var", "ret_var", "rng", "buf_s", "ep_ret"} <= set(c)
     child = [sys.executable, "geppo.py", "--resume", part, "--total-steps", "1536"]
     lost = subprocess.run(child, cwd=HERE, capture_output=True, text=True)       # without the module's directory
     assert lost.returncode != 0 and "PYTHONPATH" in lost.stderr, lost.stderr
@@ -2098,27 +2139,27 @@ def test_evaluate_caps_an_endless_episode_and_checks_the_checkpoint(tmp_path, co
     says so; a checkpoint without a policy, or of another env's size, is a message."""
     out = run(tmp_path, "endless", "--env", count_env, "--env-kwargs", '{"length": 1000000000}', "--total-steps", "768")
     capsys.readouterr()
-    geppo.main(["--evaluate", out, "--episodes", "1"])
+    cli.main(["--evaluate", out, "--episodes", "1"])
     assert "return 1000.0 +- 0.0 over 1 episode (mean action); the env has no time limit, and 1 of them stopped " \
            "at 1,000 steps" in capsys.readouterr().out
     c = load(out)
     ckpt = os.path.join(out, "checkpoint.npz")
     np.savez(ckpt, **{k: v for k, v in c.items() if k != "theta"})
     with pytest.raises(SystemExit, match="does not hold a policy \\(no 'theta'\\)"):
-        geppo.main(["--evaluate", out])
+        cli.main(["--evaluate", out])
     np.savez(ckpt, **{**c, "obs_mean": np.zeros(5), "obs_var": np.ones(5)})
     with pytest.raises(SystemExit, match="does not hold a policy of config.json's hidden_pi"):
-        geppo.main(["--evaluate", out])
+        cli.main(["--evaluate", out])
     hopper = run(tmp_path, "hopper", "--total-steps", "768")
     cfg = json.load(open(os.path.join(hopper, "config.json")))
     json.dump({**cfg, "env": "Hopper-v5"}, open(os.path.join(hopper, "config.json"), "w"))     # the same sizes
     with pytest.raises(SystemExit, match="was trained on Hopper-v4, but config.json says Hopper-v5; restore config.json"):
-        geppo.main(["--evaluate", hopper])
+        cli.main(["--evaluate", hopper])
     json.dump({**cfg, "env": "Walker2d-v4"}, open(os.path.join(hopper, "config.json"), "w"))
     older = {k: v for k, v in load(hopper).items() if k != "gym_id"}        # a checkpoint from before gym_id
     np.savez(os.path.join(hopper, "checkpoint.npz"), **older)
     with pytest.raises(SystemExit):
-        geppo.main(["--evaluate", hopper])
+        cli.main(["--evaluate", hopper])
     assert "takes observations of size 11, and Walker2d-v4 gives 17" in capsys.readouterr().err
 
 
@@ -2128,7 +2169,7 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
     import gymnasium as gym
     out = run(tmp_path, "lp", "--total-steps", "768")
     capsys.readouterr()
-    geppo.main(["--evaluate", out, "--episodes", "2"])
+    cli.main(["--evaluate", out, "--episodes", "2"])
     printed = capsys.readouterr().out
     act, c, env = geppo.load_policy(out), load(out), gym.make("Hopper-v4")
     returns = []
@@ -2180,7 +2221,7 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
 ])
 def test_envs_it_cannot_train_are_refused_before_anything_is_written(tmp_path, count_env, kwargs, message):
     with pytest.raises(SystemExit) as e:
-        geppo.main(["--env", count_env, "--env-kwargs", json.dumps(kwargs), "--out", str(tmp_path / "bad")])
+        cli.main(["--env", count_env, "--env-kwargs", json.dumps(kwargs), "--out", str(tmp_path / "bad")])
     assert message in str(e.value.code)
     assert not os.path.exists(tmp_path / "bad")
 
@@ -2191,7 +2232,7 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
     iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
     out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20, "fps": 125}', "--total-steps", "768")
     gif = str(tmp_path / "agent.gif")
-    geppo.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
     assert "wrote 8 frames (25 a second)" in capsys.readouterr().out       # every 5th of 2 x 20 steps at 125 fps
     assert iio.imread(gif, index=None).shape == (8, 16, 16, 3)
     assert iio.immeta(gif)["duration"] == 40
@@ -2209,7 +2250,7 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
         if gl:
             monkeypatch.setenv("MUJOCO_GL", gl)
         with pytest.raises(SystemExit) as e:
-            geppo.main(argv)
+            cli.main(argv)
         assert message in str(e.value.code) + capsys.readouterr().err, argv
 
 
@@ -2217,14 +2258,14 @@ def test_a_renderer_that_needs_a_package_says_install_it():
     """Classic control draws with pygame: without it, the advice is to install it, not MUJOCO_GL."""
     if importlib.util.find_spec("pygame"):
         pytest.skip("pygame is installed here, so Pendulum renders")
-    env = geppo.make_env("Pendulum-v1", render_mode="rgb_array")
+    env = runs.make_env("Pendulum-v1", render_mode="rgb_array")
     with pytest.raises(SystemExit, match="could not render Pendulum-v1 .*pygame.*; install what it names$"):
         runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
 
 
 @pytest.mark.filterwarnings("ignore:.*without specifying any render mode")
 def test_a_render_that_gives_no_image_is_named():
-    env = geppo.make_env("Pendulum-v1")                  # no render_mode: render() gives None
+    env = runs.make_env("Pendulum-v1")                  # no render_mode: render() gives None
     with pytest.raises(SystemExit, match=r"could not render Pendulum-v1 \(render\(\) gave None\); its render\(\) must "
                                          r"return an RGB image in render_mode 'rgb_array'"):
         runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
@@ -2844,7 +2885,7 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
         assert message in capsys.readouterr().err, argv
     assert not os.path.exists(root)
     done = os.path.join(root, "Pendulum-v1__ppo__0")
-    geppo.main(["--env", "Pendulum-v1", "--algo", "ppo", "--seed", "0", "--n", "256", "--minibatches", "4",
+    cli.main(["--env", "Pendulum-v1", "--algo", "ppo", "--seed", "0", "--n", "256", "--minibatches", "4",
                 "--epochs", "1", "--total-steps", "512", "--out", done])
     capsys.readouterr()
     with pytest.raises(SystemExit):                     # seed 1 with the defaults beside seed 0 with --n 256

@@ -70,7 +70,10 @@ def vtrace(rewards, values, next_values, terminated, ends, c, gamma, lam):
     ends[t]: the recursion stops after t (termination, time-limit truncation, a
         cut at the end of the buffer); must hold wherever terminated does. The
         last element always acts as an end, whatever ends[-1] says.
-    c[t] = min(c_bar, pi_k(a_t|s_t) / pi_beh(a_t|s_t)), truncated by the caller.
+    c[t] = min(c_bar, pi_k(a_t|s_t) / pi_beh(a_t|s_t)), truncated by the caller:
+        a product of untruncated ratios along a trajectory of an old policy can
+        grow without bound and with it the variance; c_bar = 1 caps each factor,
+        at the cost of a bias toward the behaviour policy's values (Espeholt et al.).
     """
     arrays = [np.asarray(a) for a in (rewards, values, next_values, c)]
     dt = np.result_type(*arrays, np.float32)

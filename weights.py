@@ -131,7 +131,10 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
 
 
 def clip_epsilon(eps_ppo, nu):
-    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], PPO's worst-case penalty per update."""
+    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], PPO's worst-case penalty per update.
+    Why smaller: a sample of age i was drawn i updates ago, so the policy has already
+    moved up to i clips away from it; the penalty of Theorem 1 counts that distance, and
+    dividing eps by the mean age + 1 keeps the total at PPO's eps_PPO."""
     if not 0 < eps_ppo < math.inf:
         raise ValueError(f"eps_ppo must be positive and finite (PPO's clip, paper: 0.2), got {eps_ppo!r}")
     return eps_ppo / _mean_age(_check_nu(nu))

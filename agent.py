@@ -1,0 +1,121 @@
+"""The trained agent: the policy as a function of the observation, load_policy
+(a saved run's agent, in your own code) and evaluate (the mean-action return).
+NumPy only; Gymnasium is needed only to make an env to evaluate on.
+
+    act = agent.load_policy("runs/RUN_DIR")       # or geppo.load_policy, the same function
+    obs, reward, terminated, truncated, _ = env.step(act(obs))
+"""
+import json
+import math
+import os
+
+import numpy as np
+
+import nets
+from runs import load_checkpoint, upgrade_config, env_failure, time_limit
+
+EVAL_CAP = 1000     # steps of an evaluation episode on an env without a time limit (MuJoCo's own is 1000)
+
+
+def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None):
+    """Mean and std of the undiscounted return of act(o) (policy_act's mean action),
+    each episode reset with its own seed so evaluations never touch the training stream,
+    and how many episodes were cut at EVAL_CAP steps (only on an env without a time limit).
+    With a list `frames`, every frame_every-th image of env.render() is appended to it.
+    failure(e): the error to raise when the env raises e (default: env_failure's)."""
+    returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
+    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e))
+    for j in range(episodes):
+        o, _ = env.reset(seed=seed + j)
+        total, done, t = 0.0, False, 0
+        while not done and t < cap:
+            if frames is not None and t % frame_every == 0:
+                frames.append(env.render())
+            try:
+                o, r, term, trunc, _ = env.step(act(o))
+                total, t = total + float(r), t + 1
+            except MemoryError:
+                raise
+            except Exception as e:
+                raise failure(e) from e
+            done = term or trunc
+        returns.append(total)
+        capped += not done
+    return float(np.mean(returns)), float(np.std(returns)), capped
+
+
+def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None):
+    """The policy as a function act(obs, deterministic=True, rng=None) -> action:
+    obs normalised with obs_stats, then the mean mu(s) (deterministic) or a sample
+    mu(s) + sigma xi, xi ~ N(0, I) drawn from the numpy Generator rng (a fresh
+    default_rng() if None), clipped to [low, high] as the env sees it in training.
+    A batch of observations (one per row) gives a batch of actions. A dict obs (an
+    env with a Dict observation space) is flattened as Gymnasium's FlattenObservation
+    does, which training saw: each entry cast to its dtype, raveled, in dict_keys' order."""
+    def act(obs, deterministic=True, rng=None):
+        if isinstance(obs, dict):
+            obs = np.concatenate([np.asarray(obs[k], dt).ravel() for k, dt in zip(dict_keys, dict_dtypes)])
+        if np.shape(obs)[-1:] != np.shape(obs_stats["mean"]):
+            raise ValueError(f"act: an observation of size {np.shape(obs)[-1:]}, and this agent takes "
+                             f"{np.shape(obs_stats['mean'])}: is the env the run's (config.json's env)?")
+        a = nets.policy_mean(mu, nets.normalize(obs_stats, obs))
+        if not deterministic:
+            rng = np.random.default_rng() if rng is None else rng
+            a = a + np.exp(log_std) * rng.standard_normal(np.shape(a))
+        return np.clip(a, low, high)
+    return act
+
+
+def load_policy(run_dir, ckpt=None):
+    """The agent saved in run_dir as act(obs, deterministic=True, rng=None) (see
+    policy_act), for your own code: NumPy alone, no Gymnasium and no env made.
+
+        act = geppo.load_policy("runs/RUN_DIR")     # agent.load_policy, the same
+        obs, _ = env.reset()
+        obs, reward, terminated, truncated, _ = env.step(act(obs))
+
+    It applies the saved observation normaliser (frozen), the policy of checkpoint.npz
+    and the action bounds; obs is what the env returns (for a Dict observation space
+    the dict itself, or the vector FlattenObservation makes of it). The network's sizes
+    come from the checkpoint and config.json's hidden_pi. A checkpoint from before the
+    bounds were saved in it (act_low, act_high) has them read from the env instead.
+    ckpt: the checkpoint's arrays, when the caller has read them already. A run_dir
+    without a run is a FileNotFoundError, a damaged or foreign one a ValueError."""
+    try:
+        cfg = upgrade_config(json.load(open(os.path.join(run_dir, "config.json"))))
+        hidden = cfg.get("hidden_pi")
+        if not (isinstance(hidden, list) and hidden and all(isinstance(h, int) and h > 0 for h in hidden)):
+            raise ValueError(f"its hidden_pi is {hidden!r}")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{run_dir}/config.json does not exist; give the directory of a run started by geppo.py")
+    except (OSError, ValueError, AttributeError, TypeError) as e:
+        raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
+    try:
+        st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz")) if ckpt is None else ckpt
+    except SystemExit as e:           # load_checkpoint speaks to the command line; a library call raises
+        missing = not os.path.exists(os.path.join(run_dir, "checkpoint.npz"))
+        raise (FileNotFoundError if missing else ValueError)(str(e).removeprefix("error: ")) from None
+    lacking = [k for k in ("theta", "obs_mean", "obs_var") if k not in st]
+    if lacking or st["obs_mean"].shape != st["obs_var"].shape or st["theta"].ndim != 1:
+        raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy ("
+                         + (f"no '{lacking[0]}'" if lacking else "its arrays are of other shapes") +
+                         "); it belongs to another program or another version of geppo.py")
+    theta = st["theta"]
+    # theta = the mean MLP [obs_dim, *hidden, act_dim], then log sigma (act_dim): the
+    # last layer and log sigma hold act_dim * (hidden[-1] + 2) numbers
+    inner = sum(int(np.prod(s)) for s in nets.layer_shapes([st["obs_mean"].size, *hidden]))
+    act_dim, rest = divmod(theta.size - inner, hidden[-1] + 2)
+    if rest or act_dim < 1:
+        raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy of config.json's hidden_pi {hidden}; "
+                         "the two belong to different runs")
+    *mu, log_std = nets.views(theta, nets.policy_shapes([st["obs_mean"].size, *hidden, act_dim]))
+    if "act_low" in st:
+        low, high = st["act_low"], st["act_high"]
+    else:
+        from runs import make_env             # an older checkpoint: the bounds from the env
+        env = make_env(cfg["env"], cfg.get("env_kwargs"))
+        low, high = env.action_space.low, env.action_space.high
+        env.close()
+    return policy_act(mu, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high,
+                      st["dict_keys"].tolist() if "dict_keys" in st else None,
+                      st["dict_dtypes"].tolist() if "dict_dtypes" in st else None)

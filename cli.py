@@ -1,0 +1,373 @@
+"""The command line of geppo.py: its flags (Table 2's defaults, each with the
+paper's symbol and meaning), the settings checks, and the commands that start,
+resume, evaluate and summarise a run. `python geppo.py ...` hands over to main.
+
+    python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults
+    python geppo.py --env Hopper-v4 --algo ppo         # the PPO baseline (ppo-adapt: with the adaptive lr)
+    python geppo.py --resume runs/RUN_DIR              # continue an interrupted run
+    python geppo.py --evaluate runs/RUN_DIR            # mean-action return of a saved agent
+    python geppo.py --report runs/RUN_DIR              # weights, TV against its target, ESS, lr
+    python geppo.py --env mymodule:MyEnv-v0 --env-kwargs '{"size": 3}'   # your own env (any 1-D Box action space)
+
+From Python, geppo.train(env="Hopper-v4", total_steps=200_000, seed=0, lr_actor=1e-4)
+takes the same settings, by the flags' names with underscores, and returns the run
+directory.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+import geppo
+import weights
+from agent import EVAL_CAP, evaluate, load_policy
+from geppo import ALGOS
+from runs import (Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, make_env, check_renders, env_failure,
+                  report, upgrade_config)
+
+CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
+
+
+def read_config(parser, run_dir):
+    """config.json of a run, checked as a new run's flags are: a file edited by
+    hand or by another program stops here, with the key named, not deep in train."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            c = json.load(f)
+        if not isinstance(c, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as e:
+        parser.error(f"{path} is unreadable ({e}); give the directory of a run started by geppo.py")
+    upgrade_config(c)
+    needed = [k for k in vars(parser.parse_args([])) if k not in CLI_ONLY]
+    missing = [k for k in needed + ["nu", "M", "adaptive_lr"] if k not in c]
+    problem = f"it has no '{missing[0]}'" if missing else check_settings(c)
+    if not problem:
+        kinds = {"env": str, "env_kwargs": dict, "algo": str, "weights": str, "dtype": str, "adaptive_lr": bool,
+                 "nu": list, "M": int, "eps": (int, float)}      # eps: set by Lemma 4 when the run was made
+        wrong = [k for k, kind in kinds.items() if not isinstance(c[k], kind)]
+        problem = f"'{wrong[0]}' is {c[wrong[0]]!r}" if wrong else None
+    if not problem and (c["algo"] not in ALGOS or c["dtype"] not in ("float32", "float64") or c["M"] != len(c["nu"])
+                        or not all(isinstance(x, (int, float)) and x > 0 for x in c["nu"])
+                        or abs(sum(c["nu"]) - 1) > 1e-9):          # a distribution over the policies' ages
+        problem = "its algo, dtype, nu or M is not one geppo.py writes"
+    if problem:
+        parser.error(f"{path}: {problem}; restore the file as geppo.py wrote it, or start a new run")
+    return argparse.Namespace(**c)
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help shows each flag's default after its meaning (flags whose default
+    depends on the algorithm or the env say so in their text)."""
+    def _get_help_string(self, action):
+        if action.default in (None, argparse.SUPPRESS) or "%(default)" in action.help:
+            return action.help
+        return action.help + " (default: %(default)s)"
+
+
+def json_object(text):
+    """--env-kwargs: a JSON object, as a dict."""
+    try:
+        kwargs = json.loads(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"not JSON ({e}): give an object such as '{{\"size\": 3}}'")
+    if not isinstance(kwargs, dict):
+        raise argparse.ArgumentTypeError(f"{text} is not a JSON object: give one such as '{{\"size\": 3}}'")
+    return kwargs
+
+
+def parse_args(argv=None):
+    """The flags: every default of Table 2 (Appendix D), each named after the paper's
+    symbol where it has one, with its meaning."""
+    parser = argparse.ArgumentParser(prog="geppo.py", description=__doc__, formatter_class=HelpFormatter,
+                                     allow_abbrev=False)     # sweep.py must see the flags it sets, spelt out
+    a = parser.add_argument
+    a("--env", default="HalfCheetah-v4", help="what gym.make takes: an id (Hopper-v5), or module:EnvId to import the "
+      "module that registers EnvId; the env needs a 1-D Box action space, observations in a 1-D Box or a Dict of Boxes")
+    a("--env-kwargs", type=json_object, default={}, metavar="JSON",
+      help="keyword arguments for gym.make, a JSON object, e.g. '{\"use_contact_forces\": true}' for Ant")
+    a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
+    a("--seed", type=int, default=0, help="seeds env, init, sampling and shuffling through one numpy Generator")
+    a("--total-steps", type=int, default=None, help="environment steps, warm-up included (default 1,000,000)")
+    a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N = B * 1024 for PPO (2048)")
+    a("--B", type=int, default=2, help="B = N / n: PPO's batch N in B GePPO batches of n (Theorems 2-5); "
+      "sets GePPO's weights and PPO's default N, not n")
+    a("--weights", default="optimal-ess", choices=weights.SCHEMES,
+      help="policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)")
+    a("--M-max", type=int, default=10, help="largest number M of prior policies the weight programs consider")
+    a("--prune", type=float, default=0.01, help="weights nu_i below this are dropped and the rest renormalised")
+    a("--eps-ppo", type=float, default=0.2, help="PPO's clipping parameter eps^PPO")
+    a("--eps", type=float, default=None, help="clipping parameter; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31))")
+    a("--gamma", type=float, default=0.995, help="discount rate gamma")
+    a("--lam", type=float, default=0.97, help="GAE / V-trace parameter lambda")
+    a("--c-bar", type=float, default=1.0, help="V-trace truncation c_bar")
+    a("--epochs", type=int, default=10, help="epochs per update")
+    a("--minibatches", type=int, default=32, help="minibatches per epoch (size = samples in buffer / this)")
+    a("--lr-actor", type=float, default=None, help="initial policy learning rate eta (3e-4; Ant 1e-4, Humanoid 3e-5)")
+    a("--lr-critic", type=float, default=3e-4, help="value function learning rate")
+    a("--alpha", type=float, default=0.03, help="adaptive lr factor alpha: lr /= or *= (1 + alpha)")
+    a("--beta", type=float, default=0.5, help="adaptive lr lower threshold factor beta: band [beta eps/2, eps/2]")
+    a("--std-mult", type=float, default=None, help="initial std as a multiple of half the action range (1.0; Ant, Humanoid 0.5)")
+    a("--max-grad-norm", type=float, default=0.5, help="global-norm clip of the actor gradient (inf: no clip)")
+    a("--hidden-pi", type=int, nargs="+", default=None, help="hidden layer sizes of the policy (64 64; Appendix E's wide "
+      "experiment: 400 300)")
+    a("--hidden-v", type=int, nargs="+", default=None, help="hidden layer sizes of the value network (64 64)")
+    a("--hidden", type=int, nargs="+", default=None, help="shorthand: the same sizes for both networks")
+    a("--dtype", default="float32", choices=("float32", "float64"),
+      help="precision of the networks and the update; float32 makes a critic step about twice as fast "
+      "(statistics stay float64)")
+    a("--out", default=None, help="run directory (default runs/<env>__<algo>__<seed>__<time>)")
+    a("--checkpoint-every", type=int, default=100_000, help="environment steps between checkpoints")
+    a("--eval-every", type=int, default=0, help="environment steps between mean-action evaluations (0: none)")
+    a("--episodes", type=int, default=10, help="episodes per evaluation")
+    a("--resume", metavar="RUN_DIR", help="continue the run saved in RUN_DIR (optionally to a new --total-steps)")
+    a("--evaluate", metavar="RUN_DIR", help="evaluate the agent saved in RUN_DIR and exit")
+    a("--video", metavar="FILE.gif", help="with --evaluate: render its episodes (mean action) into this GIF; needs "
+      "imageio, and without a display MUJOCO_GL=egl (or osmesa); --episodes 1 keeps it short")
+    a("--report", metavar="RUN_DIR", help="summarise the run in RUN_DIR (weights, TV against target, ESS, lr) and exit")
+    args = parser.parse_args(argv)
+    return parser, args
+
+
+# Every number a run reads, what it must be (NaN fails every comparison, so it is refused too)
+INTEGERS = {"n": 1, "epochs": 1, "minibatches": 1, "total_steps": 1, "checkpoint_every": 1, "episodes": 1, "B": 1,
+            "M_max": 1, "seed": 0, "eval_every": 0}                        # the smallest value allowed
+RANGES = {"eps_ppo": (0, math.inf), "eps": (0, math.inf), "lr_actor": (0, math.inf), "lr_critic": (0, math.inf),
+          "c_bar": (0, math.inf), "std_mult": (0, math.inf), "gamma": (0, 1), "lam": (0, 1)}   # (low, high]
+M_MAX_LIMIT = 100      # the weight programs take about a second at 100 and minutes at 400
+
+
+def check_settings(c):
+    """The first problem with the settings c (a dict), as 'name must ..., got x', or None."""
+    for name, low in INTEGERS.items():
+        x = c[name]
+        if not (isinstance(x, int) and not isinstance(x, bool) and x >= low):
+            return f"{name} must be {'positive' if low else 'an integer >= 0'}, got {x!r}"
+    for name, (low, high) in RANGES.items():
+        x = c[name]
+        if x is None and name == "eps":             # not given: Lemma 4 sets it
+            continue
+        if not (isinstance(x, (int, float)) and not isinstance(x, bool) and low < x <= high and math.isfinite(x)):
+            return (f"{name} must lie in (0, 1], got {x!r}" if high == 1 else
+                    f"{name} must be positive and finite, got {x!r}")
+    checks = [("alpha", lambda x: 0 <= x < math.inf, ">= 0 and finite"), ("beta", lambda x: 0 <= x <= 1, "in [0, 1]"),
+              ("max_grad_norm", lambda x: x > 0, "positive (inf: no clip)"), ("prune", lambda x: 0 <= x < 1, "in [0, 1)")]
+    for name, ok, what in checks:
+        x = c[name]
+        if not (isinstance(x, (int, float)) and not isinstance(x, bool) and ok(x)):
+            return f"{name} must be {what}, got {x!r}"
+    for name in ("hidden_pi", "hidden_v"):
+        x = c[name]
+        if not (isinstance(x, list) and x and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in x)):
+            return f"{name} sizes must be positive, got {x!r}"
+    if c["M_max"] > M_MAX_LIMIT:
+        return f"M_max must be at most {M_MAX_LIMIT} (the paper's is 10; the solver slows down steeply), got {c['M_max']}"
+    theorem, rule, top = {"optimal-ess": (5, "2B-1", (M_MAX_LIMIT + 1) // 2), "optimal-tv": (4, "B", M_MAX_LIMIT)}.get(
+        c["weights"], (None, None, math.inf))        # the uniform schemes do not use M_max
+    if c["algo"] == "geppo" and c["B"] > top:
+        return (f"B must be at most {top} with --weights {c['weights']}: Theorem {theorem} needs M_max >= {rule}, "
+                f"and M_max is at most {M_MAX_LIMIT}; got {c['B']}")
+    if c["n"] < c["minibatches"]:
+        return f"n {c['n']} gives fewer samples than --minibatches {c['minibatches']}: raise --n or lower --minibatches"
+    if c["total_steps"] < 2 * c["n"]:
+        return (f"total_steps {c['total_steps']} must cover the warm-up batch and one update: "
+                f"at least 2 * n = {2 * c['n']}")
+    return None
+
+
+def as_flag(problem):
+    """check_settings' 'name must ...' as the flag says it: '--name-with-dashes must ...'."""
+    name = problem.split(" ")[0]
+    return "--" + name.replace("_", "-") + problem[len(name):]
+
+
+def configure(parser, args):
+    """Resolve the per-algorithm and per-env defaults and reject impossible
+    settings with an argparse error that names the flag."""
+    ppo = args.algo != "geppo"
+    env_name = args.env.split("-")[0]
+    if args.total_steps is None:
+        args.total_steps = 1_000_000
+    if args.n is None:      # PPO's N = B n, as the authors size it (2048 at the defaults)
+        args.n = args.B * 1024 if ppo else 1024
+    given = [f for f in ("weights", "M_max", "prune") if getattr(args, f) != parser.get_default(f)]
+    if ppo and given:
+        parser.error(f"--{given[0].replace('_', '-')} chooses GePPO's weights; --algo {args.algo} uses one policy (M = 1)")
+    if args.lr_actor is None:
+        args.lr_actor = {"Ant": 1e-4, "Humanoid": 3e-5}.get(env_name, 3e-4)
+    if args.std_mult is None:
+        args.std_mult = 0.5 if env_name in ("Ant", "Humanoid") else 1.0
+    if args.hidden is not None and (args.hidden_pi or args.hidden_v):
+        parser.error("--hidden sets both networks; give it alone, or --hidden-pi and --hidden-v")
+    args.hidden_pi = args.hidden_pi or args.hidden or [64, 64]
+    args.hidden_v = args.hidden_v or args.hidden or [64, 64]
+    del args.hidden
+    problem = check_settings(vars(args))
+    if problem:
+        parser.error(as_flag(problem))
+    try:
+        nu = np.array([1.0]) if ppo else weights.policy_weights(args.weights, args.B, args.M_max, args.prune)
+    except (ValueError, RuntimeError) as e:        # an impossible setting, or a solver that did not converge
+        parser.error(f"--weights {args.weights} with --B {args.B} --M-max {args.M_max} --prune {args.prune}: {e}")
+    args.nu = nu.tolist()
+    args.M = len(nu)
+    if args.eps is None:
+        args.eps = weights.clip_epsilon(args.eps_ppo, nu)      # Lemma 4, eq. (31)
+    args.adaptive_lr = args.algo != "ppo"
+    return args
+
+
+def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparameters):
+    """geppo.train: a new run from Python, with the command line's settings by name
+    (lr_actor=1e-4, hidden_pi=[400, 300], ...) and its defaults and checks: a setting
+    that the command line refuses raises a ValueError with the same message. Returns
+    the run directory; config.json's command is the command line that makes the same run."""
+    parser, args = parse_args([])
+    given = {k: list(v) if isinstance(v, tuple) else v
+             for k, v in {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}.items()}
+    names = [k for k in vars(args) if k not in ("resume", "evaluate", "report", "video")]
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise TypeError(f"train() has no setting {unknown[0]!r}; the settings are {', '.join(names)}")
+
+    def error(message):
+        raise ValueError(message)
+    parser.error = error
+    vars(args).update(given)
+    cfg = configure(parser, args)
+    argv = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")]
+    for k, v in given.items():
+        if v is not None:
+            argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
+                                                   [json.dumps(v) if isinstance(v, dict) else str(v)])]
+    out, lock = new_run_dir(parser, cfg, argv)
+    try:
+        with Run(cfg, out) as run:
+            geppo.learn(cfg, run)
+    finally:
+        os.close(lock)
+    return out
+
+
+def evaluate_run(parser, args):
+    """--evaluate RUN_DIR [--episodes K] [--video FILE.gif]: the saved agent's mean-action
+    return, and optionally a GIF of its episodes."""
+    if args.episodes < 1:
+        parser.error(f"--episodes must be positive, got {args.episodes}")
+    cfg = read_config(parser, args.evaluate)
+    if args.video:
+        if not args.video.lower().endswith(".gif"):
+            parser.error(f"--video {args.video}: the video is a GIF, give a file name ending in .gif")
+        if not os.path.isdir(os.path.dirname(args.video) or "."):
+            parser.error(f"--video {args.video}: no directory {os.path.dirname(args.video)} to write it in")
+        try:
+            import imageio.v3 as iio
+        except ImportError:
+            parser.error("--video needs imageio: pip install imageio")
+    ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0}, env_id=cfg.env)
+    try:
+        act = load_policy(args.evaluate, ckpt)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
+    if ckpt["obs_mean"].size != env.observation_space.shape[0]:
+        parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_mean'].size}, and {cfg.env} "
+                     f"gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
+    frames, every = None, 1
+    if args.video:
+        check_renders(env, cfg.env, f"python geppo.py --evaluate {args.evaluate} --video {args.video}")
+        fps = env.metadata.get("render_fps") or 30
+        frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
+    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every, lambda e: env_failure(cfg.env, e))
+    print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
+          f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
+          + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))
+    if args.video:
+        iio.imwrite(args.video, np.stack(frames), duration=1000 * every / fps, loop=0)     # ms a frame, looping
+        print(f"wrote {len(frames)} frames ({fps / every:.0f} a second) to {args.video}")
+
+
+def main(argv=None):
+    parser, args = parse_args(argv)
+    typed = {x.split("=")[0][2:].replace("-", "_") for x in (sys.argv[1:] if argv is None else argv)
+             if x.startswith("--")}                  # flags given, even at their default values
+    if args.video and not args.evaluate:
+        parser.error("--video records an evaluation: give it with --evaluate RUN_DIR")
+    for flag, allowed in (("report", ()), ("evaluate", ("episodes", "video")), ("resume", ("total_steps",))):
+        run_dir = getattr(args, flag)
+        if run_dir is None:
+            continue
+        if not run_dir:      # an unset $DIR in a script: it would otherwise start a new run
+            parser.error(f"--{flag} got an empty directory name; give the directory of a run started by geppo.py")
+        if not os.path.exists(os.path.join(run_dir, "config.json")):
+            parser.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
+        ignored = [k for k, v in vars(args).items()
+                   if k not in (flag, *allowed) and (k in typed or v != parser.get_default(k))]
+        if ignored:
+            parser.error(f"--{flag} uses the run's own config.json; it takes "
+                         + (" ".join("--" + a.replace("_", "-") for a in allowed) or "no other flag")
+                         + f", not --{ignored[0].replace('_', '-')}")
+        break
+    if args.report:
+        read_config(parser, args.report)
+        return report(args.report)
+    if args.evaluate:
+        return evaluate_run(parser, args)
+    if args.resume:
+        cfg = read_config(parser, args.resume)
+        if not os.access(args.resume, os.W_OK):
+            parser.error(f"{args.resume} is not writable, and a resumed run writes its log and checkpoint there")
+        lock = lock_run_dir(parser, args.resume)
+        try:
+            if args.total_steps is not None and args.total_steps != cfg.total_steps:
+                done = int(load_checkpoint(os.path.join(args.resume, "checkpoint.npz"), like={"steps": 0})["steps"])
+                if args.total_steps < done:
+                    parser.error(f"--total-steps {args.total_steps} is below the {done:,} steps this run has taken")
+                if args.total_steps < done + cfg.n:
+                    parser.error(f"--total-steps {args.total_steps} leaves no room for another batch of n = {cfg.n} "
+                                 f"after the {done:,} steps this run has taken; give at least {done + cfg.n:,}")
+                problem = check_settings({**vars(cfg), "total_steps": args.total_steps})
+                if problem:
+                    parser.error(as_flag(problem))
+                cfg.total_steps = args.total_steps          # a new total: train writes it once the checkpoint loads
+            with Run(cfg, args.resume, resume=True) as run:
+                return geppo.learn(cfg, run)
+        finally:
+            os.close(lock)
+    if args.out == "":        # as for --resume: an unset $DIR in a script
+        parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
+    cfg = configure(parser, args)
+    out, lock = new_run_dir(parser, cfg, sys.argv)
+    try:
+        with Run(cfg, out) as run:
+            return geppo.learn(cfg, run)
+    finally:
+        os.close(lock)
+
+
+def run(argv=None):
+    """main, with the exit status and the message a user should see for each way a run ends."""
+    try:
+        main(argv)
+        sys.exit(130 if Interrupt.stopped_early else 0)     # a stopped run is not a finished one
+    except FloatingPointError as e:
+        sys.exit(f"error: {e}")
+    except MemoryError as e:
+        sys.exit(f"error: out of memory ({e}); lower --n, --B or the network sizes")
+    except OSError as e:          # a full disk, a file size limit, a directory made read-only under the run
+        d = Interrupt.run_dir
+        sys.exit(f"error: cannot write {e.filename or 'a file of the run'}: {e.strerror or e}"
+                 + (f"; the last checkpoint is whole: free space or fix the permissions, then continue with "
+                    f"python geppo.py --resume {d}" if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else ""))
+    except KeyboardInterrupt:
+        d = Interrupt.run_dir
+        sys.exit(f"aborted; continue with: python geppo.py --resume {d}"
+                 if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else "aborted")
+
+
+if __name__ == "__main__":
+    run()
