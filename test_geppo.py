@@ -32,7 +32,7 @@ import sweep
 import vtrace
 import weights
 
-HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, and README.md
+HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, README.md and docs/
 
 
 # ----------------------------------------------------------------------------
@@ -2255,11 +2255,21 @@ OUTPUT_DIRS = ("runs", ".venv")     # made by the README's commands, ignored by 
 
 
 # ----------------------------------------------------------------------------
-# README.md: the paper map, and every path it names is tracked
+# README.md and docs/*.md: the paper map, and every path and anchor they name is tracked
 # ----------------------------------------------------------------------------
+def doc_files():
+    """README.md and every Markdown page under docs/, as paths relative to the repository."""
+    docs = os.path.join(HERE, "docs")
+    return ["README.md"] + sorted(f"docs/{f}" for f in os.listdir(docs) if f.endswith(".md"))
+
+
+def read_doc(name):
+    return open(os.path.join(HERE, name)).read()
+
+
 def test_readme_paper_map_names_existing_code_and_tests():
-    text = open(os.path.join(HERE, "README.md")).read()
-    table = text.split("## The paper map")[1].split("###")[0]
+    text = read_doc("README.md")
+    table = re.split(r"\n#{1,3} ", text.split("## The paper map")[1])[0]      # up to the next heading
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
     modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights}
     for row in rows:
@@ -2275,26 +2285,33 @@ def test_readme_paper_map_names_existing_code_and_tests():
         assert needed in listed, f"the paper map does not list {needed}"
 
 
-def readme_repository_paths(text):
-    """The repository paths README.md promises, as (path, where) pairs:
+LINK = r"!?\[[^\]]*\]\(([^)\s]+)"        # [text](target) and ![alt](target)
+
+
+def readme_repository_paths(text, where="README.md"):
+    """The repository paths the page `where` (README.md or docs/NAME.md) promises, as (path, where)
+    pairs, each relative to the repository:
     - the target of every Markdown link and image, [text](target) and ![alt](target), but for
       targets with a scheme (http:, https:, mailto:) and pure anchors (#section); an anchor
-      after a path (results/results.md#hopper) is cut off;
-    - every backticked name in the first column of the Files table;
+      after a path (results/results.md#hopper) is cut off; a target is relative to the page's
+      directory (docs/results.md's ../results/runs is results/runs);
+    - every backticked name in the first column of the code table (README.md's "## The code");
     - every argument of a command that looks like a path: in the ```sh blocks (a # comment cut
       off) and in inline code spans that start with `python `, a word (quotes and [ ] stripped)
       that contains a / or ends in a file extension (plot.py, requirements.txt, results/runs),
       is not an option (-x, --x) and is not under runs/ or .venv/, which the commands themselves
-      make (runs/RUN_DIR, runs/sweep: the user's output, ignored by git).
-    Paths are relative to the README's directory."""
+      make (runs/RUN_DIR, runs/sweep: the user's output, ignored by git). Commands run from the
+      repository's top directory, so these are relative to it, whatever the page."""
     found = []
-    for target in re.findall(r"!?\[[^\]]*\]\(([^)\s]+)", text):
+    for target in re.findall(LINK, text):
         if not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I) and not target.startswith("#"):
-            found.append((target.split("#")[0], f"link ({target})"))
-    files = text.split("\n## Files")[1].split("\n## ")[0]
-    for row in files.splitlines():
-        if row.startswith("| `"):
-            found += [(name, "Files table") for name in re.findall(r"`([^`]+)`", row.split("|")[1])]
+            path = os.path.normpath(os.path.join(os.path.dirname(where), target.split("#")[0]))
+            found.append((path, f"{where}: link ({target})"))
+    if "\n## The code" in text:
+        files = text.split("\n## The code")[1].split("\n## ")[0]
+        for row in files.splitlines():
+            if row.startswith("| `"):
+                found += [(name, f"{where}: code table") for name in re.findall(r"`([^`]+)`", row.split("|")[1])]
     commands = [line.split(" #")[0] for block in re.findall(r"```sh\n(.*?)```", text, re.S) for line in block.splitlines()]
     commands += re.findall(r"`(python [^`]+)`", text)
     for command in commands:
@@ -2303,14 +2320,36 @@ def readme_repository_paths(text):
             first = word.split("/")[0]
             if (not word.startswith("-") and re.fullmatch(r"[\w.-]+(/[\w.-]*)*", word)
                     and ("/" in word or re.search(r"\.[A-Za-z]\w*$", word)) and first not in OUTPUT_DIRS):
-                found.append((word, f"command ({' '.join(command.split())})"))
+                found.append((word, f"{where}: command ({' '.join(command.split())})"))
     return found
 
 
+def heading_anchors(text):
+    """The anchors of a Markdown page's headings, as GitHub makes them: lower case, punctuation
+    but - and _ dropped, spaces as -, a repeated heading's anchor numbered -1, -2, ...;
+    lines inside ``` fences are not headings."""
+    anchors, seen, fenced = set(), {}, False
+    for line in text.splitlines():
+        fenced ^= line.startswith("```")
+        m = not fenced and re.match(r"#{1,6} +(.*?)\s*$", line)
+        if m:
+            slug = re.sub(r"[^\w\- ]", "", m.group(1).lower()).replace(" ", "-")
+            anchors.add(f"{slug}-{seen[slug]}" if slug in seen else slug)
+            seen[slug] = seen.get(slug, 0) + 1
+    return anchors
+
+
+def test_readme_heading_anchors_are_githubs():
+    text = "# Results\n## `progress.csv` columns\n```sh\n# not a heading\n```\n## Results\n### Wide policy: final return\n"
+    assert heading_anchors(text) == {"results", "progresscsv-columns", "results-1", "wide-policy-final-return"}
+
+
 def test_readme_names_only_tracked_paths():
-    """Every repository path README.md links to or names in a command (see readme_repository_paths)
-    is tracked by git: a file in `git ls-files`, or a directory holding one, so that no link or
-    command in the README can point at nothing in a clone."""
+    """Every repository path README.md or a page of docs/ links to or names in a command (see
+    readme_repository_paths) is tracked by git: a file in `git ls-files`, or a directory holding
+    one, so that no link or command can point at nothing in a clone. Every page of docs/ is
+    linked from README.md, and every anchor (#section) of a link is a heading of the page it
+    points to."""
     try:
         out = subprocess.run(["git", "ls-files", "-z"], cwd=HERE, capture_output=True, text=True)
     except FileNotFoundError:
@@ -2319,34 +2358,63 @@ def test_readme_names_only_tracked_paths():
         pytest.skip(f"not a git checkout: {out.stderr.strip()}")
     tracked = set(out.stdout.split("\0")) - {""}
     tracked_dirs = {f.rsplit("/", i)[0] for f in tracked for i in range(1, f.count("/") + 1)}   # a/b/c.txt: a/b, a
-    paths = readme_repository_paths(open(os.path.join(HERE, "README.md")).read())
-    assert {"plot.py", "requirements.txt", "results/results.md", "results/figures/Hopper-v4_return.png",
-            ".ci/run"} <= {p for p, _ in paths}, "readme_repository_paths no longer finds the README's paths"
-    missing = sorted({f"{p} ({where})" for p, where in paths
+    pages = doc_files()
+    paths = {page: readme_repository_paths(read_doc(page), page) for page in pages}
+    found = lambda page: {p for p, _ in paths[page]}
+    assert {"plot.py", "requirements.txt", "results/figures/HalfCheetah-v4_return.png", ".ci/run",
+            "docs/results.md"} <= found("README.md"), "readme_repository_paths no longer finds the README's paths"
+    assert {"results/results.md", "results/results_wide.md", "results/runs", "results/figures/Hopper-v4_return.png",
+            "plot.py"} <= found("docs/results.md"), "readme_repository_paths no longer finds docs/results.md's paths"
+    assert {"docs/results.md", "docs/runs.md", "docs/departures.md", "docs/performance.md"} <= set(pages)
+    unlinked = set(pages[1:]) - found("README.md")
+    assert not unlinked, f"README.md does not link to {sorted(unlinked)}"
+    missing = sorted({f"{p} ({where})" for page in pages for p, where in paths[page]
                       if os.path.normpath(p) not in tracked and os.path.normpath(p) not in tracked_dirs})
-    assert not missing, "README.md names paths that git does not track:\n" + "\n".join(missing)
+    assert not missing, "README.md and docs/ name paths that git does not track:\n" + "\n".join(missing)
+    links, broken = set(), []
+    for page in pages:
+        for target in re.findall(LINK, read_doc(page)):
+            if "#" in target and not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I):
+                path, anchor = target.split("#", 1)
+                path = os.path.normpath(os.path.join(os.path.dirname(page), path)) if path else page
+                links.add((path, anchor))
+                if anchor not in heading_anchors(read_doc(path)):
+                    broken.append(f"{page}: {target}")
+    assert {("README.md", "the-paper-map"), ("docs/results.md", "the-tasks"),
+            ("docs/runs.md", "progresscsv-columns")} <= links, "no longer finds the anchors of the links"
+    assert not broken, "links whose anchor is no heading of their page:\n" + "\n".join(broken)
 
 
 def test_readme_results_are_the_shipped_logs():
-    """Every results table in README.md is what plot.py makes of the shipped logs now
-    (python plot.py --readme README.md refills them): no number there is typed by hand."""
-    text = open(os.path.join(HERE, "README.md")).read()
-    assert len(plot.README_BLOCK.findall(text)) >= 3
+    """Every results table in README.md and docs/ is what plot.py makes of the shipped logs now
+    (python plot.py --readme README.md, and --readme docs/results.md, refill them): no number
+    there is typed by hand. The README shows the average return of both experiments (the
+    64-64 and the wide policy); docs/results.md has every table, the README's among them."""
+    blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
+    kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
+    envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
+    assert kinds("README.md") == {("results/runs", envs, "average"), ("results/runs_wide", envs, "average")}
+    assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 8
+    assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend"}
     cwd = os.getcwd()
     os.chdir(HERE)                                 # the blocks name their roots relative to the repository
     try:
-        refilled = plot.readme_blocks(text)
+        for page in blocks:
+            if blocks[page]:
+                text = read_doc(page)
+                assert plot.readme_blocks(text) == text, \
+                    f"{page}'s results differ from the logs: run python plot.py --readme {page}"
     finally:
         os.chdir(cwd)
-    assert refilled == text, "README.md's results differ from the logs: run python plot.py --readme README.md"
 
 
 def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
-    """results/results.md and results/results_wide.md are, byte for byte, what the README's
-    `python plot.py ... --table ... --md FILE` commands make of the shipped logs now."""
-    text = open(os.path.join(HERE, "README.md")).read()
-    commands = re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", text, re.M)
-    assert {md for _, md in commands} == {"results/results.md", "results/results_wide.md"}
+    """results/results.md and results/results_wide.md are, byte for byte, what the
+    `python plot.py ... --table ... --md FILE` commands of README.md and docs/ make of the
+    shipped logs now."""
+    commands = [c for page in doc_files()
+                for c in re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
+    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
     for line, md in commands:
         argv = shlex.split(line)
