@@ -2288,13 +2288,22 @@ def test_readme_paper_map_names_existing_code_and_tests():
 LINK = r"!?\[[^\]]*\]\(([^)\s]+)"        # [text](target) and ![alt](target)
 
 
+def page_links(text, page):
+    """(target, path, anchor) of every Markdown link and image on `page` whose target has no
+    scheme (http:, https:, mailto:): the path resolved against the page's directory, relative to
+    the repository (docs/results.md's ../results/runs is results/runs; a pure anchor, #section,
+    is the page itself), and the anchor after the #, '' when there is none."""
+    for target in re.findall(LINK, text):
+        if not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I):
+            path, _, anchor = target.partition("#")
+            yield target, os.path.normpath(os.path.join(os.path.dirname(page), path)) if path else page, anchor
+
+
 def readme_repository_paths(text, where="README.md"):
     """The repository paths the page `where` (README.md or docs/NAME.md) promises, as (path, where)
     pairs, each relative to the repository:
-    - the target of every Markdown link and image, [text](target) and ![alt](target), but for
-      targets with a scheme (http:, https:, mailto:) and pure anchors (#section); an anchor
-      after a path (results/results.md#hopper) is cut off; a target is relative to the page's
-      directory (docs/results.md's ../results/runs is results/runs);
+    - the path of every Markdown link and image (see page_links) but pure anchors (#section);
+      an anchor after a path (results/results.md#hopper) is cut off;
     - every backticked name in the first column of the code table (README.md's "## The code");
     - every argument of a command that looks like a path: in the ```sh blocks (a # comment cut
       off) and in inline code spans that start with `python `, a word (quotes and [ ] stripped)
@@ -2302,11 +2311,8 @@ def readme_repository_paths(text, where="README.md"):
       is not an option (-x, --x) and is not under runs/ or .venv/, which the commands themselves
       make (runs/RUN_DIR, runs/sweep: the user's output, ignored by git). Commands run from the
       repository's top directory, so these are relative to it, whatever the page."""
-    found = []
-    for target in re.findall(LINK, text):
-        if not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I) and not target.startswith("#"):
-            path = os.path.normpath(os.path.join(os.path.dirname(where), target.split("#")[0]))
-            found.append((path, f"{where}: link ({target})"))
+    found = [(path, f"{where}: link ({target})") for target, path, _ in page_links(text, where)
+             if not target.startswith("#")]
     if "\n## The code" in text:
         files = text.split("\n## The code")[1].split("\n## ")[0]
         for row in files.splitlines():
@@ -2373,10 +2379,8 @@ def test_readme_names_only_tracked_paths():
     assert not missing, "README.md and docs/ name paths that git does not track:\n" + "\n".join(missing)
     links, broken = set(), []
     for page in pages:
-        for target in re.findall(LINK, read_doc(page)):
-            if "#" in target and not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I):
-                path, anchor = target.split("#", 1)
-                path = os.path.normpath(os.path.join(os.path.dirname(page), path)) if path else page
+        for target, path, anchor in page_links(read_doc(page), page):
+            if anchor:
                 links.add((path, anchor))
                 if anchor not in heading_anchors(read_doc(path)):
                     broken.append(f"{page}: {target}")
