@@ -2312,7 +2312,8 @@ def test_readme_paper_map_names_existing_code_and_tests():
     text = read_doc("README.md")
     table = re.split(r"\n#{1,3} ", text.split("## The paper map")[1])[0]      # up to the next heading
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
-    modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights}
+    modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights, "cli": cli, "agent": agent,
+               "runs": runs}
     for row in rows:
         paper, _, code, tests = [cell.strip() for cell in row.strip("|").split("|")]
         for name in re.findall(r"`(\w+)\.(\w+)`", code):
