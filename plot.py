@@ -5,6 +5,7 @@ and the results tables, from the run directories under ROOT (any depth).
     python plot.py runs/sweep --table              # also print the tables and write ROOT/results.md
     python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy
     python plot.py results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
+    python plot.py results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
     python plot.py runs/sweep --out figs --window 100000 --partial
     python plot.py --readme README.md              # refill the README's results tables from the shipped logs
 
@@ -95,6 +96,22 @@ def improvement(g, b):
     return 100 * (g - b) / abs(b) if b else np.nan
 
 
+def bootstrap(samples, statistic, resamples=RESAMPLES, level=LEVEL, seed=0):
+    """The percentile bootstrap interval (lo, hi) of statistic(samples). Each array in `samples`
+    (an algorithm's per-seed values in one env: a stratum) is resampled with replacement to its
+    own size, independently of the others: a (resamples, len) array of draws per sample, drawn in
+    the order given from a Generator seeded afresh with `seed`, so an interval is reproducible
+    call to call. statistic takes the list of resampled (resamples, len) arrays and gives one
+    value per resample; the interval is the (1 - level)/2 and (1 + level)/2 percentiles of those
+    (np.percentile, linear)."""
+    rng = np.random.default_rng(seed)
+    drawn = [x[rng.integers(0, len(x), (resamples, len(x)))] for x in map(np.asarray, samples)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        values = statistic(drawn)
+    lo, hi = np.percentile(values, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
+
+
 def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
     """The percentile bootstrap interval (lo, hi), in %, of improvement(g, b) over seeds.
     Each of `resamples` resamples draws len(g) of GePPO's per-seed values and len(b) of the
@@ -105,16 +122,22 @@ def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
     a (resamples, len(g)) array, then the baseline's), so an env's interval is reproducible
     and does not depend on which other envs are tabled. None if either side has fewer than
     2 seeds: one seed resamples to itself and says nothing of the spread."""
-    g, b = np.asarray(g, float), np.asarray(b, float)
-    if len(g) < 2 or len(b) < 2:
+    return bootstrap_mean_improvement([(g, b)], resamples, level, seed)
+
+
+def bootstrap_mean_improvement(pairs, resamples=RESAMPLES, level=LEVEL, seed=0):
+    """The percentile bootstrap interval (lo, hi), in %, of the mean over envs of GePPO's
+    improvement, (1/E) sum_e improvement(g_e, b_e), for pairs [(g_e, b_e), ...] of per-seed
+    values: every (env, algorithm)'s seeds resampled independently (bootstrap(), in the order
+    g_1, b_1, g_2, b_2, ...; for one env this is bootstrap_improvement). None if any side of any
+    env has fewer than 2 seeds, as there."""
+    pairs = [(np.asarray(g, float), np.asarray(b, float)) for g, b in pairs]
+    if not pairs or min(min(len(g), len(b)) for g, b in pairs) < 2:
         return None
-    rng = np.random.default_rng(seed)
-    gm = g[rng.integers(0, len(g), (resamples, len(g)))].mean(1)
-    bm = b[rng.integers(0, len(b), (resamples, len(b)))].mean(1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        imp = 100 * (gm - bm) / np.abs(bm)
-    lo, hi = np.percentile(imp, [50 * (1 - level), 50 * (1 + level)])
-    return float(lo), float(hi)
+    def mean_improvement(drawn):
+        gs, bs = drawn[0::2], drawn[1::2]
+        return np.mean([100 * (g.mean(1) - b.mean(1)) / np.abs(b.mean(1)) for g, b in zip(gs, bs)], 0)
+    return bootstrap([x for pair in pairs for x in pair], mean_improvement, resamples, level, seed)
 
 
 def mean_se(x):
@@ -159,19 +182,53 @@ def load_run(d):
             "minutes": minutes, "curve": curve, "tv": tv}
 
 
-def summarise(root, partial=False, only=None):
+def parse_seeds(tokens):
+    """The seeds that --seeds names, sorted: each token a seed (7) or an inclusive range (0-4),
+    so `--seeds 0-4` is seeds 0, 1, 2, 3 and 4 and `--seeds 0 2 5-9` eight seeds."""
+    seeds = set()
+    for t in tokens:
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", t)
+        if not m or (m.group(2) and int(m.group(2)) < int(m.group(1))):
+            raise SystemExit(f"error: --seeds {' '.join(tokens)}: '{t}' is neither a seed nor a range "
+                             "low-high of seeds (give e.g. --seeds 0-4, or --seeds 0 2 5-9)")
+        seeds.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return sorted(seeds)
+
+
+def seeds_text(seeds):
+    """Seeds as --seeds would name them, runs of consecutive seeds as ranges: [0, 1, 2, 3, 4, 7] -> '0-4 7'."""
+    out, seeds = [], sorted(seeds)
+    for i, x in enumerate(seeds):
+        if i and x == seeds[i - 1] + 1:
+            out[-1][1] = x
+        else:
+            out.append([x, x])
+    return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
+
+
+def summarise(root, partial=False, only=None, seeds=None):
     """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
     GePPO's relative improvement in average return throughout training over each baseline and
     its bootstrap interval. only: a list of envs to keep, in the order to table them (default
-    every env under root, sorted); an env in it with no run under root is an error."""
+    every env under root, sorted); an env in it with no run under root is an error. seeds: the
+    seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
+    more seeds are added beside them; a seed with no run is no error (each row says how many
+    seeds it has), but seeds none of which has a run are."""
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} is not a directory")
     runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    if seeds is not None:
+        kept = [r for r in runs if r["seed"] in seeds]
+        if runs and not kept:
+            raise SystemExit(f"error: no runs of seeds {seeds_text(seeds)} under {root} "
+                             f"(seeds there: {seeds_text({r['seed'] for r in runs})})")
+        runs = kept
     if only:
         missing = [e for e in only if e not in {r["env"] for r in runs}]
         if missing:
             found = ", ".join(sorted({r["env"] for r in runs})) or "none"
-            raise SystemExit(f"error: no runs of {', '.join(missing)} under {root} (envs there: {found})")
+            of = f" (seeds {seeds_text(seeds)})" if seeds is not None else ""
+            raise SystemExit(f"error: no runs of {', '.join(missing)}{of} under {root} (envs there: {found})")
         runs = [r for r in runs if r["env"] in only]
     env_rank = (lambda e: only.index(e)) if only else (lambda e: 0)
     order = lambda r: (env_rank(r["env"]), r["env"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 9,
@@ -182,10 +239,10 @@ def summarise(root, partial=False, only=None):
         if r["steps"] and (r["finished"] or partial):
             groups.setdefault((r["env"], r["algo"]), []).append(r)
     for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
-        seeds = [r["seed"] for r in rs]
+        group_seeds = [r["seed"] for r in rs]
         differ = sorted(k for k in set().union(*(r["settings"] for r in rs))
                         if len({r["settings"].get(k) for r in rs}) > 1)
-        if len(set(seeds)) < len(seeds) or differ:
+        if len(set(group_seeds)) < len(group_seeds) or differ:
             dirs = ", ".join(r["dir"] for r in rs)
             raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
                              f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
@@ -201,7 +258,7 @@ def summarise(root, partial=False, only=None):
                 imp.setdefault(env, {})[base] = improvement(g, b)
                 interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
-            "partial_included": partial, "improvement": imp, "interval": interval}
+            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds}
 
 
 def envs(groups):
@@ -266,7 +323,8 @@ def table(s, title=None):
            "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
            f"and the last {EDGE:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
            f"return curve smoothed as in the figures (a trailing mean over {WINDOW:,} steps, in whole bins), its "
-           "highest value, where, and its last.", "",
+           "highest value, where, and its last."
+           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), "",
            SECTIONS["average"], "",
            "| env | seeds | " + " | ".join(label(a) for a in algos) + "".join(f" | GePPO vs {label(b)}" for b in bases)
            + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
@@ -345,16 +403,34 @@ def table(s, title=None):
     return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --envs(?: [^ :]+)+)?) : (average|final|tv|trend) -->\n)(.*?)(<!-- end -->)", re.S)
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (average|final|tv|trend) -->\n)"
+                         r"(.*?)(<!-- end -->)", re.S)
+
+
+def block_options(text):
+    """The --envs and --seeds of a README block's command, as {"envs": [...] or None, "seeds": [...] or None}."""
+    options, flag = {"envs": None, "seeds": None}, None
+    for token in text.split():
+        if token.startswith("--"):
+            flag = token[2:]
+            if options[flag] is not None:
+                raise SystemExit(f"error: a README block gives {token} twice: <!-- plot.py ...{text} : ... -->")
+            options[flag] = []
+        else:
+            options[flag].append(token)
+    if options["seeds"] is not None:
+        options["seeds"] = parse_seeds(options["seeds"])
+    return options
 
 
 def readme_blocks(text):
-    """text with every block `<!-- plot.py ROOT [--envs ENV ...] : average|final|tv|trend -->` ... `<!-- end -->`
-    (README.md's results) refilled with that section of table() for those runs, read from
+    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : average|final|tv|trend -->`
+    ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
+    envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
     def fill(m):
-        only = m.group(3).split()[1:] or None
-        t = table(summarise(m.group(2), only=only))
+        options = block_options(m.group(3))
+        t = table(summarise(m.group(2), only=options["envs"], seeds=options["seeds"]))
         part = t.split(SECTIONS[m.group(4)] + "\n", 1)[1].split("\n## ", 1)[0].strip("\n")
         return m.group(1) + part + "\n" + m.group(6)
     return README_BLOCK.sub(fill, text)
@@ -416,6 +492,9 @@ def main(argv=None):
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
+    p.add_argument("--seeds", nargs="+", metavar="SEED",
+                   help="only these seeds: seeds and inclusive ranges, e.g. --seeds 0-4 or --seeds 0 2 5-9 "
+                        "(default: every seed under ROOT)")
     p.add_argument("--title", help="the tables' heading (default 'Results: ROOT')")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
     p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
@@ -439,7 +518,7 @@ def main(argv=None):
     if args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
-    s = summarise(args.root, args.partial, args.envs)
+    s = summarise(args.root, args.partial, args.envs, args.seeds and parse_seeds(args.seeds))
     if not s["groups"]:
         p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {args.root}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))

@@ -2939,3 +2939,52 @@ def test_bench_quick_reports_every_ratio(tmp_path):
     lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
     assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
         R["ppo"]["sps"] / np.mean(lim[1:])]
+
+
+# ----------------------------------------------------------------------------
+# plot.py: the seed filter, the headline's interval, samples to reach PPO's final
+# return, robust statistics (IQM, probability of improvement), short runs' windows
+# ----------------------------------------------------------------------------
+def test_plot_seed_filter_on_the_command_line_and_in_readme_blocks(tmp_path, capsys):
+    """--seeds keeps the runs of those seeds (seeds and inclusive ranges), in summarise, on the
+    command line and in a README block; a block without --seeds keeps every seed."""
+    assert plot.parse_seeds(["0-4"]) == [0, 1, 2, 3, 4] and plot.parse_seeds(["5-9", "0", "2", "2"]) == [0, 2, 5, 6, 7, 8, 9]
+    assert plot.seeds_text([0, 1, 2, 3, 4, 7, 9, 10]) == "0-4 7 9-10" and plot.seeds_text([3]) == "3"
+    for bad in ("4-0", "x", "-1", "1-"):
+        with pytest.raises(SystemExit, match=f"'{bad}' is neither a seed nor a range"):
+            plot.parse_seeds(["0", bad])
+    root = tmp_path / "runs"
+    for seed, g, b in ((0, 100, 50), (1, 200, 150), (5, 900, 100)):
+        fake_run(str(root), "Hopper-v4", "geppo", seed, [g] * 6)
+        fake_run(str(root), "Hopper-v4", "ppo", seed, [b] * 6, eps=0.2)
+    fake_run(str(root), "Swimmer-v4", "geppo", 5, [1.0] * 6)          # seed 5 only
+    s = plot.summarise(str(root), only=["Hopper-v4"], seeds=[0, 1])
+    assert [r["seed"] for r in s["groups"]["Hopper-v4", "geppo"]["runs"]] == [0, 1]
+    # GePPO 150 against PPO 100: +50 %, the interval of the two-seed bootstrap test above
+    row = "| Hopper-v4 | 2 | 150.0 +- 50.0 | 100.0 +- 50.0 | +50.0 % [-33.3, +300.0] |"
+    assert row in plot.table(s).splitlines() and "Seeds 0-1 only (--seeds)." in plot.table(s)
+    assert s["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(50)
+    # every seed: GePPO (100 + 200 + 900) / 3 = 400 against (50 + 150 + 100) / 3 = 100: +300 %
+    assert plot.summarise(str(root), only=["Hopper-v4"])["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(300)
+    assert "(--seeds)" not in plot.table(plot.summarise(str(root)))
+    assert "Seeds 0-4 only (--seeds)." in plot.table(plot.summarise(str(root), seeds=[0, 1, 2, 3, 4]))   # as asked
+    with pytest.raises(SystemExit, match=r"no runs of Swimmer-v4 \(seeds 0-4\) under"):
+        plot.summarise(str(root), only=["Hopper-v4", "Swimmer-v4"], seeds=[0, 1, 2, 3, 4])
+    with pytest.raises(SystemExit, match="no runs of seeds 7-9 under .* \\(seeds there: 0-1 5\\)"):
+        plot.summarise(str(root), seeds=[7, 8, 9])
+    md = tmp_path / "t.md"
+    plot.main([str(root), "--table", "--no-plots", "--envs", "Hopper-v4", "--seeds", "0-1", "--md", str(md)])
+    assert row in md.read_text().splitlines()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 --seeds 0-1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --seeds 0 1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --envs Hopper-v4 : average -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "3 results blocks refilled" in capsys.readouterr().out
+    first, second, third = readme.read_text().split("<!-- end -->")[:3]
+    assert row in first.splitlines() and row in second.splitlines() and "Swimmer" not in second
+    assert "| Hopper-v4 | 3 | 400.0 +- 251.7 | 100.0 +- 28.9 | +300.0 % " in third
+    assert plot.readme_blocks(readme.read_text()) == readme.read_text()
+    readme.write_text(f"<!-- plot.py {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
+    with pytest.raises(SystemExit, match="gives --seeds twice"):
+        plot.main(["--readme", str(readme)])
