@@ -15,7 +15,10 @@ Plots smooth it with a trailing mean over --window steps (default 204,800 =
 2048 x 100, the window of the authors' plot_utils.py), taken as whole bins
 (window_bins), and shade half a standard error over seeds, as the paper does.
 Average return throughout training (the paper's metric) is the mean over all
-bins of the unsmoothed curve; final return the mean of the last 5 bins.
+bins of the unsmoothed curve; final return the mean of the last 5 bins. Each
+window (final return's 50,000 steps, the TV table's 100,000 at each end, the
+smoothing) is cut to a quarter of a shorter run (run_window), and the tables'
+headings and the figures' titles say the window used.
 GePPO's improvement over a baseline is (GePPO - base) / |base| of the means
 over seeds, with a 95 % percentile bootstrap interval over seeds beside it
 (bootstrap_improvement). Runs short of their total_steps are listed as partial
@@ -40,10 +43,11 @@ BASELINES = ("ppo", "ppo-adapt")
 WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py, --window)
 RESAMPLES = 10_000       # bootstrap resamples of the seeds
 LEVEL = 0.95             # the bootstrap interval's coverage
+FINAL = 50_000           # steps at the end of training that final return averages
 EDGE = 100_000           # steps at each end of training that the TV table averages
-SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)",
-            "tv": f"## TV step per update (first and last {EDGE:,} steps)",
-            "trend": "## Peak and end of the smoothed return"}          # table()'s, by README block kind
+DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
+SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
+KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -77,6 +81,23 @@ def window_bins(steps, bin_size=BIN):
     whole, as the authors' int(window / batch size) cuts it to whole batches: 204,800 steps
     make 20 bins of 10,000 (200,000 steps); 10,000 (or less) makes one bin, no smoothing."""
     return max(int(steps) // bin_size, 1)
+
+
+def run_window(steps, total):
+    """A window of `steps` environment steps for runs of `total` steps: window_bins(steps) bins,
+    but never more than a 1/SHARE (a quarter) of the run, in whole bins and at least one; given
+    back in steps, `steps` itself when it fits (so the authors' 204,800 keeps its name). A
+    1,000,000-step run keeps every default (a quarter is 250,000); a 200,000-step run's final
+    return and TV ends take 50,000 steps, a 20,000-step run's one bin, 10,000."""
+    bins = min(window_bins(steps), max(int(total) // SHARE // BIN, 1))
+    return steps if bins == window_bins(steps) else bins * BIN
+
+
+def run_windows(total):
+    """The tables' windows, in steps, for runs of `total` steps (None: the defaults): final
+    return's (FINAL), the TV table's at each end (EDGE), the peak-and-end smoothing (WINDOW),
+    each cut by run_window; and `length`, total itself."""
+    return {"length": total, **{k: v if total is None else run_window(v, total) for k, v in DEFAULT_WINDOWS.items()}}
 
 
 def group_curve(runs, what, window):
@@ -247,8 +268,11 @@ def summarise(root, partial=False, only=None, seeds=None):
             raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
                              f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
                              + "); plot runs of different settings under separate roots")
+    # one set of windows for the whole table, from the shortest run in it (its total_steps, so a
+    # partial run included with --partial does not shorten them)
+    w = run_windows(min((r["total"] for rs in groups.values() for r in rs), default=None))
     table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
-                   "final": [np.nanmean(r["curve"][-5:]) for r in rs],
+                   "final": [np.nanmean(r["curve"][-window_bins(w["final"]):]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
     imp, interval = {}, {}
     for env in envs(table):
@@ -258,7 +282,7 @@ def summarise(root, partial=False, only=None, seeds=None):
                 imp.setdefault(env, {})[base] = improvement(g, b)
                 interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
-            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds}
+            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w}
 
 
 def envs(groups):
@@ -304,77 +328,112 @@ def peak_end(runs, window=WINDOW):
     return f"peak {m[i]:.1f} at {x[i] / 1e6:.2f}M; end {m[-1]:.1f}"
 
 
+def algorithms(groups):
+    return sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
+
+
+def label(algo):
+    return LOOK.get(algo, (algo,))[0]
+
+
+def section(s, kind):
+    """One section of table(): its heading and its lines, for README block `kind` (KINDS)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    algos = algorithms(groups)
+    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
+    ants = [e for e in names if is_ant(e)]
+    out = []
+    if kind == "average":
+        out += ["| env | seeds | " + " | ".join(label(a) for a in algos)
+                + "".join(f" | GePPO vs {label(b)}" for b in bases) + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
+        uneven = False
+        for env in names:
+            n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
+            uneven |= len(set(n)) > 1
+            cells = [env, str(n[0]) if len(set(n)) == 1 else " / ".join(map(str, n))]
+            cells += [fmt(groups[env, a]["average"]) if (env, a) in groups else "" for a in algos]
+            for b in bases:
+                v = s["improvement"].get(env, {})
+                cells.append(f"{v[b]:+.1f} % {fmt_interval(s['interval'][env][b])}" if b in v else "")
+            out.append("| " + " | ".join(cells) + " |")
+        means = [("mean over envs", lambda env: True)]
+        if ants and len(ants) < len(names):
+            means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
+        for name, keep in means:
+            if bases:
+                vals = [mean_improvements(s, b, keep) for b in bases]
+                out.append(f"| **{name}** | |" + " |" * len(algos)
+                           + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
+        out.append("")
+        if uneven:
+            out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
+        for base in bases:
+            m, k = mean_improvements(s, base)
+            if k:
+                line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
+                m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
+                if ants and k2:
+                    line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
+                out.append(line)
+        return "## Average return throughout training", out
+    if kind == "final":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
+                                                for a in algos) + " |")
+        return f"## Final return (last {w['final']:,} steps)", out
+    if kind == "tv":
+        out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " |",
+                "|---" * (3 + len(algos)) + "|"]
+        for env in names:
+            runs = env_runs(groups, env)
+            geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
+            out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
+                       + " | ".join(tv_edges(groups[env, a]["runs"], w["edge"]) if (env, a) in groups else ""
+                                    for a in algos) + " |")
+        return f"## TV step per update (first and last {w['edge']:,} steps)", out
+    if kind == "trend":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"], w["trend"]) if (env, a) in groups
+                                                else "" for a in algos) + " |")
+        return "## Peak and end of the smoothed return", out
+    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS)}")
+
+
+def markdown(lines):
+    """Lines joined, blank lines never more than one in a row."""
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(lines))
+
+
 def table(s, title=None):
     """The Markdown results of a summarise() result: the main table (average return throughout
     training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
     improvement over envs with and without Ant), the final-return table, the TV step at the
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
-    per env each algorithm's per-seed numbers, steps reached and wall time."""
-    groups, names = s["groups"], envs(s["groups"])
-    algos = sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
-    label = lambda a: LOOK.get(a, (a,))[0]
-    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
-    ants = [e for e in names if is_ant(e)]
+    per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
+    s["windows"] (run_windows): the defaults, or a quarter of a shorter run."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    k = window_bins(w["final"])
+    cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
     out = [f"# {title or 'Results: ' + s['root']}", "",
            "Average return throughout training: mean over all 10,000-step bins of the training return (the paper's "
-           "metric); final return: mean of the last 5 bins (50,000 steps); mean +- standard error over seeds. "
+           f"metric); final return: mean of the last {f'{k} bins' if k > 1 else 'bin'} ({w['final']:,} steps); "
+           "mean +- standard error over seeds. "
            "GePPO vs a baseline: (GePPO - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
            f"bootstrap interval over seeds ({RESAMPLES:,} resamples of each algorithm's seeds, drawn independently; "
            "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
-           f"and the last {EDGE:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
-           f"return curve smoothed as in the figures (a trailing mean over {WINDOW:,} steps, in whole bins), its "
+           f"and the last {w['edge']:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
+           f"return curve smoothed as in the figures (a trailing mean over {w['trend']:,} steps, in whole bins), its "
            "highest value, where, and its last."
-           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), "",
-           SECTIONS["average"], "",
-           "| env | seeds | " + " | ".join(label(a) for a in algos) + "".join(f" | GePPO vs {label(b)}" for b in bases)
-           + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
-    uneven = False
-    for env in names:
-        n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
-        uneven |= len(set(n)) > 1
-        cells = [env, str(n[0]) if len(set(n)) == 1 else " / ".join(map(str, n))]
-        cells += [fmt(groups[env, a]["average"]) if (env, a) in groups else "" for a in algos]
-        for b in bases:
-            v = s["improvement"].get(env, {})
-            cells.append(f"{v[b]:+.1f} % {fmt_interval(s['interval'][env][b])}" if b in v else "")
-        out.append("| " + " | ".join(cells) + " |")
-    means = [("mean over envs", lambda env: True)]
-    if ants and len(ants) < len(names):
-        means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
-    for name, keep in means:
-        if bases:
-            vals = [mean_improvements(s, b, keep) for b in bases]
-            out.append(f"| **{name}** | |" + " |" * len(algos)
-                       + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
-    out.append("")
-    if uneven:
-        out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
-    for base in bases:
-        m, k = mean_improvements(s, base)
-        if k:
-            line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
-            m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
-            if ants and k2:
-                line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
-            out.append(line)
-    out += ["", SECTIONS["final"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
-            "|---" * (1 + len(algos)) + "|"]
-    for env in names:
-        out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
-                                            for a in algos) + " |")
-    out += ["", SECTIONS["tv"], "", "| env | eps_PPO/2 | eps_GePPO/2 | "
-            + " | ".join(label(a) for a in algos) + " |", "|---" * (3 + len(algos)) + "|"]
-    for env in names:
-        runs = env_runs(groups, env)
-        geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
-        out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
-                   + " | ".join(tv_edges(groups[env, a]["runs"]) if (env, a) in groups else "" for a in algos) + " |")
-    out += ["", SECTIONS["trend"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
-            "|---" * (1 + len(algos)) + "|"]
-    for env in names:
-        out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"]) if (env, a) in groups else ""
-                                            for a in algos) + " |")
-    out += ["", "## Per env and seed", ""]
+           + (f" These windows are cut to a quarter of the shortest run ({w['length']:,} steps), in whole bins "
+              f"(at least one); full-length runs get {DEFAULT_WINDOWS['final']:,}, {DEFAULT_WINDOWS['edge']:,} and "
+              f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
+           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), ""]
+    for kind in KINDS:
+        heading, lines = section(s, kind)
+        out += [heading, ""] + lines + [""]
+    out += ["## Per env and seed", ""]
     for env in names:
         out += [f"### {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
                 "per seed: average return | wall time, median (minutes) |", "|---|---|---|---|---|---|---|"]
@@ -400,10 +459,10 @@ def table(s, title=None):
         out += [f"Partial runs ({'included' if s['partial_included'] else 'left out; --partial includes them'}):"]
         out += [f"- {r['env']} {r['algo']} seed {r['seed']}: {r['steps']:,} of {r['total']:,} steps ({r['dir']})"
                 for r in s["partial"]]
-    return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).rstrip("\n") + "\n"
+    return markdown(out).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (average|final|tv|trend) -->\n)"
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS) + ") -->\n)"
                          r"(.*?)(<!-- end -->)", re.S)
 
 
@@ -430,9 +489,8 @@ def readme_blocks(text):
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
     def fill(m):
         options = block_options(m.group(3))
-        t = table(summarise(m.group(2), only=options["envs"], seeds=options["seeds"]))
-        part = t.split(SECTIONS[m.group(4)] + "\n", 1)[1].split("\n## ", 1)[0].strip("\n")
-        return m.group(1) + part + "\n" + m.group(6)
+        _, lines = section(summarise(m.group(2), only=options["envs"], seeds=options["seeds"]), m.group(4))
+        return m.group(1) + markdown(lines).strip("\n") + "\n" + m.group(6)
     return README_BLOCK.sub(fill, text)
 
 

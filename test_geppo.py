@@ -2463,7 +2463,7 @@ def test_summarise_and_table_by_hand(tmp_path):
     g = s["groups"]["Hopper-v4", "geppo"]
     assert [r["seed"] for r in g["runs"]] == [0, 1]                  # the partial seed 2 is left out
     np.testing.assert_allclose(g["average"], [100, 200])           # the NaN row's bin forward-fills 100
-    np.testing.assert_allclose(g["final"], [112, 212])
+    np.testing.assert_allclose(g["final"], [160, 260])            # the last bin: a quarter of 60,000 steps is under two
     assert g["minutes"] == pytest.approx(4.0)                       # median of 2 and 6
     assert plot.mean_se(g["average"]) == pytest.approx((150, 50))   # std ddof=1 = 70.71, / sqrt(2)
     assert s["improvement"]["Hopper-v4"] == pytest.approx({"ppo": 50.0, "ppo-adapt": 175.0})
@@ -2471,7 +2471,7 @@ def test_summarise_and_table_by_hand(tmp_path):
     assert [(r["seed"], r["steps"]) for r in s["partial"]] == [(2, 30000)]
 
     text = plot.table(s)
-    assert "| GePPO | 2 | 60,000 | 150.0 +- 50.0 | 162.0 +- 50.0 | 0: 100.0, 1: 200.0 | 4.00 |" in text
+    assert "| GePPO | 2 | 60,000 | 150.0 +- 50.0 | 210.0 +- 50.0 | 0: 100.0, 1: 200.0 | 4.00 |" in text
     assert "| PPO-Adapt | 1 | 60,000 | 20.0 (n=1) | 20.0 (n=1) | 0: 20.0 |" in text
     assert "GePPO over PPO: +50.0 %" in text and "GePPO over PPO-Adapt: +175.0 %" in text
     assert "Mean improvement of GePPO over PPO: +75.0 % over 2 envs" in text
@@ -2494,10 +2494,12 @@ def test_tv_edges_and_peak_end_by_hand(tmp_path):
     assert plot.peak_end(runs, window=20_000) == "peak 5.0 at 0.03M; end 3.5"
     make_fake_sweep(str(tmp_path))
     text = plot.table(plot.summarise(str(tmp_path)))
-    # fake runs: tv 0.01 ... 0.06 over 6 bins, so 100,000 steps at each end is the whole run; GePPO's eps 0.1
-    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 |" in text
-    # GePPO: the mean [90, 150, 150, 150, 150, 210] smoothed from the start: 90, 120, ..., 150; flat: the first bin
-    assert "| Hopper-v4 | peak 150.0 at 0.06M; end 150.0 | peak 100.0 at 0.01M; end 100.0 |" in text
+    # fake runs: tv 0.01 ... 0.06 over 6 bins of 60,000 steps, so each end is a bin (a quarter of the run, in
+    # whole bins) and the heading says so; GePPO's eps 0.1
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 |" in text
+    assert "## TV step per update (first and last 10,000 steps)" in text
+    # GePPO: the mean [90, 150, 150, 150, 150, 210], unsmoothed (one bin); flat: the first bin
+    assert "| Hopper-v4 | peak 210.0 at 0.06M; end 210.0 | peak 100.0 at 0.01M; end 100.0 |" in text
 
 
 def exact_bootstrap(g, b):
@@ -2572,7 +2574,7 @@ def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_pa
     # PPO: (100 + 100 + 50) / 3 and without Ant (100 + 50) / 2; PPO-Adapt has no Ant: (0 + 175) / 2 both
     assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+87.5 %** (2 envs) |" in lines
     assert "| **mean over envs without Ant-v5** | | | | | **+75.0 %** (2 envs) | **+87.5 %** (2 envs) |" in lines
-    assert "| Hopper-v4 | 162.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 |" in lines       # final return
+    assert "| Hopper-v4 | 210.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 |" in lines       # final return: the last bin
     assert "95 % bootstrap interval over seeds [-33.3, +300.0] % (2 and 2 seeds)" in text
     columns = None                                   # each Markdown table row has its header's columns
     for line in lines:
@@ -2988,3 +2990,45 @@ def test_plot_seed_filter_on_the_command_line_and_in_readme_blocks(tmp_path, cap
     readme.write_text(f"<!-- plot.py {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
     with pytest.raises(SystemExit, match="gives --seeds twice"):
         plot.main(["--readme", str(readme)])
+
+
+def test_plot_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
+    """A window is never more than a quarter of the run (in whole bins, at least one), and the
+    headings and the text say the window used; full-length runs keep every default."""
+    assert [plot.run_window(50_000, t) for t in (1_000_000, 200_000, 100_000, 60_000, 20_000, 5_000)] == \
+        [50_000, 50_000, 20_000, 10_000, 10_000, 10_000]
+    assert [plot.run_window(plot.WINDOW, t) for t in (1_000_000, 819_200, 200_000)] == [204_800, 204_800, 50_000]
+    texts = {}
+    for total in (20_000, 200_000, 1_000_000):
+        root = str(tmp_path / str(total))
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        texts[total] = plot.table(s)
+        assert s["windows"]["length"] == total
+    short = texts[20_000]
+    # two bins: the last one is the final return: seed 0's curve [0, 1], seed 1's [10, 11]
+    assert "## Final return (last 10,000 steps)" in short and "| Hopper-v4 | 6.0 +- 5.0 |" in short
+    assert "## TV step per update (first and last 10,000 steps)" in short
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in short        # tv 0.01, 0.02: one bin each end
+    assert "final return: mean of the last bin (10,000 steps)" in short and "over the first and the last 10,000" in short
+    assert "a trailing mean over 10,000 steps" in short and "cut to a quarter of the shortest run (20,000 steps)" in short
+    assert "| Hopper-v4 | peak 6.0 at 0.02M; end 6.0 |" in short                # unsmoothed: mean [5, 6]
+    mid = texts[200_000]
+    # 20 bins, a quarter is 5: final return the mean of bins 15-19, (15 + ... + 19) / 5 = 17 and 27
+    assert "## Final return (last 50,000 steps)" in mid and "| Hopper-v4 | 22.0 +- 5.0 |" in mid
+    assert "## TV step per update (first and last 50,000 steps)" in mid and "a trailing mean over 50,000 steps" in mid
+    # tv 0.01 ... 0.20: the first five bins' mean 0.03, the last five's 0.18
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0300 -> 0.1800 |" in mid
+    full = texts[1_000_000]
+    assert "## Final return (last 50,000 steps)" in full and "## TV step per update (first and last 100,000 steps)" in full
+    assert "a trailing mean over 204,800 steps, in whole bins" in full and "cut to a quarter" not in full
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0550 -> 0.9550 |" in full            # ten bins each end
+    # a partial run included with --partial does not shorten the windows: they follow total_steps
+    fake_run(str(tmp_path / "1000000"), "Hopper-v4", "geppo", 2, np.arange(3.0), total=1_000_000)
+    assert plot.summarise(str(tmp_path / "1000000"), partial=True)["windows"]["final"] == 50_000
+    # a README block of the short run: the same section, its body
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in readme.read_text()
