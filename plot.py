@@ -48,6 +48,7 @@ EDGE = 100_000           # steps at each end of training that the TV table avera
 DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
 SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
 KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
+EXTRA = ("headline",)    # sections that README blocks and table(extra=True) (--extra) add after those
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -398,7 +399,45 @@ def section(s, kind):
             out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"], w["trend"]) if (env, a) in groups
                                                 else "" for a in algos) + " |")
         return "## Peak and end of the smoothed return", out
-    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS)}")
+    if kind == "headline":
+        return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
+    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+
+
+def headline(s):
+    """The headline: GePPO's improvement over each baseline averaged over envs, (1/E) sum_e
+    improvement(GePPO_e, base_e), in average return throughout training (the average table's
+    mean rows, the same numbers) and in final return, over every env and without Ant, each
+    with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
+    algorithm's seeds resampled independently)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    if not bases:
+        return ["No env has runs of GePPO and of a baseline: no improvement to average."]
+    ants = [e for e in names if is_ant(e)]
+    keeps = [("", lambda env: True)]
+    if ants and len(ants) < len(names):
+        keeps.append((f", without {', '.join(ants)}", lambda env: not is_ant(env)))
+    out = ["| mean over envs | " + " | ".join(f"GePPO vs {label(b)}" for b in bases) + " |",
+           "|---" * (1 + len(bases)) + "|"]
+    for metric, name in (("average", "average return throughout training"),
+                         ("final", f"final return (last {w['final']:,} steps)")):
+        for suffix, keep in keeps:
+            cells = []
+            for b in bases:
+                pairs = [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
+                         if keep(e) and (e, "geppo") in groups and (e, b) in groups]
+                if not pairs:
+                    cells.append("")
+                    continue
+                ci = bootstrap_mean_improvement(pairs)
+                m = float(np.mean([improvement(g, x) for g, x in pairs]))
+                cells.append(f"{m:+.1f} % " + (fmt_interval(ci) if ci else "(a side with one seed: no interval)")
+                             + f" ({len(pairs)} env{'s' * (len(pairs) != 1)})")
+            out.append(f"| {name}{suffix} | " + " | ".join(cells) + " |")
+    out += ["", f"In brackets the {100 * LEVEL:g} % bootstrap interval of the mean over envs: {RESAMPLES:,} "
+            "resamples, each env's and algorithm's seeds drawn independently (percentile interval)."]
+    return out
 
 
 def markdown(lines):
@@ -406,13 +445,15 @@ def markdown(lines):
     return re.sub(r"\n{3,}", "\n\n", "\n".join(lines))
 
 
-def table(s, title=None):
+def table(s, title=None, extra=False):
     """The Markdown results of a summarise() result: the main table (average return throughout
     training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
     improvement over envs with and without Ant), the final-return table, the TV step at the
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
     per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
-    s["windows"] (run_windows): the defaults, or a quarter of a shorter run."""
+    s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
+    sections of EXTRA (the headline with its interval), which are left out by default so that
+    the tables made before them (results/*.md) stay as they were."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     k = window_bins(w["final"])
     cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
@@ -430,7 +471,7 @@ def table(s, title=None):
               f"(at least one); full-length runs get {DEFAULT_WINDOWS['final']:,}, {DEFAULT_WINDOWS['edge']:,} and "
               f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
            + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), ""]
-    for kind in KINDS:
+    for kind in KINDS + EXTRA * extra:
         heading, lines = section(s, kind)
         out += [heading, ""] + lines + [""]
     out += ["## Per env and seed", ""]
@@ -462,7 +503,7 @@ def table(s, title=None):
     return markdown(out).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS) + ") -->\n)"
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
                          r"(.*?)(<!-- end -->)", re.S)
 
 
@@ -483,7 +524,7 @@ def block_options(text):
 
 
 def readme_blocks(text):
-    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : average|final|tv|trend -->`
+    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
     ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
     envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
@@ -547,6 +588,8 @@ def main(argv=None):
                    help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors'; taken as whole "
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
+    p.add_argument("--extra", action="store_true", help="--table also makes the sections "
+                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
@@ -581,7 +624,7 @@ def main(argv=None):
         p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {args.root}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))
     if args.table:
-        text = table(s, args.title)
+        text = table(s, args.title, args.extra)
         print(text)
         path = args.md or os.path.join(args.root, "results.md")
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

@@ -3032,3 +3032,55 @@ def test_plot_short_runs_tables_windows_and_headings_follow_their_length(tmp_pat
     readme.write_text(f"<!-- plot.py {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in readme.read_text()
+
+
+def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
+    """The mean over envs of GePPO's improvement, in average and final return, with the
+    bootstrap interval of that mean (each env's and algorithm's seeds resampled independently),
+    against an enumeration by hand."""
+    # one env: the same draws as bootstrap_improvement, so the same interval
+    g, b = [2571.4, 2965.4, 2746.0, 2511.9, 3118.8], [2735.9, 2401.3, 2545.9, 2525.1, 2428.0]
+    assert plot.bootstrap_mean_improvement([(g, b)]) == plot.bootstrap_improvement(g, b)
+    # two envs written out: a fresh Generator(0), draws in the order g1, b1, g2, b2
+    g2, b2 = [10.0, 30.0, 20.0], [10.0, 12.0]
+    rng = np.random.default_rng(0)
+    draws = [np.asarray(x)[rng.integers(0, len(x), (10_000, len(x)))].mean(1) for x in (g, b, g2, b2)]
+    mean = (100 * (draws[0] - draws[1]) / draws[1] + 100 * (draws[2] - draws[3]) / draws[3]) / 2
+    assert plot.bootstrap_mean_improvement([(g, b), (g2, b2)]) == pytest.approx(tuple(np.percentile(mean, [2.5, 97.5])),
+                                                                                rel=1e-12)
+    assert plot.bootstrap_mean_improvement([(g, b), ([1.0], b2)]) is None          # one seed: no interval
+    root = str(tmp_path)
+    # Hopper: GePPO [100, 200] against PPO [100, 100]: +50 %, a resample +0, +50 or +100 % with chance 1/4, 1/2, 1/4;
+    # Walker2d: +0 % in every resample; Ant: +200 % in every resample
+    for env, gs, bs in (("Hopper-v4", (100, 200), (100, 100)), ("Walker2d-v4", (100, 100), (100, 100)),
+                        ("Ant-v5", (300, 300), (100, 100))):
+        for seed, (x, y) in enumerate(zip(gs, bs)):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    fake_run(root, "Hopper-v4", "ppo-adapt", 0, [150] * 6, eps=0.2)               # one seed
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Ant-v5"])
+    heading, lines = plot.section(s, "headline")
+    assert heading == "## Mean improvement over envs, with its 95 % interval"
+    # over the three: (50 + 0 + 200) / 3; a resample's mean is 200/3, 250/3 or 100 (each at least 1/4: the ends);
+    # without Ant: (50 + 0) / 2, a resample 0, 25 or 50; PPO-Adapt has Hopper only, at one seed
+    assert lines[:6] == [
+        "| mean over envs | GePPO vs PPO | GePPO vs PPO-Adapt |", "|---|---|---|",
+        "| average return throughout training | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |",
+        "| final return (last 10,000 steps) | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| final return (last 10,000 steps), without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |"]
+    # the average table's mean rows are the same numbers, without the interval; table() leaves the section out
+    # unless asked, and --extra asks
+    assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+0.0 %** (1 env) |" in plot.table(s)
+    assert "## Mean improvement" not in plot.table(s) and heading in plot.table(s, extra=True)
+    plot.main([root, "--table", "--no-plots", "--extra", "--md", str(tmp_path / "t.md")])
+    assert "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0]" in (tmp_path / "t.md").read_text()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 Walker2d-v4 --seeds 0-1 : headline -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| average return throughout training | +25.0 % [+0.0, +50.0] (2 envs) |" in readme.read_text()
+    assert "without" not in readme.read_text()                 # no Ant tabled: no row without it
