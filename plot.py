@@ -48,7 +48,7 @@ EDGE = 100_000           # steps at each end of training that the TV table avera
 DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
 SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
 KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
-EXTRA = ("headline",)    # sections that README blocks and table(extra=True) (--extra) add after those
+EXTRA = ("headline", "reach")    # sections that README blocks and table(extra=True) (--extra) add after those
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -401,7 +401,51 @@ def section(s, kind):
         return "## Peak and end of the smoothed return", out
     if kind == "headline":
         return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
+    if kind == "reach":
+        return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
     raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+
+
+def reach_step(geppo_runs, target, window):
+    """The first step at which GePPO's return curve, the mean over seeds smoothed by a trailing
+    mean over `window` steps (group_curve: fewer bins at the start), is at least `target`,
+    to the bin (the step at the bin's end); None if it never is."""
+    x, m, _ = group_curve(geppo_runs, "curve", window)
+    hit = np.flatnonzero(m >= target)                  # NaN (no return logged yet) never reaches
+    return int(x[hit[0]]) if hit.size else None
+
+
+def reach(s):
+    """Per env, PPO's final return (the mean over its seeds of the final table's return, the
+    last w["final"] steps) and the samples GePPO needs to reach it: reach_step with the same
+    window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the paper's
+    main text: GePPO needs 15 % to 77 % fewer samples than PPO to reach PPO's final return);
+    then the range of that share over the envs where GePPO reaches it."""
+    groups, w = s["groups"], s["windows"]
+    names = [e for e in envs(groups) if (e, "geppo") in groups and (e, "ppo") in groups]
+    if not names:
+        return ["No env has runs of GePPO and of PPO."]
+    out = ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|"]
+    saved, totals = [], set()
+    for env in names:
+        ppo = groups[env, "ppo"]
+        total = min(r["total"] for r in ppo["runs"])
+        totals.add(total)
+        step = reach_step(groups[env, "geppo"]["runs"], np.mean(ppo["final"]), w["final"])
+        if step is not None:
+            saved.append(100 * (1 - step / total))
+        out.append(f"| {env} | {fmt(ppo['final'])} | " + (f"{step:,} | {saved[-1]:.1f} % |" if step is not None
+                                                         else "not reached | |"))
+    k = len(saved)
+    reached = f"({k} of {len(names)} env{'s' * (len(names) != 1)} reach{'es' * (k == 1)} it)"
+    spread = f"**{min(saved):.1f} % to {max(saved):.1f} %** " if k > 1 else f"**{saved[0]:.1f} %** " if k else ""
+    out.append(f"| **range over envs** | | | {spread}{reached} |")
+    run = f"{totals.pop():,} steps" if len(totals) == 1 else "steps (its total_steps)"
+    out += ["", f"PPO's final return: the mean over its seeds of the return of its last {w['final']:,} steps. GePPO "
+            "reaches it at the first step (to the 10,000-step bin) where the mean over its seeds of the return, "
+            f"smoothed by a trailing mean over the same {w['final']:,} steps, is at least that; samples saved: "
+            f"1 - that step / PPO's {run}."]
+    return out
 
 
 def headline(s):
@@ -452,7 +496,7 @@ def table(s, title=None, extra=False):
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
     per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
     s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
-    sections of EXTRA (the headline with its interval), which are left out by default so that
+    sections of EXTRA (the headline with its interval, samples to reach PPO's final return), which are left out by default so that
     the tables made before them (results/*.md) stay as they were."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     k = window_bins(w["final"])
@@ -589,7 +633,8 @@ def main(argv=None):
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
-                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval")
+                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, and the "
+                   "samples GePPO needs to reach PPO's final return")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")

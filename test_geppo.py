@@ -3084,3 +3084,42 @@ def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
     plot.main(["--readme", str(readme)])
     assert "| average return throughout training | +25.0 % [+0.0, +50.0] (2 envs) |" in readme.read_text()
     assert "without" not in readme.read_text()                 # no Ant tabled: no row without it
+
+
+def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
+    """PPO's final return (mean over seeds of the last 50,000 steps of a 200,000-step run), the
+    first step where GePPO's seed-mean return smoothed over the same 50,000 steps reaches it,
+    and the share of PPO's steps saved; not reached where it never does; the range row."""
+    root, total = str(tmp_path), 200_000
+    j = np.arange(20.0)                        # bins 0-19; bin j ends at step 10,000 (j + 1)
+    # Hopper: PPO's final (92 + 110) / 2 = 101; GePPO's seed mean 10 (j + 1), over 5 bins 10 (j - 1) from bin 4 on
+    # (5 (j + 2) before): 100 at bin 11, 110 at bin 12, step 130,000, so 1 - 130,000 / 200,000 = 35 % saved
+    for seed, (g, b) in enumerate(((10 * (j + 1) - 5, 92), (10 * (j + 1) + 5, 110))):
+        fake_run(root, "Hopper-v4", "geppo", seed, g, total=total)
+        fake_run(root, "Hopper-v4", "ppo", seed, [b] * 20, total=total, eps=0.2)
+    # Walker2d: GePPO 50 throughout against PPO's 100: not reached; Swimmer: 200 against 100, at the first bin
+    for env, g, b in (("Walker2d-v4", 50, 100), ("Swimmer-v4", 200, 100)):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [g] * 20, total=total)
+            fake_run(root, env, "ppo", seed, [b] * 20, total=total, eps=0.2)
+    fake_run(root, "Ant-v5", "geppo", 0, [1.0] * 20, total=total)                 # no PPO: left out
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5"])
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 101, 50_000) == 130_000
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 100, 50_000) == 120_000    # reaching is >=
+    heading, lines = plot.section(s, "reach")
+    assert heading == "## Samples to reach PPO's final return (means over 50,000 steps)"
+    assert lines[:6] == ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|",
+                         "| Hopper-v4 | 101.0 +- 9.0 | 130,000 | 35.0 % |",
+                         "| Walker2d-v4 | 100.0 +- 0.0 | not reached | |",
+                         "| Swimmer-v4 | 100.0 +- 0.0 | 10,000 | 95.0 % |",
+                         "| **range over envs** | | | **35.0 % to 95.0 %** (2 of 3 envs reach it) |"]
+    assert "1 - that step / PPO's 200,000 steps." in lines[-1]
+    one = plot.summarise(root, only=["Walker2d-v4", "Swimmer-v4"])
+    assert "| **range over envs** | | | **95.0 %** (1 of 2 envs reaches it) |" in plot.section(one, "reach")[1]
+    assert plot.section(plot.summarise(root, only=["Ant-v5"]), "reach")[1] == ["No env has runs of GePPO and of PPO."]
+    assert heading in plot.table(s, extra=True) and heading not in plot.table(s)
+    # a short run's windows: 60,000 steps, the last bin, GePPO [40, 100, 100, 100, 100, 160] and [140, 200, ...]
+    # unsmoothed, mean 90, 150, ...; PPO's final 100: reached at the second bin, 1 - 20,000 / 60,000 saved
+    make_fake_sweep(str(tmp_path / "short"))
+    heading, lines = plot.section(plot.summarise(str(tmp_path / "short")), "reach")
+    assert heading.endswith("(means over 10,000 steps)") and "| Hopper-v4 | 100.0 +- 50.0 | 20,000 | 66.7 % |" in lines
