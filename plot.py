@@ -48,7 +48,7 @@ EDGE = 100_000           # steps at each end of training that the TV table avera
 DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
 SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
 KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
-EXTRA = ("headline", "reach")    # sections that README blocks and table(extra=True) (--extra) add after those
+EXTRA = ("headline", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -128,9 +128,8 @@ def bootstrap(samples, statistic, resamples=RESAMPLES, level=LEVEL, seed=0):
     (np.percentile, linear)."""
     rng = np.random.default_rng(seed)
     drawn = [x[rng.integers(0, len(x), (resamples, len(x)))] for x in map(np.asarray, samples)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        values = statistic(drawn)
-    lo, hi = np.percentile(values, [50 * (1 - level), 50 * (1 + level)])
+    with np.errstate(divide="ignore", invalid="ignore"):       # a resampled baseline mean of 0: inf, as improvement's NaN
+        lo, hi = np.percentile(statistic(drawn), [50 * (1 - level), 50 * (1 + level)])
     return float(lo), float(hi)
 
 
@@ -403,7 +402,79 @@ def section(s, kind):
         return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
     if kind == "reach":
         return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
+    if kind == "robust":
+        return "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust(s)
     raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+
+
+def iqm(x, axis=-1):
+    """The interquartile mean (Agarwal et al., 2021): the mean of the middle half of x's values
+    along axis, floor(n/4) of the n cut from each end of the sorted values, as
+    scipy.stats.trim_mean(x, 0.25) (rliable's IQM). Half the values decide it, so one outlying
+    seed moves it less than the mean, while it uses more of the runs than the median."""
+    x = np.sort(x, axis)
+    n = x.shape[axis]
+    return np.take(x, np.arange(n // 4, n - n // 4), axis).mean(axis)
+
+
+def improvement_probability(x, y):
+    """P(X > Y) of two algorithms' runs in one env, the Mann-Whitney form: the mean over all
+    pairs (i, j) of [x_i > y_j] + 1/2 [x_i = y_j] (the last axis of each holds the runs, any
+    axes before it are resamples). Ranks only: a monotone normalisation leaves it unchanged."""
+    d = np.asarray(x)[..., :, None] - np.asarray(y)[..., None, :]
+    return ((d > 0) + 0.5 * (d == 0)).mean((-2, -1))
+
+
+def normalised_scores(groups, names, algos):
+    """Each run's average return throughout training, min-max normalised per env:
+    (x - min) / (max - min) over that env's runs of every algorithm in algos (0: the env's
+    lowest run, 1: its highest), so that envs of different return scales can be pooled; an env
+    whose runs are all equal scores 1/2. {(env, algo): array over seeds}."""
+    out = {}
+    for env in names:
+        every = np.concatenate([groups[env, a]["average"] for a in algos])
+        lo, hi = every.min(), every.max()
+        for a in algos:
+            x = np.asarray(groups[env, a]["average"], float)
+            out[env, a] = (x - lo) / (hi - lo) if hi > lo else np.full(len(x), 0.5)
+    return out
+
+
+def robust(s):
+    """Robust statistics of the average return throughout training (Agarwal et al., NeurIPS
+    2021, "Deep RL at the edge of the statistical precipice"), over the envs with runs of every
+    algorithm tabled: per algorithm the IQM (iqm) of all its runs' normalised scores
+    (normalised_scores; all envs x seeds), and GePPO's probability of improvement over each
+    other algorithm X, the mean over envs of improvement_probability(GePPO_e, X_e). Each with a
+    95 % stratified bootstrap interval (bootstrap: each env's and algorithm's seeds resampled
+    independently, rliable's stratified bootstrap), none if a stratum has a single seed."""
+    groups, algos = s["groups"], algorithms(s["groups"])
+    names = [e for e in envs(groups) if all((e, a) in groups for a in algos)]
+    if not names:
+        return ["No env has runs of every algorithm."]
+    z = normalised_scores(groups, names, algos)
+    interval = lambda strata, statistic: (bootstrap(strata, statistic) if min(map(len, strata)) > 1 else None)
+    show = lambda v, ci: f"{v:.2f} " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "(a single seed: no interval)")
+    out = ["| algorithm | runs | IQM | P(GePPO > algorithm) |", "|---|---|---|---|"]
+    for a in algos:
+        strata = [z[e, a] for e in names]
+        cells = [label(a), str(sum(map(len, strata))),
+                 show(iqm(np.concatenate(strata)), interval(strata, lambda d: iqm(np.concatenate(d, 1), 1)))]
+        if a != "geppo" and "geppo" in algos:
+            pairs = [x for e in names for x in (z[e, "geppo"], z[e, a])]
+            p = lambda d: np.mean([improvement_probability(d[i], d[i + 1]) for i in range(0, len(d), 2)], 0)
+            cells.append(show(float(p(pairs)), interval(pairs, p)))
+        else:
+            cells.append("")
+        out.append("| " + " | ".join(cells) + " |")
+    out += ["", f"Score: a run's average return throughout training, min-max normalised per env over that env's runs "
+            f"of {', '.join(map(label, algos))} (0: its lowest run, 1: its highest), in the {len(names)} "
+            f"env{'s' * (len(names) != 1)} with runs of each. IQM: the interquartile mean, the mean of the middle half "
+            "of an algorithm's scores over all envs and seeds. P(GePPO > X): per env the share of (GePPO run, X run) "
+            "pairs in which GePPO's is the higher, ties counting one half, mean over envs. In brackets the "
+            f"{100 * LEVEL:g} % stratified bootstrap interval: {RESAMPLES:,} resamples, each env's and algorithm's "
+            "seeds drawn independently (percentile interval). After Agarwal et al. (NeurIPS 2021)."]
+    return out
 
 
 def reach_step(geppo_runs, target, window):
@@ -496,7 +567,8 @@ def table(s, title=None, extra=False):
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
     per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
     s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
-    sections of EXTRA (the headline with its interval, samples to reach PPO's final return), which are left out by default so that
+    sections of EXTRA (the headline with its interval, samples to reach PPO's final return, robust
+    statistics), which are left out by default so that
     the tables made before them (results/*.md) stay as they were."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     k = window_bins(w["final"])
@@ -634,7 +706,8 @@ def main(argv=None):
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
                    f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, and the "
-                   "samples GePPO needs to reach PPO's final return")
+                   "samples GePPO needs to reach PPO's final return, and robust statistics (IQM and probability "
+                   "of improvement)")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")

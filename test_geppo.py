@@ -3123,3 +3123,73 @@ def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
     make_fake_sweep(str(tmp_path / "short"))
     heading, lines = plot.section(plot.summarise(str(tmp_path / "short")), "reach")
     assert heading.endswith("(means over 10,000 steps)") and "| Hopper-v4 | 100.0 +- 50.0 | 20,000 | 66.7 % |" in lines
+
+
+def test_plot_robust_statistics_by_hand(tmp_path):
+    """IQM of min-max normalised scores and the probability of improvement (Agarwal et al.,
+    2021), with stratified bootstrap intervals, against numbers by hand."""
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(1)
+    for n in range(1, 14):                                   # floor(n/4) cut from each end, as trim_mean
+        x = rng.normal(size=(3, n))
+        np.testing.assert_allclose(plot.iqm(x, 1), scipy_stats.trim_mean(x, 0.25, axis=1))
+    assert plot.iqm(np.array([5.0, 0, 1, 2, 3, 4, 100, -50])) == pytest.approx(2.5)     # mean of 1, 2, 3, 4
+    # pairs (1, 2), (1, 2), (2, 2), (2, 2), (3, 2), (3, 2): 0 + 0 + 1/2 + 1/2 + 1 + 1 over 6
+    assert plot.improvement_probability([1.0, 2, 3], [2.0, 2]) == pytest.approx(0.5)
+    root = str(tmp_path / "hand")
+    # Hopper's runs span 0 to 8: GePPO (4, 8) -> (0.5, 1), PPO (0, 4) -> (0, 0.5), PPO-Adapt (2, 6) -> (0.25, 0.75);
+    # Walker2d's 10 to 50: GePPO (30, 50) -> (0.5, 1), PPO (10, 10) -> (0, 0), PPO-Adapt (50, 10) -> (1, 0)
+    for env, runs_of in (("Hopper-v4", {"geppo": (4, 8), "ppo": (0, 4), "ppo-adapt": (2, 6)}),
+                         ("Walker2d-v4", {"geppo": (30, 50), "ppo": (10, 10), "ppo-adapt": (50, 10)})):
+        for algo, values in runs_of.items():
+            for seed, v in enumerate(values):
+                fake_run(root, env, algo, seed, [v] * 6, eps=0.1 if algo == "geppo" else 0.2)
+    s = plot.summarise(root)
+    z = plot.normalised_scores(s["groups"], ["Hopper-v4", "Walker2d-v4"], ["geppo", "ppo", "ppo-adapt"])
+    np.testing.assert_allclose(z["Walker2d-v4", "ppo-adapt"], [1, 0])
+    np.testing.assert_allclose(z["Hopper-v4", "ppo-adapt"], [0.25, 0.75])
+    heading, lines = plot.section(s, "robust")
+    assert heading == "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return"
+    # IQM of 4 scores: the middle 2 of the sorted: GePPO (0.5, 1) -> 0.75; PPO (0, 0) -> 0; PPO-Adapt (0.25, 0.75) -> 0.5
+    # P(GePPO > PPO): Hopper (4, 8) vs (0, 4): (1 + 1/2 + 1 + 1) / 4, Walker2d 1, mean 0.9375;
+    # P(GePPO > PPO-Adapt): Hopper (4, 8) vs (2, 6): 3/4, Walker2d (30, 50) vs (50, 10): 2.5/4, mean 0.6875
+    # IQM intervals by enumeration (each env's two seeds drawn again; a chance of at least 1/16 > 2.5 % at each end):
+    # GePPO draws k of four 1s (the rest 0.5): k <= 1 gives 0.5 (5/16), k >= 3 gives 1; PPO: Hopper's two draws
+    # of (0, 0.5), Walker2d's 0: 0 or, both 0.5 (1/4), 0.25; PPO-Adapt: lowest both 0.25 and both 0,
+    # (0 + 0.25) / 2 = 0.125 (1/16), highest both 0.75 and both 1, 0.875
+    rows = [line.split(" | ")[:3] + [line.split(" | ")[3].split(" [")[0]] for line in lines[2:5]]
+    assert rows == [["| GePPO", "4", "0.75 [0.50, 1.00]", " |"], ["| PPO", "4", "0.00 [0.00, 0.25]", "0.94"],
+                    ["| PPO-Adapt", "4", "0.50 [0.12, 0.88]", "0.69"]]
+    # the intervals are the stratified bootstrap written out: a fresh Generator(0), per algorithm each env's draws
+    # in turn (for P(GePPO > X): GePPO's then X's, env by env)
+    def written_out(strata, statistic):
+        rng = np.random.default_rng(0)
+        drawn = [x[rng.integers(0, len(x), (10_000, len(x)))] for x in strata]
+        return tuple(np.percentile(statistic(drawn), [2.5, 97.5]))
+    g, p = [z["Hopper-v4", "geppo"], z["Walker2d-v4", "geppo"]], [z["Hopper-v4", "ppo"], z["Walker2d-v4", "ppo"]]
+    lo, hi = written_out(g, lambda d: scipy_stats.trim_mean(np.concatenate(d, 1), 0.25, axis=1))
+    assert f"0.75 [{lo:.2f}, {hi:.2f}]" in lines[2]
+    def prob_all(d):            # per resample r: per env the pairs' mean, then the mean over the two envs
+        return np.array([np.mean([np.mean([(x > y) + 0.5 * (x == y) for x in d[i][r] for y in d[i + 1][r]])
+                                  for i in (0, 2)]) for r in range(10_000)])
+    lo, hi = written_out([g[0], p[0], g[1], p[1]], prob_all)
+    assert lines[3].endswith(f"| 0.94 [{lo:.2f}, {hi:.2f}] |")
+    # stratified, not pooled: an algorithm at the bottom of one env and the top of the other resamples to the
+    # same four scores (0, 0, 1, 1) every time, so its IQM and its P(GePPO > X) have no spread
+    root = str(tmp_path / "strata")
+    for env, (x, y) in (("Hopper-v4", (0, 10)), ("Walker2d-v4", (10, 0))):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    lines = plot.section(plot.summarise(root), "robust")[1]
+    assert lines[2:4] == ["| GePPO | 4 | 0.50 [0.50, 0.50] |  |", "| PPO | 4 | 0.50 [0.50, 0.50] | 0.50 [0.50, 0.50] |"]
+    assert "in the 2 envs with runs of each" in lines[-1] and "of GePPO, PPO (0: its lowest run" in lines[-1]
+    # a single seed in a stratum: no interval; an env without every algorithm is left out; equal runs score 1/2
+    fake_run(root, "Swimmer-v4", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "ppo", 0, [3.0] * 6, eps=0.2)
+    s = plot.summarise(root)
+    assert plot.normalised_scores(s["groups"], ["Ant-v5"], ["geppo", "ppo"])["Ant-v5", "ppo"].tolist() == [0.5]
+    lines = plot.section(s, "robust")[1]
+    assert lines[2] == "| GePPO | 5 | 0.50 (a single seed: no interval) |  |" and "in the 3 envs" in lines[-1]
+    assert plot.section(s, "robust")[0] in plot.table(s, extra=True)
