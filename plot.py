@@ -12,8 +12,9 @@ and the results tables, from the run directories under ROOT (any depth).
 Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
-2048 x 100, the window of the authors' plot_utils.py), taken as whole bins
-(window_bins), and shade half a standard error over seeds, as the paper does.
+2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
+run), taken as whole bins (window_bins), and shade half a standard error over
+seeds, as the paper does.
 Average return throughout training (the paper's metric) is the mean over all
 bins of the unsmoothed curve; final return the mean of the last 5 bins. Each
 window (final return's 50,000 steps, the TV table's 100,000 at each end, the
@@ -651,27 +652,39 @@ def readme_blocks(text):
     return README_BLOCK.sub(fill, text)
 
 
-def plot(s, out, window=WINDOW):
+def steps_label(x, pos=None):
+    """An axis tick in readable steps: 0, 500, 20k, 250k, 1M, 1.5M (a matplotlib FuncFormatter)."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
+def plot(s, out, window=None):
     """One PNG per env of the training return and one of the TV step per update, each smoothed
-    by a trailing mean over `window` steps (group_curve)."""
+    by a trailing mean over `window` steps (group_curve); by default the authors' WINDOW, cut
+    to a quarter of the env's shortest run (run_window), as the tables cut theirs. The title
+    says the window used; the x axis counts steps in k and M."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         raise SystemExit("plot.py: drawing needs matplotlib: pip install matplotlib "
                          "(the table alone needs only numpy: --table --no-plots)")
     os.makedirs(out, exist_ok=True)
-    bins = window_bins(window)
     for env in envs(s["groups"]):
         runs = env_runs(s["groups"], env)
+        w = window or run_window(WINDOW, min(r["total"] for r in runs))
+        bins = window_bins(w)
         sizes = {"-".join(map(str, r["hidden_pi"])) for r in runs}
         policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
         for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
-            fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+            fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=150)
             for (e, algo), g in s["groups"].items():
                 if e == env:
-                    x, m, h = group_curve(g["runs"], what, window)
+                    x, m, h = group_curve(g["runs"], what, w)
                     label, color = LOOK.get(algo, (algo, None))
                     line, = ax.plot(x, m, color=color, marker="o" if len(x) < 3 else None,
                                     label=f"{label} (n={len(g['runs'])})")
@@ -681,14 +694,21 @@ def plot(s, out, window=WINDOW):
                 targets = {r["eps_ppo"] / 2: "$\\epsilon_{PPO}/2$" for r in runs}
                 targets.update({r["eps"] / 2: "$\\epsilon_{GePPO}/2$" for r in runs if r["algo"] == "geppo"})
                 for t, symbol in targets.items():
-                    ax.axhline(t, ls=":", color="0.3", lw=1)
-                    ax.annotate(f"{symbol} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
-                                xytext=(3, 2), textcoords="offset points", color="0.3")
+                    ax.axhline(t, ls=":", color="0.25", lw=1.2)
+                    # at the right end, just above its line, on a white ground: the curves start near the targets
+                    # (where the legend is too) and may cross the label
+                    ax.annotate(f"{symbol} = {t:g}", (1, t), xycoords=("axes fraction", "data"), fontsize=10,
+                                xytext=(-4, 3), textcoords="offset points", ha="right", va="bottom", color="0.2",
+                                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
+                lo, hi = ax.get_ylim()
+                ax.set_ylim(lo, max(hi, max(targets) + 0.08 * (hi - lo)))    # room for the top label inside
             smoothing = f"trailing mean over {bins * BIN:,} steps" if bins > 1 else "unsmoothed"
-            ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=8, loc="left")
-            ax.set(xlabel="environment steps", ylabel=ylabel)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-            ax.legend(fontsize=8)
+            ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=10, loc="left")
+            ax.set_xlabel("environment steps", fontsize=11)
+            ax.set_ylabel(ylabel, fontsize=11)
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(steps_label))   # 250k, 1M: no 1e6 offset
+            ax.grid(alpha=0.25)
+            ax.legend(fontsize=9)
             fig.tight_layout()
             path = os.path.join(out, f"{file_name(env)}_{name}.png")
             fig.savefig(path)
@@ -700,8 +720,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
     p.add_argument("--out", help="where the PNGs go (default ROOT)")
-    p.add_argument("--window", type=int, default=WINDOW, metavar="STEPS",
-                   help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors'; taken as whole "
+    p.add_argument("--window", type=int, metavar="STEPS",
+                   help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors', or a quarter of a "
+                        f"shorter run; taken as whole "
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
@@ -734,7 +755,7 @@ def main(argv=None):
     for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
         if path and os.path.exists(path) and not os.path.isdir(path):
             p.error(f"{flag} {path} is a file; give a directory")
-    if args.window < BIN:
+    if args.window is not None and args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
     s = summarise(args.root, args.partial, args.envs, args.seeds and parse_seeds(args.seeds))

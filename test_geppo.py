@@ -3193,3 +3193,40 @@ def test_plot_robust_statistics_by_hand(tmp_path):
     lines = plot.section(s, "robust")[1]
     assert lines[2] == "| GePPO | 5 | 0.50 (a single seed: no interval) |  |" and "in the 3 envs" in lines[-1]
     assert plot.section(s, "robust")[0] in plot.table(s, extra=True)
+
+
+def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypatch):
+    """The figures' default smoothing is cut to a quarter of a short run and the title says
+    so; the x axis counts steps in k and M; the figure, its labels and the TV targets' labels
+    are large enough to read."""
+    assert [plot.steps_label(x) for x in (0, 500, 10_000, 12_500, 250_000, 1_000_000, 1_500_000)] == \
+        ["0", "500", "10k", "12.5k", "250k", "1M", "1.5M"]
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    seen = {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        seen[os.path.basename(os.path.dirname(path)) + "/" + os.path.basename(path)] = dict(
+            title=ax.get_title("left").split("\n")[1], y=tuple(ax.get_lines()[0].get_ydata()),
+            tick=ax.xaxis.get_major_formatter()(250_000), size=tuple(fig.get_size_inches()), dpi=fig.dpi,
+            notes=[(t.get_text(), t.get_fontsize(), t.xy[1]) for t in ax.texts], ylim=ax.get_ylim())
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    for total in (20_000, 1_000_000):
+        root = str(tmp_path / f"r{total}")
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        plot.plot(s, str(tmp_path / f"r{total}"))
+        plot.plot(s, str(tmp_path / f"w{total}"), window=30_000)          # a window asked for is kept
+    runs = plot.summarise(str(tmp_path / "r20000"))["groups"]["Hopper-v4", "geppo"]["runs"]
+    short, full = seen["r20000/Hopper-v4_return.png"], seen["r1000000/Hopper-v4_return.png"]
+    assert short["title"] == "mean over seeds, $\\pm$1/2 SE, unsmoothed"
+    assert short["y"] == tuple(plot.group_curve(runs, "curve", 10_000)[1]) == (5.0, 6.0)
+    assert full["title"] == "mean over seeds, $\\pm$1/2 SE, trailing mean over 200,000 steps"
+    assert seen["w20000/Hopper-v4_return.png"]["title"].endswith("trailing mean over 30,000 steps")
+    assert full["tick"] == "250k" and full["size"] >= (6.4, 4.4) and full["dpi"] >= 150
+    tv = seen["r1000000/Hopper-v4_tv.png"]
+    assert [(text, y) for text, _, y in tv["notes"]] == [("$\\epsilon_{PPO}/2$ = 0.1", 0.1),
+                                                         ("$\\epsilon_{GePPO}/2$ = 0.05", 0.05)]
+    assert min(size for _, size, _ in tv["notes"]) >= 9
+    lo, hi = seen["r20000/Hopper-v4_tv.png"]["ylim"]
+    assert hi - 0.1 > 0.07 * (hi - lo)                  # room above the top target for its label, inside the axes
