@@ -6,6 +6,7 @@ and the results tables, from the run directories under ROOT (any depth).
     python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy
     python plot.py results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
     python plot.py results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
+    python plot.py results/runs --table --no-plots --extra        # also: headline interval, samples to reach, IQM
     python plot.py runs/sweep --out figs --window 100000 --partial
     python plot.py --readme README.md              # refill the README's results tables from the shipped logs
 
@@ -22,9 +23,12 @@ smoothing) is cut to a quarter of a shorter run (run_window), and the tables'
 headings and the figures' titles say the window used.
 GePPO's improvement over a baseline is (GePPO - base) / |base| of the means
 over seeds, with a 95 % percentile bootstrap interval over seeds beside it
-(bootstrap_improvement). Runs short of their total_steps are listed as partial
-and left out unless --partial is given. The tables are Markdown, to paste as
-they are. Only drawing needs matplotlib (pip install matplotlib).
+(bootstrap_improvement); --extra (and README blocks of kind headline, reach,
+robust) adds the mean over envs with its interval, the samples GePPO needs to
+reach PPO's final return, and IQM and probability of improvement (robust).
+Runs short of their total_steps are listed as partial and left out unless
+--partial is given. The tables are Markdown, to paste as they are. Only
+drawing needs matplotlib (pip install matplotlib).
 """
 import argparse
 import csv
@@ -490,9 +494,9 @@ def reach_step(geppo_runs, target, window):
 def reach(s):
     """Per env, PPO's final return (the mean over its seeds of the final table's return, the
     last w["final"] steps) and the samples GePPO needs to reach it: reach_step with the same
-    window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the paper's
-    main text: GePPO needs 15 % to 77 % fewer samples than PPO to reach PPO's final return);
-    then the range of that share over the envs where GePPO reaches it."""
+    window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the measure of
+    the paper's main-text claim of 15 % to 77 % fewer samples than PPO to reach PPO's final
+    performance); then the range of that share over the envs where GePPO reaches it."""
     groups, w = s["groups"], s["windows"]
     names = [e for e in envs(groups) if (e, "geppo") in groups and (e, "ppo") in groups]
     if not names:
@@ -726,9 +730,9 @@ def main(argv=None):
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
-                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, and the "
-                   "samples GePPO needs to reach PPO's final return, and robust statistics (IQM and probability "
-                   "of improvement)")
+                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, the samples "
+                   "GePPO needs to reach PPO's final return, and robust statistics (IQM and probability of "
+                   "improvement)")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
