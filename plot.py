@@ -156,7 +156,9 @@ def bootstrap_mean_improvement(pairs, resamples=RESAMPLES, level=LEVEL, seed=0):
     improvement, (1/E) sum_e improvement(g_e, b_e), for pairs [(g_e, b_e), ...] of per-seed
     values: every (env, algorithm)'s seeds resampled independently (bootstrap(), in the order
     g_1, b_1, g_2, b_2, ...; for one env this is bootstrap_improvement). None if any side of any
-    env has fewer than 2 seeds, as there."""
+    env has fewer than 2 seeds, as there. The draws follow the envs' order, so the same envs in
+    another order (--envs) give another interval, as good, that differs by the Monte Carlo error
+    of 10,000 resamples (a few tenths of a percent on the shipped logs)."""
     pairs = [(np.asarray(g, float), np.asarray(b, float)) for g, b in pairs]
     if not pairs or min(min(len(g), len(b)) for g, b in pairs) < 2:
         return None
