@@ -5,21 +5,30 @@ and the results tables, from the run directories under ROOT (any depth).
     python plot.py runs/sweep --table              # also print the tables and write ROOT/results.md
     python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy
     python plot.py results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
+    python plot.py results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
+    python plot.py results/runs --table --no-plots --extra        # also: headline interval, samples to reach, IQM
     python plot.py runs/sweep --out figs --window 100000 --partial
     python plot.py --readme README.md              # refill the README's results tables from the shipped logs
 
 Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
-2048 x 100, the window of the authors' plot_utils.py), taken as whole bins
-(window_bins), and shade half a standard error over seeds, as the paper does.
+2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
+run), taken as whole bins (window_bins), and shade half a standard error over
+seeds, as the paper does.
 Average return throughout training (the paper's metric) is the mean over all
-bins of the unsmoothed curve; final return the mean of the last 5 bins.
+bins of the unsmoothed curve; final return the mean of the last 5 bins. Each
+window (final return's 50,000 steps, the TV table's 100,000 at each end, the
+smoothing) is cut to a quarter of a shorter run (run_window), and the tables'
+headings and the figures' titles say the window used.
 GePPO's improvement over a baseline is (GePPO - base) / |base| of the means
 over seeds, with a 95 % percentile bootstrap interval over seeds beside it
-(bootstrap_improvement). Runs short of their total_steps are listed as partial
-and left out unless --partial is given. The tables are Markdown, to paste as
-they are. Only drawing needs matplotlib (pip install matplotlib).
+(bootstrap_improvement); --extra (and README blocks of kind headline, reach,
+robust) adds the mean over envs with its interval, the samples GePPO needs to
+reach PPO's final return, and IQM and probability of improvement (robust).
+Runs short of their total_steps are listed as partial and left out unless
+--partial is given. The tables are Markdown, to paste as they are. Only
+drawing needs matplotlib (pip install matplotlib).
 """
 import argparse
 import csv
@@ -39,10 +48,12 @@ BASELINES = ("ppo", "ppo-adapt")
 WINDOW = 2048 * 100      # the authors' plot smoothing, in steps (plot_utils.py, --window)
 RESAMPLES = 10_000       # bootstrap resamples of the seeds
 LEVEL = 0.95             # the bootstrap interval's coverage
+FINAL = 50_000           # steps at the end of training that final return averages
 EDGE = 100_000           # steps at each end of training that the TV table averages
-SECTIONS = {"average": "## Average return throughout training", "final": "## Final return (last 50,000 steps)",
-            "tv": f"## TV step per update (first and last {EDGE:,} steps)",
-            "trend": "## Peak and end of the smoothed return"}          # table()'s, by README block kind
+DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
+SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
+KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
+EXTRA = ("headline", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -78,6 +89,23 @@ def window_bins(steps, bin_size=BIN):
     return max(int(steps) // bin_size, 1)
 
 
+def run_window(steps, total):
+    """A window of `steps` environment steps for runs of `total` steps: window_bins(steps) bins,
+    but never more than a 1/SHARE (a quarter) of the run, in whole bins and at least one; given
+    back in steps, `steps` itself when it fits (so the authors' 204,800 keeps its name). A
+    1,000,000-step run keeps every default (a quarter is 250,000); a 200,000-step run's final
+    return and TV ends take 50,000 steps, a 20,000-step run's one bin, 10,000."""
+    bins = min(window_bins(steps), max(int(total) // SHARE // BIN, 1))
+    return steps if bins == window_bins(steps) else bins * BIN
+
+
+def run_windows(total):
+    """The tables' windows, in steps, for runs of `total` steps (None: the defaults): final
+    return's (FINAL), the TV table's at each end (EDGE), the peak-and-end smoothing (WINDOW),
+    each cut by run_window; and `length`, total itself."""
+    return {"length": total, **{k: v if total is None else run_window(v, total) for k, v in DEFAULT_WINDOWS.items()}}
+
+
 def group_curve(runs, what, window):
     """x (steps at each bin's end), the mean over seeds and half its standard error (None for
     one seed) of the runs' `what` curves ("curve" or "tv"), each cut to the group's shortest and
@@ -95,6 +123,21 @@ def improvement(g, b):
     return 100 * (g - b) / abs(b) if b else np.nan
 
 
+def bootstrap(samples, statistic, resamples=RESAMPLES, level=LEVEL, seed=0):
+    """The percentile bootstrap interval (lo, hi) of statistic(samples). Each array in `samples`
+    (an algorithm's per-seed values in one env: a stratum) is resampled with replacement to its
+    own size, independently of the others: a (resamples, len) array of draws per sample, drawn in
+    the order given from a Generator seeded afresh with `seed`, so an interval is reproducible
+    call to call. statistic takes the list of resampled (resamples, len) arrays and gives one
+    value per resample; the interval is the (1 - level)/2 and (1 + level)/2 percentiles of those
+    (np.percentile, linear)."""
+    rng = np.random.default_rng(seed)
+    drawn = [x[rng.integers(0, len(x), (resamples, len(x)))] for x in map(np.asarray, samples)]
+    with np.errstate(divide="ignore", invalid="ignore"):       # a resampled baseline mean of 0: inf, as improvement's NaN
+        lo, hi = np.percentile(statistic(drawn), [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
+
+
 def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
     """The percentile bootstrap interval (lo, hi), in %, of improvement(g, b) over seeds.
     Each of `resamples` resamples draws len(g) of GePPO's per-seed values and len(b) of the
@@ -105,16 +148,24 @@ def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
     a (resamples, len(g)) array, then the baseline's), so an env's interval is reproducible
     and does not depend on which other envs are tabled. None if either side has fewer than
     2 seeds: one seed resamples to itself and says nothing of the spread."""
-    g, b = np.asarray(g, float), np.asarray(b, float)
-    if len(g) < 2 or len(b) < 2:
+    return bootstrap_mean_improvement([(g, b)], resamples, level, seed)
+
+
+def bootstrap_mean_improvement(pairs, resamples=RESAMPLES, level=LEVEL, seed=0):
+    """The percentile bootstrap interval (lo, hi), in %, of the mean over envs of GePPO's
+    improvement, (1/E) sum_e improvement(g_e, b_e), for pairs [(g_e, b_e), ...] of per-seed
+    values: every (env, algorithm)'s seeds resampled independently (bootstrap(), in the order
+    g_1, b_1, g_2, b_2, ...; for one env this is bootstrap_improvement). None if any side of any
+    env has fewer than 2 seeds, as there. The draws follow the envs' order, so the same envs in
+    another order (--envs) give another interval, as good, that differs by the Monte Carlo error
+    of 10,000 resamples (a few tenths of a percent on the shipped logs)."""
+    pairs = [(np.asarray(g, float), np.asarray(b, float)) for g, b in pairs]
+    if not pairs or min(min(len(g), len(b)) for g, b in pairs) < 2:
         return None
-    rng = np.random.default_rng(seed)
-    gm = g[rng.integers(0, len(g), (resamples, len(g)))].mean(1)
-    bm = b[rng.integers(0, len(b), (resamples, len(b)))].mean(1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        imp = 100 * (gm - bm) / np.abs(bm)
-    lo, hi = np.percentile(imp, [50 * (1 - level), 50 * (1 + level)])
-    return float(lo), float(hi)
+    def mean_improvement(drawn):
+        gs, bs = drawn[0::2], drawn[1::2]
+        return np.mean([100 * (g.mean(1) - b.mean(1)) / np.abs(b.mean(1)) for g, b in zip(gs, bs)], 0)
+    return bootstrap([x for pair in pairs for x in pair], mean_improvement, resamples, level, seed)
 
 
 def mean_se(x):
@@ -159,19 +210,53 @@ def load_run(d):
             "minutes": minutes, "curve": curve, "tv": tv}
 
 
-def summarise(root, partial=False, only=None):
+def parse_seeds(tokens):
+    """The seeds that --seeds names, sorted: each token a seed (7) or an inclusive range (0-4),
+    so `--seeds 0-4` is seeds 0, 1, 2, 3 and 4 and `--seeds 0 2 5-9` eight seeds."""
+    seeds = set()
+    for t in tokens:
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", t)
+        if not m or (m.group(2) and int(m.group(2)) < int(m.group(1))):
+            raise SystemExit(f"error: --seeds {' '.join(tokens)}: '{t}' is neither a seed nor a range "
+                             "low-high of seeds (give e.g. --seeds 0-4, or --seeds 0 2 5-9)")
+        seeds.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return sorted(seeds)
+
+
+def seeds_text(seeds):
+    """Seeds as --seeds would name them, runs of consecutive seeds as ranges: [0, 1, 2, 3, 4, 7] -> '0-4 7'."""
+    out, seeds = [], sorted(seeds)
+    for i, x in enumerate(seeds):
+        if i and x == seeds[i - 1] + 1:
+            out[-1][1] = x
+        else:
+            out.append([x, x])
+    return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
+
+
+def summarise(root, partial=False, only=None, seeds=None):
     """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
     GePPO's relative improvement in average return throughout training over each baseline and
     its bootstrap interval. only: a list of envs to keep, in the order to table them (default
-    every env under root, sorted); an env in it with no run under root is an error."""
+    every env under root, sorted); an env in it with no run under root is an error. seeds: the
+    seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
+    more seeds are added beside them; a seed with no run is no error (each row says how many
+    seeds it has), but seeds none of which has a run are."""
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} is not a directory")
     runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    if seeds is not None:
+        kept = [r for r in runs if r["seed"] in seeds]
+        if runs and not kept:
+            raise SystemExit(f"error: no runs of seeds {seeds_text(seeds)} under {root} "
+                             f"(seeds there: {seeds_text({r['seed'] for r in runs})})")
+        runs = kept
     if only:
         missing = [e for e in only if e not in {r["env"] for r in runs}]
         if missing:
             found = ", ".join(sorted({r["env"] for r in runs})) or "none"
-            raise SystemExit(f"error: no runs of {', '.join(missing)} under {root} (envs there: {found})")
+            of = f" (seeds {seeds_text(seeds)})" if seeds is not None else ""
+            raise SystemExit(f"error: no runs of {', '.join(missing)}{of} under {root} (envs there: {found})")
         runs = [r for r in runs if r["env"] in only]
     env_rank = (lambda e: only.index(e)) if only else (lambda e: 0)
     order = lambda r: (env_rank(r["env"]), r["env"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 9,
@@ -182,16 +267,19 @@ def summarise(root, partial=False, only=None):
         if r["steps"] and (r["finished"] or partial):
             groups.setdefault((r["env"], r["algo"]), []).append(r)
     for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
-        seeds = [r["seed"] for r in rs]
+        group_seeds = [r["seed"] for r in rs]
         differ = sorted(k for k in set().union(*(r["settings"] for r in rs))
                         if len({r["settings"].get(k) for r in rs}) > 1)
-        if len(set(seeds)) < len(seeds) or differ:
+        if len(set(group_seeds)) < len(group_seeds) or differ:
             dirs = ", ".join(r["dir"] for r in rs)
             raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
                              f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
                              + "); plot runs of different settings under separate roots")
+    # one set of windows for the whole table, from the shortest run in it (its total_steps, so a
+    # partial run included with --partial does not shorten them)
+    w = run_windows(min((r["total"] for rs in groups.values() for r in rs), default=None))
     table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
-                   "final": [np.nanmean(r["curve"][-5:]) for r in rs],
+                   "final": [np.nanmean(r["curve"][-window_bins(w["final"]):]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
     imp, interval = {}, {}
     for env in envs(table):
@@ -201,7 +289,7 @@ def summarise(root, partial=False, only=None):
                 imp.setdefault(env, {})[base] = improvement(g, b)
                 interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
-            "partial_included": partial, "improvement": imp, "interval": interval}
+            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w}
 
 
 def envs(groups):
@@ -247,76 +335,269 @@ def peak_end(runs, window=WINDOW):
     return f"peak {m[i]:.1f} at {x[i] / 1e6:.2f}M; end {m[-1]:.1f}"
 
 
-def table(s, title=None):
+def algorithms(groups):
+    return sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
+
+
+def label(algo):
+    return LOOK.get(algo, (algo,))[0]
+
+
+def section(s, kind):
+    """One section of table(): its heading and its lines, for README block `kind` (KINDS)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    algos = algorithms(groups)
+    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
+    ants = [e for e in names if is_ant(e)]
+    out = []
+    if kind == "average":
+        out += ["| env | seeds | " + " | ".join(label(a) for a in algos)
+                + "".join(f" | GePPO vs {label(b)}" for b in bases) + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
+        uneven = False
+        for env in names:
+            n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
+            uneven |= len(set(n)) > 1
+            cells = [env, str(n[0]) if len(set(n)) == 1 else " / ".join(map(str, n))]
+            cells += [fmt(groups[env, a]["average"]) if (env, a) in groups else "" for a in algos]
+            for b in bases:
+                v = s["improvement"].get(env, {})
+                cells.append(f"{v[b]:+.1f} % {fmt_interval(s['interval'][env][b])}" if b in v else "")
+            out.append("| " + " | ".join(cells) + " |")
+        means = [("mean over envs", lambda env: True)]
+        if ants and len(ants) < len(names):
+            means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
+        for name, keep in means:
+            if bases:
+                vals = [mean_improvements(s, b, keep) for b in bases]
+                out.append(f"| **{name}** | |" + " |" * len(algos)
+                           + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
+        out.append("")
+        if uneven:
+            out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
+        for base in bases:
+            m, k = mean_improvements(s, base)
+            if k:
+                line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
+                m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
+                if ants and k2:
+                    line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
+                out.append(line)
+        return "## Average return throughout training", out
+    if kind == "final":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
+                                                for a in algos) + " |")
+        return f"## Final return (last {w['final']:,} steps)", out
+    if kind == "tv":
+        out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " |",
+                "|---" * (3 + len(algos)) + "|"]
+        for env in names:
+            runs = env_runs(groups, env)
+            geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
+            out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
+                       + " | ".join(tv_edges(groups[env, a]["runs"], w["edge"]) if (env, a) in groups else ""
+                                    for a in algos) + " |")
+        return f"## TV step per update (first and last {w['edge']:,} steps)", out
+    if kind == "trend":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"], w["trend"]) if (env, a) in groups
+                                                else "" for a in algos) + " |")
+        return "## Peak and end of the smoothed return", out
+    if kind == "headline":
+        return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
+    if kind == "reach":
+        return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
+    if kind == "robust":
+        return "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust(s)
+    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+
+
+def iqm(x, axis=-1):
+    """The interquartile mean (Agarwal et al., 2021): the mean of the middle half of x's values
+    along axis, floor(n/4) of the n cut from each end of the sorted values, as
+    scipy.stats.trim_mean(x, 0.25) (rliable's IQM). Half the values decide it, so one outlying
+    seed moves it less than the mean, while it uses more of the runs than the median."""
+    x = np.sort(x, axis)
+    n = x.shape[axis]
+    return np.take(x, np.arange(n // 4, n - n // 4), axis).mean(axis)
+
+
+def improvement_probability(x, y):
+    """P(X > Y) of two algorithms' runs in one env, the Mann-Whitney form: the mean over all
+    pairs (i, j) of [x_i > y_j] + 1/2 [x_i = y_j] (the last axis of each holds the runs, any
+    axes before it are resamples). Ranks only: a monotone normalisation leaves it unchanged."""
+    d = np.asarray(x)[..., :, None] - np.asarray(y)[..., None, :]
+    return ((d > 0) + 0.5 * (d == 0)).mean((-2, -1))
+
+
+def normalised_scores(groups, names, algos):
+    """Each run's average return throughout training, min-max normalised per env:
+    (x - min) / (max - min) over that env's runs of every algorithm in algos (0: the env's
+    lowest run, 1: its highest), so that envs of different return scales can be pooled; an env
+    whose runs are all equal scores 1/2. {(env, algo): array over seeds}."""
+    out = {}
+    for env in names:
+        every = np.concatenate([groups[env, a]["average"] for a in algos])
+        lo, hi = every.min(), every.max()
+        for a in algos:
+            x = np.asarray(groups[env, a]["average"], float)
+            out[env, a] = (x - lo) / (hi - lo) if hi > lo else np.full(len(x), 0.5)
+    return out
+
+
+def robust(s):
+    """Robust statistics of the average return throughout training (Agarwal et al., NeurIPS
+    2021, "Deep RL at the edge of the statistical precipice"), over the envs with runs of every
+    algorithm tabled: per algorithm the IQM (iqm) of all its runs' normalised scores
+    (normalised_scores; all envs x seeds), and GePPO's probability of improvement over each
+    other algorithm X, the mean over envs of improvement_probability(GePPO_e, X_e). Each with a
+    95 % stratified bootstrap interval (bootstrap: each env's and algorithm's seeds resampled
+    independently, rliable's stratified bootstrap), none if a stratum has a single seed."""
+    groups, algos = s["groups"], algorithms(s["groups"])
+    names = [e for e in envs(groups) if all((e, a) in groups for a in algos)]
+    if not names:
+        return ["No env has runs of every algorithm."]
+    z = normalised_scores(groups, names, algos)
+    interval = lambda strata, statistic: (bootstrap(strata, statistic) if min(map(len, strata)) > 1 else None)
+    show = lambda v, ci: f"{v:.2f} " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "(a single seed: no interval)")
+    out = ["| algorithm | runs | IQM | P(GePPO > algorithm) |", "|---|---|---|---|"]
+    for a in algos:
+        strata = [z[e, a] for e in names]
+        cells = [label(a), str(sum(map(len, strata))),
+                 show(iqm(np.concatenate(strata)), interval(strata, lambda d: iqm(np.concatenate(d, 1), 1)))]
+        if a != "geppo" and "geppo" in algos:
+            pairs = [x for e in names for x in (z[e, "geppo"], z[e, a])]
+            p = lambda d: np.mean([improvement_probability(d[i], d[i + 1]) for i in range(0, len(d), 2)], 0)
+            cells.append(show(float(p(pairs)), interval(pairs, p)))
+        else:
+            cells.append("")
+        out.append("| " + " | ".join(cells) + " |")
+    out += ["", f"Score: a run's average return throughout training, min-max normalised per env over that env's runs "
+            f"of {', '.join(map(label, algos))} (0: its lowest run, 1: its highest), in the {len(names)} "
+            f"env{'s' * (len(names) != 1)} with runs of each. IQM: the interquartile mean, the mean of the middle half "
+            "of an algorithm's scores over all envs and seeds. P(GePPO > X): per env the share of (GePPO run, X run) "
+            "pairs in which GePPO's is the higher, ties counting one half, mean over envs. In brackets the "
+            f"{100 * LEVEL:g} % stratified bootstrap interval: {RESAMPLES:,} resamples, each env's and algorithm's "
+            "seeds drawn independently (percentile interval). After Agarwal et al. (NeurIPS 2021)."]
+    return out
+
+
+def reach_step(geppo_runs, target, window):
+    """The first step at which GePPO's return curve, the mean over seeds smoothed by a trailing
+    mean over `window` steps (group_curve: fewer bins at the start), is at least `target`,
+    to the bin (the step at the bin's end); None if it never is."""
+    x, m, _ = group_curve(geppo_runs, "curve", window)
+    hit = np.flatnonzero(m >= target)                  # NaN (no return logged yet) never reaches
+    return int(x[hit[0]]) if hit.size else None
+
+
+def reach(s):
+    """Per env, PPO's final return (the mean over its seeds of the final table's return, the
+    last w["final"] steps) and the samples GePPO needs to reach it: reach_step with the same
+    window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the measure of
+    the paper's main-text claim of 15 % to 77 % fewer samples than PPO to reach PPO's final
+    performance); then the range of that share over the envs where GePPO reaches it."""
+    groups, w = s["groups"], s["windows"]
+    names = [e for e in envs(groups) if (e, "geppo") in groups and (e, "ppo") in groups]
+    if not names:
+        return ["No env has runs of GePPO and of PPO."]
+    out = ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|"]
+    saved, totals = [], set()
+    for env in names:
+        ppo = groups[env, "ppo"]
+        total = min(r["total"] for r in ppo["runs"])
+        totals.add(total)
+        step = reach_step(groups[env, "geppo"]["runs"], np.mean(ppo["final"]), w["final"])
+        if step is not None:
+            saved.append(100 * (1 - step / total))
+        out.append(f"| {env} | {fmt(ppo['final'])} | " + (f"{step:,} | {saved[-1]:.1f} % |" if step is not None
+                                                         else "not reached | |"))
+    k = len(saved)
+    reached = f"({k} of {len(names)} env{'s' * (len(names) != 1)} reach{'es' * (k == 1)} it)"
+    spread = f"**{min(saved):.1f} % to {max(saved):.1f} %** " if k > 1 else f"**{saved[0]:.1f} %** " if k else ""
+    out.append(f"| **range over envs** | | | {spread}{reached} |")
+    run = f"{totals.pop():,} steps" if len(totals) == 1 else "steps (its total_steps)"
+    out += ["", f"PPO's final return: the mean over its seeds of the return of its last {w['final']:,} steps. GePPO "
+            "reaches it at the first step (to the 10,000-step bin) where the mean over its seeds of the return, "
+            f"smoothed by a trailing mean over the same {w['final']:,} steps, is at least that; samples saved: "
+            f"1 - that step / PPO's {run}."]
+    return out
+
+
+def headline(s):
+    """The headline: GePPO's improvement over each baseline averaged over envs, (1/E) sum_e
+    improvement(GePPO_e, base_e), in average return throughout training (the average table's
+    mean rows, the same numbers) and in final return, over every env and without Ant, each
+    with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
+    algorithm's seeds resampled independently)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    if not bases:
+        return ["No env has runs of GePPO and of a baseline: no improvement to average."]
+    ants = [e for e in names if is_ant(e)]
+    keeps = [("", lambda env: True)]
+    if ants and len(ants) < len(names):
+        keeps.append((f", without {', '.join(ants)}", lambda env: not is_ant(env)))
+    out = ["| mean over envs | " + " | ".join(f"GePPO vs {label(b)}" for b in bases) + " |",
+           "|---" * (1 + len(bases)) + "|"]
+    for metric, name in (("average", "average return throughout training"),
+                         ("final", f"final return (last {w['final']:,} steps)")):
+        for suffix, keep in keeps:
+            cells = []
+            for b in bases:
+                pairs = [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
+                         if keep(e) and (e, "geppo") in groups and (e, b) in groups]
+                if not pairs:
+                    cells.append("")
+                    continue
+                ci = bootstrap_mean_improvement(pairs)
+                m = float(np.mean([improvement(g, x) for g, x in pairs]))
+                cells.append(f"{m:+.1f} % " + (fmt_interval(ci) if ci else "(a side with one seed: no interval)")
+                             + f" ({len(pairs)} env{'s' * (len(pairs) != 1)})")
+            out.append(f"| {name}{suffix} | " + " | ".join(cells) + " |")
+    out += ["", f"In brackets the {100 * LEVEL:g} % bootstrap interval of the mean over envs: {RESAMPLES:,} "
+            "resamples, each env's and algorithm's seeds drawn independently (percentile interval)."]
+    return out
+
+
+def markdown(lines):
+    """Lines joined, blank lines never more than one in a row."""
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(lines))
+
+
+def table(s, title=None, extra=False):
     """The Markdown results of a summarise() result: the main table (average return throughout
     training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
     improvement over envs with and without Ant), the final-return table, the TV step at the
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
-    per env each algorithm's per-seed numbers, steps reached and wall time."""
-    groups, names = s["groups"], envs(s["groups"])
-    algos = sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
-    label = lambda a: LOOK.get(a, (a,))[0]
-    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
-    ants = [e for e in names if is_ant(e)]
+    per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
+    s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
+    sections of EXTRA (the headline with its interval, samples to reach PPO's final return, robust
+    statistics), which are left out by default so that
+    the tables made before them (results/*.md) stay as they were."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    k = window_bins(w["final"])
+    cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
     out = [f"# {title or 'Results: ' + s['root']}", "",
            "Average return throughout training: mean over all 10,000-step bins of the training return (the paper's "
-           "metric); final return: mean of the last 5 bins (50,000 steps); mean +- standard error over seeds. "
+           f"metric); final return: mean of the last {f'{k} bins' if k > 1 else 'bin'} ({w['final']:,} steps); "
+           "mean +- standard error over seeds. "
            "GePPO vs a baseline: (GePPO - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
            f"bootstrap interval over seeds ({RESAMPLES:,} resamples of each algorithm's seeds, drawn independently; "
            "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
-           f"and the last {EDGE:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
-           f"return curve smoothed as in the figures (a trailing mean over {WINDOW:,} steps, in whole bins), its "
-           "highest value, where, and its last.", "",
-           SECTIONS["average"], "",
-           "| env | seeds | " + " | ".join(label(a) for a in algos) + "".join(f" | GePPO vs {label(b)}" for b in bases)
-           + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
-    uneven = False
-    for env in names:
-        n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
-        uneven |= len(set(n)) > 1
-        cells = [env, str(n[0]) if len(set(n)) == 1 else " / ".join(map(str, n))]
-        cells += [fmt(groups[env, a]["average"]) if (env, a) in groups else "" for a in algos]
-        for b in bases:
-            v = s["improvement"].get(env, {})
-            cells.append(f"{v[b]:+.1f} % {fmt_interval(s['interval'][env][b])}" if b in v else "")
-        out.append("| " + " | ".join(cells) + " |")
-    means = [("mean over envs", lambda env: True)]
-    if ants and len(ants) < len(names):
-        means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
-    for name, keep in means:
-        if bases:
-            vals = [mean_improvements(s, b, keep) for b in bases]
-            out.append(f"| **{name}** | |" + " |" * len(algos)
-                       + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
-    out.append("")
-    if uneven:
-        out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
-    for base in bases:
-        m, k = mean_improvements(s, base)
-        if k:
-            line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
-            m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
-            if ants and k2:
-                line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
-            out.append(line)
-    out += ["", SECTIONS["final"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
-            "|---" * (1 + len(algos)) + "|"]
-    for env in names:
-        out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
-                                            for a in algos) + " |")
-    out += ["", SECTIONS["tv"], "", "| env | eps_PPO/2 | eps_GePPO/2 | "
-            + " | ".join(label(a) for a in algos) + " |", "|---" * (3 + len(algos)) + "|"]
-    for env in names:
-        runs = env_runs(groups, env)
-        geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
-        out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
-                   + " | ".join(tv_edges(groups[env, a]["runs"]) if (env, a) in groups else "" for a in algos) + " |")
-    out += ["", SECTIONS["trend"], "", "| env | " + " | ".join(label(a) for a in algos) + " |",
-            "|---" * (1 + len(algos)) + "|"]
-    for env in names:
-        out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"]) if (env, a) in groups else ""
-                                            for a in algos) + " |")
-    out += ["", "## Per env and seed", ""]
+           f"and the last {w['edge']:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
+           f"return curve smoothed as in the figures (a trailing mean over {w['trend']:,} steps, in whole bins), its "
+           "highest value, where, and its last."
+           + (f" These windows are cut to a quarter of the shortest run ({w['length']:,} steps), in whole bins "
+              f"(at least one); full-length runs get {DEFAULT_WINDOWS['final']:,}, {DEFAULT_WINDOWS['edge']:,} and "
+              f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
+           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), ""]
+    for kind in KINDS + EXTRA * extra:
+        heading, lines = section(s, kind)
+        out += [heading, ""] + lines + [""]
+    out += ["## Per env and seed", ""]
     for env in names:
         out += [f"### {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
                 "per seed: average return | wall time, median (minutes) |", "|---|---|---|---|---|---|---|"]
@@ -342,45 +623,74 @@ def table(s, title=None):
         out += [f"Partial runs ({'included' if s['partial_included'] else 'left out; --partial includes them'}):"]
         out += [f"- {r['env']} {r['algo']} seed {r['seed']}: {r['steps']:,} of {r['total']:,} steps ({r['dir']})"
                 for r in s["partial"]]
-    return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).rstrip("\n") + "\n"
+    return markdown(out).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --envs(?: [^ :]+)+)?) : (average|final|tv|trend) -->\n)(.*?)(<!-- end -->)", re.S)
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
+                         r"(.*?)(<!-- end -->)", re.S)
+
+
+def block_options(text):
+    """The --envs and --seeds of a README block's command, as {"envs": [...] or None, "seeds": [...] or None}."""
+    options, flag = {"envs": None, "seeds": None}, None
+    for token in text.split():
+        if token.startswith("--"):
+            flag = token[2:]
+            if options[flag] is not None:
+                raise SystemExit(f"error: a README block gives {token} twice: <!-- plot.py ...{text} : ... -->")
+            options[flag] = []
+        else:
+            options[flag].append(token)
+    if options["seeds"] is not None:
+        options["seeds"] = parse_seeds(options["seeds"])
+    return options
 
 
 def readme_blocks(text):
-    """text with every block `<!-- plot.py ROOT [--envs ENV ...] : average|final|tv|trend -->` ... `<!-- end -->`
-    (README.md's results) refilled with that section of table() for those runs, read from
+    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
+    ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
+    envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
     def fill(m):
-        only = m.group(3).split()[1:] or None
-        t = table(summarise(m.group(2), only=only))
-        part = t.split(SECTIONS[m.group(4)] + "\n", 1)[1].split("\n## ", 1)[0].strip("\n")
-        return m.group(1) + part + "\n" + m.group(6)
+        options = block_options(m.group(3))
+        _, lines = section(summarise(m.group(2), only=options["envs"], seeds=options["seeds"]), m.group(4))
+        return m.group(1) + markdown(lines).strip("\n") + "\n" + m.group(6)
     return README_BLOCK.sub(fill, text)
 
 
-def plot(s, out, window=WINDOW):
+def steps_label(x, pos=None):
+    """An axis tick in readable steps: 0, 500, 20k, 250k, 1M, 1.5M (a matplotlib FuncFormatter)."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
+def plot(s, out, window=None):
     """One PNG per env of the training return and one of the TV step per update, each smoothed
-    by a trailing mean over `window` steps (group_curve)."""
+    by a trailing mean over `window` steps (group_curve); by default the authors' WINDOW, cut
+    to a quarter of the env's shortest run (run_window), as the tables cut theirs. The title
+    says the window used; the x axis counts steps in k and M."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         raise SystemExit("plot.py: drawing needs matplotlib: pip install matplotlib "
                          "(the table alone needs only numpy: --table --no-plots)")
     os.makedirs(out, exist_ok=True)
-    bins = window_bins(window)
     for env in envs(s["groups"]):
         runs = env_runs(s["groups"], env)
+        w = window or run_window(WINDOW, min(r["total"] for r in runs))
+        bins = window_bins(w)
         sizes = {"-".join(map(str, r["hidden_pi"])) for r in runs}
         policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
         for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
-            fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+            fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=150)
             for (e, algo), g in s["groups"].items():
                 if e == env:
-                    x, m, h = group_curve(g["runs"], what, window)
+                    x, m, h = group_curve(g["runs"], what, w)
                     label, color = LOOK.get(algo, (algo, None))
                     line, = ax.plot(x, m, color=color, marker="o" if len(x) < 3 else None,
                                     label=f"{label} (n={len(g['runs'])})")
@@ -390,14 +700,21 @@ def plot(s, out, window=WINDOW):
                 targets = {r["eps_ppo"] / 2: "$\\epsilon_{PPO}/2$" for r in runs}
                 targets.update({r["eps"] / 2: "$\\epsilon_{GePPO}/2$" for r in runs if r["algo"] == "geppo"})
                 for t, symbol in targets.items():
-                    ax.axhline(t, ls=":", color="0.3", lw=1)
-                    ax.annotate(f"{symbol} = {t:g}", (0, t), xycoords=("axes fraction", "data"), fontsize=7,
-                                xytext=(3, 2), textcoords="offset points", color="0.3")
+                    ax.axhline(t, ls=":", color="0.25", lw=1.2)
+                    # at the right end, just above its line, on a white ground: the curves start near the targets
+                    # (where the legend is too) and may cross the label
+                    ax.annotate(f"{symbol} = {t:g}", (1, t), xycoords=("axes fraction", "data"), fontsize=10,
+                                xytext=(-4, 3), textcoords="offset points", ha="right", va="bottom", color="0.2",
+                                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
+                lo, hi = ax.get_ylim()
+                ax.set_ylim(lo, max(hi, max(targets) + 0.08 * (hi - lo)))    # room for the top label inside
             smoothing = f"trailing mean over {bins * BIN:,} steps" if bins > 1 else "unsmoothed"
-            ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=8, loc="left")
-            ax.set(xlabel="environment steps", ylabel=ylabel)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-            ax.legend(fontsize=8)
+            ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=10, loc="left")
+            ax.set_xlabel("environment steps", fontsize=11)
+            ax.set_ylabel(ylabel, fontsize=11)
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(steps_label))   # 250k, 1M: no 1e6 offset
+            ax.grid(alpha=0.25)
+            ax.legend(fontsize=9)
             fig.tight_layout()
             path = os.path.join(out, f"{file_name(env)}_{name}.png")
             fig.savefig(path)
@@ -409,13 +726,21 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
     p.add_argument("--out", help="where the PNGs go (default ROOT)")
-    p.add_argument("--window", type=int, default=WINDOW, metavar="STEPS",
-                   help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors'; taken as whole "
+    p.add_argument("--window", type=int, metavar="STEPS",
+                   help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors', or a quarter of a "
+                        f"shorter run; taken as whole "
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
+    p.add_argument("--extra", action="store_true", help="--table also makes the sections "
+                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, the samples "
+                   "GePPO needs to reach PPO's final return, and robust statistics (IQM and probability of "
+                   "improvement)")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
+    p.add_argument("--seeds", nargs="+", metavar="SEED",
+                   help="only these seeds: seeds and inclusive ranges, e.g. --seeds 0-4 or --seeds 0 2 5-9 "
+                        "(default: every seed under ROOT)")
     p.add_argument("--title", help="the tables' heading (default 'Results: ROOT')")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
     p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
@@ -436,15 +761,15 @@ def main(argv=None):
     for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
         if path and os.path.exists(path) and not os.path.isdir(path):
             p.error(f"{flag} {path} is a file; give a directory")
-    if args.window < BIN:
+    if args.window is not None and args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
-    s = summarise(args.root, args.partial, args.envs)
+    s = summarise(args.root, args.partial, args.envs, args.seeds and parse_seeds(args.seeds))
     if not s["groups"]:
         p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {args.root}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))
     if args.table:
-        text = table(s, args.title)
+        text = table(s, args.title, args.extra)
         print(text)
         path = args.md or os.path.join(args.root, "results.md")
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

@@ -2577,7 +2577,7 @@ def test_summarise_and_table_by_hand(tmp_path):
     g = s["groups"]["Hopper-v4", "geppo"]
     assert [r["seed"] for r in g["runs"]] == [0, 1]                  # the partial seed 2 is left out
     np.testing.assert_allclose(g["average"], [100, 200])           # the NaN row's bin forward-fills 100
-    np.testing.assert_allclose(g["final"], [112, 212])
+    np.testing.assert_allclose(g["final"], [160, 260])            # the last bin: a quarter of 60,000 steps is under two
     assert g["minutes"] == pytest.approx(4.0)                       # median of 2 and 6
     assert plot.mean_se(g["average"]) == pytest.approx((150, 50))   # std ddof=1 = 70.71, / sqrt(2)
     assert s["improvement"]["Hopper-v4"] == pytest.approx({"ppo": 50.0, "ppo-adapt": 175.0})
@@ -2585,7 +2585,7 @@ def test_summarise_and_table_by_hand(tmp_path):
     assert [(r["seed"], r["steps"]) for r in s["partial"]] == [(2, 30000)]
 
     text = plot.table(s)
-    assert "| GePPO | 2 | 60,000 | 150.0 +- 50.0 | 162.0 +- 50.0 | 0: 100.0, 1: 200.0 | 4.00 |" in text
+    assert "| GePPO | 2 | 60,000 | 150.0 +- 50.0 | 210.0 +- 50.0 | 0: 100.0, 1: 200.0 | 4.00 |" in text
     assert "| PPO-Adapt | 1 | 60,000 | 20.0 (n=1) | 20.0 (n=1) | 0: 20.0 |" in text
     assert "GePPO over PPO: +50.0 %" in text and "GePPO over PPO-Adapt: +175.0 %" in text
     assert "Mean improvement of GePPO over PPO: +75.0 % over 2 envs" in text
@@ -2608,10 +2608,12 @@ def test_tv_edges_and_peak_end_by_hand(tmp_path):
     assert plot.peak_end(runs, window=20_000) == "peak 5.0 at 0.03M; end 3.5"
     make_fake_sweep(str(tmp_path))
     text = plot.table(plot.summarise(str(tmp_path)))
-    # fake runs: tv 0.01 ... 0.06 over 6 bins, so 100,000 steps at each end is the whole run; GePPO's eps 0.1
-    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 | 0.0350 -> 0.0350 |" in text
-    # GePPO: the mean [90, 150, 150, 150, 150, 210] smoothed from the start: 90, 120, ..., 150; flat: the first bin
-    assert "| Hopper-v4 | peak 150.0 at 0.06M; end 150.0 | peak 100.0 at 0.01M; end 100.0 |" in text
+    # fake runs: tv 0.01 ... 0.06 over 6 bins of 60,000 steps, so each end is a bin (a quarter of the run, in
+    # whole bins) and the heading says so; GePPO's eps 0.1
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 |" in text
+    assert "## TV step per update (first and last 10,000 steps)" in text
+    # GePPO: the mean [90, 150, 150, 150, 150, 210], unsmoothed (one bin); flat: the first bin
+    assert "| Hopper-v4 | peak 210.0 at 0.06M; end 210.0 | peak 100.0 at 0.01M; end 100.0 |" in text
 
 
 def exact_bootstrap(g, b):
@@ -2686,7 +2688,7 @@ def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_pa
     # PPO: (100 + 100 + 50) / 3 and without Ant (100 + 50) / 2; PPO-Adapt has no Ant: (0 + 175) / 2 both
     assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+87.5 %** (2 envs) |" in lines
     assert "| **mean over envs without Ant-v5** | | | | | **+75.0 %** (2 envs) | **+87.5 %** (2 envs) |" in lines
-    assert "| Hopper-v4 | 162.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 |" in lines       # final return
+    assert "| Hopper-v4 | 210.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 |" in lines       # final return: the last bin
     assert "95 % bootstrap interval over seeds [-33.3, +300.0] % (2 and 2 seeds)" in text
     columns = None                                   # each Markdown table row has its header's columns
     for line in lines:
@@ -3053,3 +3055,292 @@ def test_bench_quick_reports_every_ratio(tmp_path):
     lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
     assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
         R["ppo"]["sps"] / np.mean(lim[1:])]
+
+
+# ----------------------------------------------------------------------------
+# plot.py: the seed filter, the headline's interval, samples to reach PPO's final
+# return, robust statistics (IQM, probability of improvement), short runs' windows
+# ----------------------------------------------------------------------------
+def test_plot_seed_filter_on_the_command_line_and_in_readme_blocks(tmp_path, capsys):
+    """--seeds keeps the runs of those seeds (seeds and inclusive ranges), in summarise, on the
+    command line and in a README block; a block without --seeds keeps every seed."""
+    assert plot.parse_seeds(["0-4"]) == [0, 1, 2, 3, 4] and plot.parse_seeds(["5-9", "0", "2", "2"]) == [0, 2, 5, 6, 7, 8, 9]
+    assert plot.seeds_text([0, 1, 2, 3, 4, 7, 9, 10]) == "0-4 7 9-10" and plot.seeds_text([3]) == "3"
+    for bad in ("4-0", "x", "-1", "1-"):
+        with pytest.raises(SystemExit, match=f"'{bad}' is neither a seed nor a range"):
+            plot.parse_seeds(["0", bad])
+    root = tmp_path / "runs"
+    for seed, g, b in ((0, 100, 50), (1, 200, 150), (5, 900, 100)):
+        fake_run(str(root), "Hopper-v4", "geppo", seed, [g] * 6)
+        fake_run(str(root), "Hopper-v4", "ppo", seed, [b] * 6, eps=0.2)
+    fake_run(str(root), "Swimmer-v4", "geppo", 5, [1.0] * 6)          # seed 5 only
+    s = plot.summarise(str(root), only=["Hopper-v4"], seeds=[0, 1])
+    assert [r["seed"] for r in s["groups"]["Hopper-v4", "geppo"]["runs"]] == [0, 1]
+    # GePPO 150 against PPO 100: +50 %, the interval of the two-seed bootstrap test above
+    row = "| Hopper-v4 | 2 | 150.0 +- 50.0 | 100.0 +- 50.0 | +50.0 % [-33.3, +300.0] |"
+    assert row in plot.table(s).splitlines() and "Seeds 0-1 only (--seeds)." in plot.table(s)
+    assert s["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(50)
+    # every seed: GePPO (100 + 200 + 900) / 3 = 400 against (50 + 150 + 100) / 3 = 100: +300 %
+    assert plot.summarise(str(root), only=["Hopper-v4"])["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(300)
+    assert "(--seeds)" not in plot.table(plot.summarise(str(root)))
+    assert "Seeds 0-4 only (--seeds)." in plot.table(plot.summarise(str(root), seeds=[0, 1, 2, 3, 4]))   # as asked
+    with pytest.raises(SystemExit, match=r"no runs of Swimmer-v4 \(seeds 0-4\) under"):
+        plot.summarise(str(root), only=["Hopper-v4", "Swimmer-v4"], seeds=[0, 1, 2, 3, 4])
+    with pytest.raises(SystemExit, match="no runs of seeds 7-9 under .* \\(seeds there: 0-1 5\\)"):
+        plot.summarise(str(root), seeds=[7, 8, 9])
+    md = tmp_path / "t.md"
+    plot.main([str(root), "--table", "--no-plots", "--envs", "Hopper-v4", "--seeds", "0-1", "--md", str(md)])
+    assert row in md.read_text().splitlines()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 --seeds 0-1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --seeds 0 1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --envs Hopper-v4 : average -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "3 results blocks refilled" in capsys.readouterr().out
+    first, second, third = readme.read_text().split("<!-- end -->")[:3]
+    assert row in first.splitlines() and row in second.splitlines() and "Swimmer" not in second
+    assert "| Hopper-v4 | 3 | 400.0 +- 251.7 | 100.0 +- 28.9 | +300.0 % " in third
+    assert plot.readme_blocks(readme.read_text()) == readme.read_text()
+    readme.write_text(f"<!-- plot.py {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
+    with pytest.raises(SystemExit, match="gives --seeds twice"):
+        plot.main(["--readme", str(readme)])
+
+
+def test_plot_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
+    """A window is never more than a quarter of the run (in whole bins, at least one), and the
+    headings and the text say the window used; full-length runs keep every default."""
+    assert [plot.run_window(50_000, t) for t in (1_000_000, 200_000, 100_000, 60_000, 20_000, 5_000)] == \
+        [50_000, 50_000, 20_000, 10_000, 10_000, 10_000]
+    assert [plot.run_window(plot.WINDOW, t) for t in (1_000_000, 819_200, 200_000)] == [204_800, 204_800, 50_000]
+    texts = {}
+    for total in (20_000, 200_000, 1_000_000):
+        root = str(tmp_path / str(total))
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        texts[total] = plot.table(s)
+        assert s["windows"]["length"] == total
+    short = texts[20_000]
+    # two bins: the last one is the final return: seed 0's curve [0, 1], seed 1's [10, 11]
+    assert "## Final return (last 10,000 steps)" in short and "| Hopper-v4 | 6.0 +- 5.0 |" in short
+    assert "## TV step per update (first and last 10,000 steps)" in short
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in short        # tv 0.01, 0.02: one bin each end
+    assert "final return: mean of the last bin (10,000 steps)" in short and "over the first and the last 10,000" in short
+    assert "a trailing mean over 10,000 steps" in short and "cut to a quarter of the shortest run (20,000 steps)" in short
+    assert "| Hopper-v4 | peak 6.0 at 0.02M; end 6.0 |" in short                # unsmoothed: mean [5, 6]
+    mid = texts[200_000]
+    # 20 bins, a quarter is 5: final return the mean of bins 15-19, (15 + ... + 19) / 5 = 17 and 27
+    assert "## Final return (last 50,000 steps)" in mid and "| Hopper-v4 | 22.0 +- 5.0 |" in mid
+    assert "## TV step per update (first and last 50,000 steps)" in mid and "a trailing mean over 50,000 steps" in mid
+    # tv 0.01 ... 0.20: the first five bins' mean 0.03, the last five's 0.18
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0300 -> 0.1800 |" in mid
+    full = texts[1_000_000]
+    assert "## Final return (last 50,000 steps)" in full and "## TV step per update (first and last 100,000 steps)" in full
+    assert "a trailing mean over 204,800 steps, in whole bins" in full and "cut to a quarter" not in full
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0550 -> 0.9550 |" in full            # ten bins each end
+    # a partial run included with --partial does not shorten the windows: they follow total_steps
+    fake_run(str(tmp_path / "1000000"), "Hopper-v4", "geppo", 2, np.arange(3.0), total=1_000_000)
+    assert plot.summarise(str(tmp_path / "1000000"), partial=True)["windows"]["final"] == 50_000
+    # a README block of the short run: the same section, its body
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in readme.read_text()
+
+
+def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
+    """The mean over envs of GePPO's improvement, in average and final return, with the
+    bootstrap interval of that mean (each env's and algorithm's seeds resampled independently),
+    against an enumeration by hand."""
+    # one env: the same draws as bootstrap_improvement, so the same interval
+    g, b = [2571.4, 2965.4, 2746.0, 2511.9, 3118.8], [2735.9, 2401.3, 2545.9, 2525.1, 2428.0]
+    assert plot.bootstrap_mean_improvement([(g, b)]) == plot.bootstrap_improvement(g, b)
+    # two envs written out: a fresh Generator(0), draws in the order g1, b1, g2, b2
+    g2, b2 = [10.0, 30.0, 20.0], [10.0, 12.0]
+    rng = np.random.default_rng(0)
+    draws = [np.asarray(x)[rng.integers(0, len(x), (10_000, len(x)))].mean(1) for x in (g, b, g2, b2)]
+    mean = (100 * (draws[0] - draws[1]) / draws[1] + 100 * (draws[2] - draws[3]) / draws[3]) / 2
+    assert plot.bootstrap_mean_improvement([(g, b), (g2, b2)]) == pytest.approx(tuple(np.percentile(mean, [2.5, 97.5])),
+                                                                                rel=1e-12)
+    assert plot.bootstrap_mean_improvement([(g, b), ([1.0], b2)]) is None          # one seed: no interval
+    root = str(tmp_path)
+    # Hopper: GePPO [100, 200] against PPO [100, 100]: +50 %, a resample +0, +50 or +100 % with chance 1/4, 1/2, 1/4;
+    # Walker2d: +0 % in every resample; Ant: +200 % in every resample
+    for env, gs, bs in (("Hopper-v4", (100, 200), (100, 100)), ("Walker2d-v4", (100, 100), (100, 100)),
+                        ("Ant-v5", (300, 300), (100, 100))):
+        for seed, (x, y) in enumerate(zip(gs, bs)):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    fake_run(root, "Hopper-v4", "ppo-adapt", 0, [150] * 6, eps=0.2)               # one seed
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Ant-v5"])
+    heading, lines = plot.section(s, "headline")
+    assert heading == "## Mean improvement over envs, with its 95 % interval"
+    # over the three: (50 + 0 + 200) / 3; a resample's mean is 200/3, 250/3 or 100 (each at least 1/4: the ends);
+    # without Ant: (50 + 0) / 2, a resample 0, 25 or 50; PPO-Adapt has Hopper only, at one seed
+    assert lines[:6] == [
+        "| mean over envs | GePPO vs PPO | GePPO vs PPO-Adapt |", "|---|---|---|",
+        "| average return throughout training | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |",
+        "| final return (last 10,000 steps) | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| final return (last 10,000 steps), without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |"]
+    # the average table's mean rows are the same numbers, without the interval; table() leaves the section out
+    # unless asked, and --extra asks
+    assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+0.0 %** (1 env) |" in plot.table(s)
+    assert "## Mean improvement" not in plot.table(s) and heading in plot.table(s, extra=True)
+    plot.main([root, "--table", "--no-plots", "--extra", "--md", str(tmp_path / "t.md")])
+    assert "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0]" in (tmp_path / "t.md").read_text()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 Walker2d-v4 --seeds 0-1 : headline -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| average return throughout training | +25.0 % [+0.0, +50.0] (2 envs) |" in readme.read_text()
+    assert "without" not in readme.read_text()                 # no Ant tabled: no row without it
+
+
+def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
+    """PPO's final return (mean over seeds of the last 50,000 steps of a 200,000-step run), the
+    first step where GePPO's seed-mean return smoothed over the same 50,000 steps reaches it,
+    and the share of PPO's steps saved; not reached where it never does; the range row."""
+    root, total = str(tmp_path), 200_000
+    j = np.arange(20.0)                        # bins 0-19; bin j ends at step 10,000 (j + 1)
+    # Hopper: PPO's final (92 + 110) / 2 = 101; GePPO's seed mean 10 (j + 1), over 5 bins 10 (j - 1) from bin 4 on
+    # (5 (j + 2) before): 100 at bin 11, 110 at bin 12, step 130,000, so 1 - 130,000 / 200,000 = 35 % saved
+    for seed, (g, b) in enumerate(((10 * (j + 1) - 5, 92), (10 * (j + 1) + 5, 110))):
+        fake_run(root, "Hopper-v4", "geppo", seed, g, total=total)
+        fake_run(root, "Hopper-v4", "ppo", seed, [b] * 20, total=total, eps=0.2)
+    # Walker2d: GePPO 50 throughout against PPO's 100: not reached; Swimmer: 200 against 100, at the first bin
+    for env, g, b in (("Walker2d-v4", 50, 100), ("Swimmer-v4", 200, 100)):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [g] * 20, total=total)
+            fake_run(root, env, "ppo", seed, [b] * 20, total=total, eps=0.2)
+    fake_run(root, "Ant-v5", "geppo", 0, [1.0] * 20, total=total)                 # no PPO: left out
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5"])
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 101, 50_000) == 130_000
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 100, 50_000) == 120_000    # reaching is >=
+    heading, lines = plot.section(s, "reach")
+    assert heading == "## Samples to reach PPO's final return (means over 50,000 steps)"
+    assert lines[:6] == ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|",
+                         "| Hopper-v4 | 101.0 +- 9.0 | 130,000 | 35.0 % |",
+                         "| Walker2d-v4 | 100.0 +- 0.0 | not reached | |",
+                         "| Swimmer-v4 | 100.0 +- 0.0 | 10,000 | 95.0 % |",
+                         "| **range over envs** | | | **35.0 % to 95.0 %** (2 of 3 envs reach it) |"]
+    assert "1 - that step / PPO's 200,000 steps." in lines[-1]
+    one = plot.summarise(root, only=["Walker2d-v4", "Swimmer-v4"])
+    assert "| **range over envs** | | | **95.0 %** (1 of 2 envs reaches it) |" in plot.section(one, "reach")[1]
+    assert plot.section(plot.summarise(root, only=["Ant-v5"]), "reach")[1] == ["No env has runs of GePPO and of PPO."]
+    assert heading in plot.table(s, extra=True) and heading not in plot.table(s)
+    # a short run's windows: 60,000 steps, the last bin, GePPO [40, 100, 100, 100, 100, 160] and [140, 200, ...]
+    # unsmoothed, mean 90, 150, ...; PPO's final 100: reached at the second bin, 1 - 20,000 / 60,000 saved
+    make_fake_sweep(str(tmp_path / "short"))
+    heading, lines = plot.section(plot.summarise(str(tmp_path / "short")), "reach")
+    assert heading.endswith("(means over 10,000 steps)") and "| Hopper-v4 | 100.0 +- 50.0 | 20,000 | 66.7 % |" in lines
+
+
+def test_plot_robust_statistics_by_hand(tmp_path):
+    """IQM of min-max normalised scores and the probability of improvement (Agarwal et al.,
+    2021), with stratified bootstrap intervals, against numbers by hand."""
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(1)
+    for n in range(1, 14):                                   # floor(n/4) cut from each end, as trim_mean
+        x = rng.normal(size=(3, n))
+        np.testing.assert_allclose(plot.iqm(x, 1), scipy_stats.trim_mean(x, 0.25, axis=1))
+    assert plot.iqm(np.array([5.0, 0, 1, 2, 3, 4, 100, -50])) == pytest.approx(2.5)     # mean of 1, 2, 3, 4
+    # pairs (1, 2), (1, 2), (2, 2), (2, 2), (3, 2), (3, 2): 0 + 0 + 1/2 + 1/2 + 1 + 1 over 6
+    assert plot.improvement_probability([1.0, 2, 3], [2.0, 2]) == pytest.approx(0.5)
+    root = str(tmp_path / "hand")
+    # Hopper's runs span 0 to 8: GePPO (4, 8) -> (0.5, 1), PPO (0, 4) -> (0, 0.5), PPO-Adapt (2, 6) -> (0.25, 0.75);
+    # Walker2d's 10 to 50: GePPO (30, 50) -> (0.5, 1), PPO (10, 10) -> (0, 0), PPO-Adapt (50, 10) -> (1, 0)
+    for env, runs_of in (("Hopper-v4", {"geppo": (4, 8), "ppo": (0, 4), "ppo-adapt": (2, 6)}),
+                         ("Walker2d-v4", {"geppo": (30, 50), "ppo": (10, 10), "ppo-adapt": (50, 10)})):
+        for algo, values in runs_of.items():
+            for seed, v in enumerate(values):
+                fake_run(root, env, algo, seed, [v] * 6, eps=0.1 if algo == "geppo" else 0.2)
+    s = plot.summarise(root)
+    z = plot.normalised_scores(s["groups"], ["Hopper-v4", "Walker2d-v4"], ["geppo", "ppo", "ppo-adapt"])
+    np.testing.assert_allclose(z["Walker2d-v4", "ppo-adapt"], [1, 0])
+    np.testing.assert_allclose(z["Hopper-v4", "ppo-adapt"], [0.25, 0.75])
+    heading, lines = plot.section(s, "robust")
+    assert heading == "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return"
+    # IQM of 4 scores: the middle 2 of the sorted: GePPO (0.5, 1) -> 0.75; PPO (0, 0) -> 0; PPO-Adapt (0.25, 0.75) -> 0.5
+    # P(GePPO > PPO): Hopper (4, 8) vs (0, 4): (1 + 1/2 + 1 + 1) / 4, Walker2d 1, mean 0.9375;
+    # P(GePPO > PPO-Adapt): Hopper (4, 8) vs (2, 6): 3/4, Walker2d (30, 50) vs (50, 10): 2.5/4, mean 0.6875
+    # IQM intervals by enumeration (each env's two seeds drawn again; a chance of at least 1/16 > 2.5 % at each end):
+    # GePPO draws k of four 1s (the rest 0.5): k <= 1 gives 0.5 (5/16), k >= 3 gives 1; PPO: Hopper's two draws
+    # of (0, 0.5), Walker2d's 0: 0 or, both 0.5 (1/4), 0.25; PPO-Adapt: lowest both 0.25 and both 0,
+    # (0 + 0.25) / 2 = 0.125 (1/16), highest both 0.75 and both 1, 0.875
+    rows = [line.split(" | ")[:3] + [line.split(" | ")[3].split(" [")[0]] for line in lines[2:5]]
+    assert rows == [["| GePPO", "4", "0.75 [0.50, 1.00]", " |"], ["| PPO", "4", "0.00 [0.00, 0.25]", "0.94"],
+                    ["| PPO-Adapt", "4", "0.50 [0.12, 0.88]", "0.69"]]
+    # the intervals are the stratified bootstrap written out: a fresh Generator(0), per algorithm each env's draws
+    # in turn (for P(GePPO > X): GePPO's then X's, env by env)
+    def written_out(strata, statistic):
+        rng = np.random.default_rng(0)
+        drawn = [x[rng.integers(0, len(x), (10_000, len(x)))] for x in strata]
+        return tuple(np.percentile(statistic(drawn), [2.5, 97.5]))
+    g, p = [z["Hopper-v4", "geppo"], z["Walker2d-v4", "geppo"]], [z["Hopper-v4", "ppo"], z["Walker2d-v4", "ppo"]]
+    lo, hi = written_out(g, lambda d: scipy_stats.trim_mean(np.concatenate(d, 1), 0.25, axis=1))
+    assert f"0.75 [{lo:.2f}, {hi:.2f}]" in lines[2]
+    def prob_all(d):            # per resample r: per env the pairs' mean, then the mean over the two envs
+        return np.array([np.mean([np.mean([(x > y) + 0.5 * (x == y) for x in d[i][r] for y in d[i + 1][r]])
+                                  for i in (0, 2)]) for r in range(10_000)])
+    lo, hi = written_out([g[0], p[0], g[1], p[1]], prob_all)
+    assert lines[3].endswith(f"| 0.94 [{lo:.2f}, {hi:.2f}] |")
+    # stratified, not pooled: an algorithm at the bottom of one env and the top of the other resamples to the
+    # same four scores (0, 0, 1, 1) every time, so its IQM and its P(GePPO > X) have no spread
+    root = str(tmp_path / "strata")
+    for env, (x, y) in (("Hopper-v4", (0, 10)), ("Walker2d-v4", (10, 0))):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    lines = plot.section(plot.summarise(root), "robust")[1]
+    assert lines[2:4] == ["| GePPO | 4 | 0.50 [0.50, 0.50] |  |", "| PPO | 4 | 0.50 [0.50, 0.50] | 0.50 [0.50, 0.50] |"]
+    assert "in the 2 envs with runs of each" in lines[-1] and "of GePPO, PPO (0: its lowest run" in lines[-1]
+    # a single seed in a stratum: no interval; an env without every algorithm is left out; equal runs score 1/2
+    fake_run(root, "Swimmer-v4", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "ppo", 0, [3.0] * 6, eps=0.2)
+    s = plot.summarise(root)
+    assert plot.normalised_scores(s["groups"], ["Ant-v5"], ["geppo", "ppo"])["Ant-v5", "ppo"].tolist() == [0.5]
+    lines = plot.section(s, "robust")[1]
+    assert lines[2] == "| GePPO | 5 | 0.50 (a single seed: no interval) |  |" and "in the 3 envs" in lines[-1]
+    assert plot.section(s, "robust")[0] in plot.table(s, extra=True)
+
+
+def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypatch):
+    """The figures' default smoothing is cut to a quarter of a short run and the title says
+    so; the x axis counts steps in k and M; the figure, its labels and the TV targets' labels
+    are large enough to read."""
+    assert [plot.steps_label(x) for x in (0, 500, 10_000, 12_500, 250_000, 1_000_000, 1_500_000)] == \
+        ["0", "500", "10k", "12.5k", "250k", "1M", "1.5M"]
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    seen = {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        seen[os.path.basename(os.path.dirname(path)) + "/" + os.path.basename(path)] = dict(
+            title=ax.get_title("left").split("\n")[1], y=tuple(ax.get_lines()[0].get_ydata()),
+            tick=ax.xaxis.get_major_formatter()(250_000), size=tuple(fig.get_size_inches()), dpi=fig.dpi,
+            notes=[(t.get_text(), t.get_fontsize(), t.xy[1]) for t in ax.texts], ylim=ax.get_ylim())
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    for total in (20_000, 1_000_000):
+        root = str(tmp_path / f"r{total}")
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        plot.plot(s, str(tmp_path / f"r{total}"))
+        plot.plot(s, str(tmp_path / f"w{total}"), window=30_000)          # a window asked for is kept
+    runs = plot.summarise(str(tmp_path / "r20000"))["groups"]["Hopper-v4", "geppo"]["runs"]
+    short, full = seen["r20000/Hopper-v4_return.png"], seen["r1000000/Hopper-v4_return.png"]
+    assert short["title"] == "mean over seeds, $\\pm$1/2 SE, unsmoothed"
+    assert short["y"] == tuple(plot.group_curve(runs, "curve", 10_000)[1]) == (5.0, 6.0)
+    assert full["title"] == "mean over seeds, $\\pm$1/2 SE, trailing mean over 200,000 steps"
+    assert seen["w20000/Hopper-v4_return.png"]["title"].endswith("trailing mean over 30,000 steps")
+    assert full["tick"] == "250k" and full["size"] >= (6.4, 4.4) and full["dpi"] >= 150
+    tv = seen["r1000000/Hopper-v4_tv.png"]
+    assert [(text, y) for text, _, y in tv["notes"]] == [("$\\epsilon_{PPO}/2$ = 0.1", 0.1),
+                                                         ("$\\epsilon_{GePPO}/2$ = 0.05", 0.05)]
+    assert min(size for _, size, _ in tv["notes"]) >= 9
+    lo, hi = seen["r20000/Hopper-v4_tv.png"]["ylim"]
+    assert hi - 0.1 > 0.07 * (hi - lo)                  # room above the top target for its label, inside the axes
