@@ -34,7 +34,7 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
             try:
                 o, r, term, trunc, _ = env.step(act(o))
                 total, t = total + float(r), t + 1
-            except MemoryError:
+            except (MemoryError, FloatingPointError):      # FloatingPointError: a CheckedEnv's, said already
                 raise
             except Exception as e:
                 raise failure(e) from e
@@ -44,20 +44,41 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
     return float(np.mean(returns)), float(np.std(returns)), capped
 
 
-def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None):
+def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
     """The policy as a function act(obs, deterministic=True, rng=None) -> action:
     obs normalised with obs_stats, then the mean mu(s) (deterministic) or a sample
     mu(s) + sigma xi, xi ~ N(0, I) drawn from the numpy Generator rng (a fresh
     default_rng() if None), clipped to [low, high] as the env sees it in training.
     A batch of observations (one per row) gives a batch of actions. A dict obs (an
     env with a Dict observation space) is flattened as Gymnasium's FlattenObservation
-    does, which training saw: each entry cast to its dtype, raveled, in dict_keys' order."""
+    does, which training saw: each entry cast to its dtype, raveled, in dict_keys'
+    order (the space's, whatever the order of the dict), each of its dict_sizes.
+    An observation that is not real and finite is refused: its action would be NaN."""
+    size = np.shape(obs_stats["mean"])
+
     def act(obs, deterministic=True, rng=None):
+        if not (rng is None or isinstance(rng, np.random.Generator)):
+            raise TypeError(f"act: rng must be a numpy Generator, such as np.random.default_rng(0), not {rng!r}")
+        if isinstance(obs, dict) and dict_keys is None:
+            raise ValueError(f"act: a dict observation, and this agent takes a vector of size {size[0]}: is the env "
+                             "the run's (config.json's env)?")
         if isinstance(obs, dict):
+            missing = [k for k in dict_keys if k not in obs]
+            wrong = [(k, np.size(obs[k]), n) for k, n in zip(dict_keys, dict_sizes or [])
+                     if k in obs and np.size(obs[k]) != n]
+            if missing or wrong:
+                raise ValueError(f"act: the observation has no entry '{missing[0]}'" if missing else
+                                 f"act: the observation's '{wrong[0][0]}' has {wrong[0][1]} numbers, and this agent "
+                                 f"takes {wrong[0][2]}: is the env the run's (config.json's env)?")
             obs = np.concatenate([np.asarray(obs[k], dt).ravel() for k, dt in zip(dict_keys, dict_dtypes)])
-        if np.shape(obs)[-1:] != np.shape(obs_stats["mean"]):
-            raise ValueError(f"act: an observation of size {np.shape(obs)[-1:]}, and this agent takes "
-                             f"{np.shape(obs_stats['mean'])}: is the env the run's (config.json's env)?")
+        obs = np.asarray(obs)
+        if obs.shape[-1:] != size:
+            raise ValueError(f"act: an observation of size {obs.shape[-1:]}, and this agent takes "
+                             f"{size}: is the env the run's (config.json's env)?")
+        if obs.dtype.kind not in "biuf" or not np.isfinite(obs).all():
+            what = "NaN or infinite" if obs.dtype.kind in "biuf" else f"{obs.dtype} (not real numbers)"
+            raise ValueError(f"act: the observation holds {what} values, which give no meaningful action; "
+                             "check what the env returned")
         a = nets.policy_mean(mu, nets.normalize(obs_stats, obs))
         if not deterministic:
             rng = np.random.default_rng() if rng is None else rng
@@ -91,7 +112,8 @@ def load_policy(run_dir, ckpt=None):
     except (OSError, ValueError, AttributeError, TypeError) as e:
         raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
     try:
-        st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz")) if ckpt is None else ckpt
+        st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz"), env_id=str(cfg.get("env"))) if ckpt is None \
+            else ckpt
     except SystemExit as e:           # load_checkpoint speaks to the command line; a library call raises
         missing = not os.path.exists(os.path.join(run_dir, "checkpoint.npz"))
         raise (FileNotFoundError if missing else ValueError)(str(e).removeprefix("error: ")) from None
@@ -118,4 +140,5 @@ def load_policy(run_dir, ckpt=None):
         env.close()
     return policy_act(mu, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high,
                       st["dict_keys"].tolist() if "dict_keys" in st else None,
-                      st["dict_dtypes"].tolist() if "dict_dtypes" in st else None)
+                      st["dict_dtypes"].tolist() if "dict_dtypes" in st else None,
+                      st["dict_sizes"].tolist() if "dict_sizes" in st else None)

@@ -25,7 +25,7 @@ import geppo
 import weights
 from agent import EVAL_CAP, evaluate, load_policy
 from geppo import ALGOS
-from runs import (Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, make_env, check_renders, env_failure,
+from runs import (CheckedEnv, Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, try_lock, make_env, check_renders, env_failure,
                   report, upgrade_config)
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
@@ -70,14 +70,34 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def json_object(text):
-    """--env-kwargs: a JSON object, as a dict."""
+    """--env-kwargs: a JSON object, as a dict, of finite numbers only (config.json must
+    be strict JSON, which has no NaN or Infinity, and 1e400 would become inf)."""
+    def finite(x):
+        if not math.isfinite(float(x)):
+            raise ValueError(f"{x} is not a finite number")
+        return float(x)
     try:
-        kwargs = json.loads(text)
+        kwargs = json.loads(text, parse_float=finite, parse_constant=finite)
     except ValueError as e:
-        raise argparse.ArgumentTypeError(f"not JSON ({e}): give an object such as '{{\"size\": 3}}'")
+        raise argparse.ArgumentTypeError(f"not JSON of finite numbers ({e}): give an object such as '{{\"size\": 3}}'")
     if not isinstance(kwargs, dict):
         raise argparse.ArgumentTypeError(f"{text} is not a JSON object: give one such as '{{\"size\": 3}}'")
     return kwargs
+
+
+def whole(text):
+    """A count of steps: an integer, also written 1e6 or 1_000_000."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and x == int(x)):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of steps (such as 1000000 or 1e6)")
+    return int(x)
 
 
 def parse_args(argv=None):
@@ -92,7 +112,7 @@ def parse_args(argv=None):
       help="keyword arguments for gym.make, a JSON object, e.g. '{\"use_contact_forces\": true}' for Ant")
     a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
     a("--seed", type=int, default=0, help="seeds env, init, sampling and shuffling through one numpy Generator")
-    a("--total-steps", type=int, default=None, help="environment steps, warm-up included (default 1,000,000)")
+    a("--total-steps", type=whole, default=None, help="environment steps, warm-up included (default 1,000,000)")
     a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N = B * 1024 for PPO (2048)")
     a("--B", type=int, default=2, help="B = N / n: PPO's batch N in B GePPO batches of n (Theorems 2-5); "
       "sets GePPO's weights and PPO's default N, not n")
@@ -121,8 +141,8 @@ def parse_args(argv=None):
       help="precision of the networks and the update; float32 makes a critic step about twice as fast "
       "(statistics stay float64)")
     a("--out", default=None, help="run directory (default runs/<env>__<algo>__<seed>__<time>)")
-    a("--checkpoint-every", type=int, default=100_000, help="environment steps between checkpoints")
-    a("--eval-every", type=int, default=0, help="environment steps between mean-action evaluations (0: none)")
+    a("--checkpoint-every", type=whole, default=100_000, help="environment steps between checkpoints")
+    a("--eval-every", type=whole, default=0, help="environment steps between mean-action evaluations (0: none)")
     a("--episodes", type=int, default=10, help="episodes per evaluation")
     a("--resume", metavar="RUN_DIR", help="continue the run saved in RUN_DIR (optionally to a new --total-steps)")
     a("--evaluate", metavar="RUN_DIR", help="evaluate the agent saved in RUN_DIR and exit")
@@ -246,7 +266,7 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
                                                    [json.dumps(v) if isinstance(v, dict) else str(v)])]
     out, lock = new_run_dir(parser, cfg, argv)
     try:
-        with Run(cfg, out) as run:
+        with Run(cfg, out, lock) as run:
             geppo.learn(cfg, run)
     finally:
         os.close(lock)
@@ -260,6 +280,8 @@ def evaluate_run(parser, args):
         parser.error(f"--episodes must be positive, got {args.episodes}")
     cfg = read_config(parser, args.evaluate)
     if args.video:
+        if os.path.isdir(args.video):
+            parser.error(f"--video {args.video} is a directory; give a file name ending in .gif")
         if not args.video.lower().endswith(".gif"):
             parser.error(f"--video {args.video}: the video is a GIF, give a file name ending in .gif")
         if not os.path.isdir(os.path.dirname(args.video) or "."):
@@ -268,6 +290,12 @@ def evaluate_run(parser, args):
             import imageio.v3 as iio
         except ImportError:
             parser.error("--video needs imageio: pip install imageio")
+    fd = None if os.path.exists(os.path.join(args.evaluate, "checkpoint.npz")) else try_lock(args.evaluate)
+    if fd is not None:
+        os.close(fd)
+    elif not os.path.exists(os.path.join(args.evaluate, "checkpoint.npz")):
+        parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its warm-up "
+                     "batch, and its first checkpoint comes at the end of it: wait, then try again")
     ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0}, env_id=cfg.env)
     try:
         act = load_policy(args.evaluate, ckpt)
@@ -282,7 +310,8 @@ def evaluate_run(parser, args):
         check_renders(env, cfg.env, f"python geppo.py --evaluate {args.evaluate} --video {args.video}")
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
-    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every, lambda e: env_failure(cfg.env, e))
+    mean, std, capped = evaluate(CheckedEnv(env, cfg.env, evaluation=True), act, args.episodes, 10**9, frames, every,
+                                 lambda e: env_failure(cfg.env, e))
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
           + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))
@@ -334,7 +363,7 @@ def main(argv=None):
                 if problem:
                     parser.error(as_flag(problem))
                 cfg.total_steps = args.total_steps          # a new total: train writes it once the checkpoint loads
-            with Run(cfg, args.resume, resume=True) as run:
+            with Run(cfg, args.resume, lock, resume=True) as run:
                 return geppo.learn(cfg, run)
         finally:
             os.close(lock)
@@ -343,7 +372,7 @@ def main(argv=None):
     cfg = configure(parser, args)
     out, lock = new_run_dir(parser, cfg, sys.argv)
     try:
-        with Run(cfg, out) as run:
+        with Run(cfg, out, lock) as run:
             return geppo.learn(cfg, run)
     finally:
         os.close(lock)

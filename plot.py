@@ -36,6 +36,7 @@ import json
 import math
 import os
 import re
+import sys
 
 import numpy as np
 
@@ -264,7 +265,10 @@ def summarise(root, partial=False, only=None, seeds=None):
     runs.sort(key=order)
     groups = {}
     for r in runs:
-        if r["steps"] and (r["finished"] or partial):
+        if r["steps"] and (r["finished"] or partial) and not np.isfinite(r["curve"]).any():
+            print(f"note: {r['dir']} logs no finished episode, so it has no return to table or plot; left out",
+                  file=sys.stderr)
+        elif r["steps"] and (r["finished"] or partial):
             groups.setdefault((r["env"], r["algo"]), []).append(r)
     for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
         group_seeds = [r["seed"] for r in rs]
@@ -761,6 +765,8 @@ def main(argv=None):
     for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
         if path and os.path.exists(path) and not os.path.isdir(path):
             p.error(f"{flag} {path} is a file; give a directory")
+    if args.md and (os.path.isdir(args.md) or args.md.endswith(os.sep)):
+        p.error(f"--md {args.md} is a directory; give the Markdown file to write, e.g. {os.path.join(args.md, 'results.md')}")
     if args.window is not None and args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
@@ -772,9 +778,12 @@ def main(argv=None):
         text = table(s, args.title, args.extra)
         print(text)
         path = args.md or os.path.join(args.root, "results.md")
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        with open(path, "w") as f:
-            f.write(text)
+        try:
+            os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+            with open(path, "w") as f:
+                f.write(text)
+        except OSError as e:
+            p.error(f"cannot write {path}: {e.strerror or e}; give --md a path you can write")
         print(f"wrote {path}")
     if not args.no_plots:
         plot(s, args.out or args.root, args.window)

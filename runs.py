@@ -23,20 +23,33 @@ except ImportError:
 import numpy as np
 
 
-def write_atomic(path, write):
+def write_atomic(path, write, dir_fd=None):
     """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
-    a full disk or a power cut leaves the old file or the new one, whole, and no .tmp."""
-    tmp = path + ".tmp"
+    a full disk or a power cut leaves the old file or the new one, whole, and no .tmp.
+    With dir_fd (the run directory's own descriptor: its lock), the file goes into that
+    directory, whatever its path names by now (a run directory renamed while its run
+    goes on, and another run started under the old name)."""
+    if dir_fd is not None and not {os.open, os.rename} <= os.supports_dir_fd:   # os.replace is os.rename's twin
+        dir_fd = None                     # not POSIX: by path
+    at = {} if dir_fd is None else {"dir_fd": dir_fd}
+    target = path if dir_fd is None else os.path.basename(path)
+    tmp = target + ".tmp"
     try:
-        with open(tmp, "w+b") as f:
+        with os.fdopen(os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666, **at), "w+b") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())          # the data first: a rename could otherwise reach the disk before it
-        os.replace(tmp, path)
-        sync_dir(os.path.dirname(path))
+        if dir_fd is None:
+            os.replace(tmp, path)
+            sync_dir(os.path.dirname(path))
+        else:
+            os.replace(tmp, target, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+            os.fsync(dir_fd)
     finally:
-        if os.path.exists(tmp):           # a failed write: the last file stays as it was
-            os.remove(tmp)
+        try:                              # a failed write: the last file stays as it was
+            os.remove(tmp, **at)
+        except FileNotFoundError:
+            pass
 
 
 def sync_dir(d):
@@ -53,11 +66,11 @@ def sync_dir(d):
         os.close(fd)
 
 
-def save_checkpoint(path, state):
-    write_atomic(path, lambda f: np.savez(f, **state))
+def save_checkpoint(path, state, dir_fd=None):
+    write_atomic(path, lambda f: np.savez(f, **state), dir_fd)
 
 
-OPTIONAL_KEYS = ("gym_id",)       # keys that checkpoints of earlier versions lack
+OPTIONAL_KEYS = ("gym_id", "settings")      # keys that checkpoints of earlier versions lack
 RENAMED = {"k": "batches", "buf_r": "buf_rew"}     # keys that checkpoints of earlier versions named so
 
 
@@ -81,6 +94,9 @@ def load_checkpoint(path, like=None, env_id=None):
             raise ValueError("a single array, not an .npz archive")
         with f:
             st = {k: f[k] for k in f.files}
+    except PermissionError as e:          # the file may be whole: nothing to delete
+        raise SystemExit(f"error: cannot read the checkpoint {path} ({e.strerror}): give this user read access "
+                         f"to it (chmod u+r {path}), then run the command again")
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise SystemExit(f"error: the checkpoint {path} is corrupt or unreadable ({type(e).__name__}: {e}); "
                          "delete it and start a new run, or restore a copy")
@@ -118,10 +134,13 @@ def set_rng_state(bit_generator, text, key):
 def check_counters(st, path, n, M):
     """The checkpoint's counters must be ones a run can have reached."""
     ok = {"batches": 0 <= st["batches"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
-          "adam_t": st["adam_t"] >= 0, "episodes": st["episodes"] >= 0, "tv_hist": st["tv_hist"].ndim == 1}
+          "adam_t": st["adam_t"] >= 0, "episodes": st["episodes"] >= 0, "tv_hist": st["tv_hist"].ndim == 1,
+          "lr": st["lr"] > 0, "obs_count": st["obs_count"] >= 0, "ret_count": st["ret_count"] >= 0,
+          "obs_var": np.all(st["obs_var"] >= 0), "ret_var": np.all(st["ret_var"] >= 0)}
     bad = [key for key, good in ok.items() if not good]
     if bad:
-        raise SystemExit(f"error: the checkpoint {path} holds '{bad[0]}' = {st[bad[0]]}, which no run reaches; "
+        raise SystemExit(f"error: the checkpoint {path} holds '{bad[0]}' = {np.array2string(st[bad[0]], threshold=6)}, "
+                         "which no run reaches; "
                          "it was damaged: start a new run, or restore a copy")
 
 
@@ -165,8 +184,11 @@ def died_before_checkpoint(out):
     log = os.path.join(out, "progress.csv")
     try:
         cfg = json.load(open(os.path.join(out, "config.json")))
+        recorded = os.path.normpath(str(cfg.get("out")))     # as given: relative to the directory it was given in
+        here = os.path.realpath(out)
         ours = (isinstance(cfg, dict) and {"env", "algo", "nu", "command"} <= set(cfg) and "resumes" not in cfg
-                and os.path.realpath(str(cfg.get("out"))) == os.path.realpath(out))
+                and (here == os.path.realpath(recorded) if os.path.isabs(recorded) else
+                     not recorded.startswith("..") and (here + os.sep).endswith(os.sep + recorded + os.sep)))
         return (ours and not os.path.exists(os.path.join(out, "checkpoint.npz"))
                 and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
     except (OSError, ValueError):
@@ -201,10 +223,17 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
                  "e.g. PYTHONPATH=. python geppo.py ...)") if ":" in env_id and isinstance(e, ImportError) else ""
         raise SystemExit(f"error: could not create '{named}': {type(e).__name__}: {e}{where}")
     act, obs = env.action_space, env.observation_space
-    if not (isinstance(act, spaces.Box) and len(act.shape) == 1):
+    if not (isinstance(act, spaces.Box) and len(act.shape) == 1 and act.shape[0] > 0):
         env.close()
         raise SystemExit(f"error: '{env_id}' has the action space {act}; GePPO here needs continuous (Box) actions "
-                         "in one vector, a 1-D Box (its policy is a Gaussian over that vector)")
+                         "in one vector, a 1-D Box of at least one action (its policy is a Gaussian over that vector)")
+    width = np.asarray(act.high, np.float64) - np.asarray(act.low, np.float64)
+    if not np.all(width >= 1e-6):     # the initial std is half the width: log-probabilities would overflow
+        env.close()
+        raise SystemExit(f"error: '{env_id}' has action bounds of width {width.min():g} (low {act.low}, high "
+                         f"{act.high}); GePPO's Gaussian starts with a std of half the width, and bounds narrower "
+                         "than 1e-6 overflow its log-probabilities: rescale the env's actions, e.g. with "
+                         "gymnasium.wrappers.RescaleAction(env, -1, 1)")
     image = lambda s: s.dtype == np.uint8 and len(s.shape) >= 2
     if isinstance(obs, spaces.Dict) and all(isinstance(s, spaces.Box) and not image(s) for s in obs.values()):
         return gym.wrappers.FlattenObservation(env)
@@ -242,20 +271,30 @@ def dict_layout(env):
     if not isinstance(env, gym.wrappers.FlattenObservation):
         return {}
     entries = env.env.observation_space.spaces
-    return {"dict_keys": np.array(list(entries)), "dict_dtypes": np.array([str(s.dtype) for s in entries.values()])}
+    return {"dict_keys": np.array(list(entries)), "dict_dtypes": np.array([str(s.dtype) for s in entries.values()]),
+            "dict_sizes": np.array([int(np.prod(s.shape)) for s in entries.values()])}
 
 
 def env_state_saveable(env):
     """Whether get_env_state saves all of the env's position, so that a resume is
     exact: Gymnasium's own MuJoCo envs (the simulator's state) and classic-control envs
-    (their `state`). Any other env (Box2D's worlds, a custom env) may keep its position
-    where these do not look, so it is not saved and a resume starts a fresh episode."""
-    return type(env.unwrapped).__module__.startswith(("gymnasium.envs.mujoco.", "gymnasium.envs.classic_control."))
+    (their `state`), under gym.make's own wrappers only. Any other env (Box2D's worlds,
+    a custom env) or wrapper may keep its position where these do not look, so it is
+    not saved and a resume starts a fresh episode."""
+    import gymnasium as gym
+    known = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker,
+             gym.wrappers.FlattenObservation)        # TimeLimit's counter is saved; the others hold no position
+    while isinstance(env, gym.Wrapper):
+        if type(env) not in known:                   # a wrapper of its own may keep state (a random stream, ...)
+            return False
+        env = env.env
+    return type(env).__module__.startswith(("gymnasium.envs.mujoco.", "gymnasium.envs.classic_control."))
 
 
 def time_limit(env):
-    """The TimeLimit wrapper of a gym.make env, or None."""
+    """The TimeLimit wrapper of a gym.make env (checked or not), or None."""
     import gymnasium as gym
+    env = env.env if isinstance(env, CheckedEnv) else env
     while isinstance(env, gym.Wrapper) and not isinstance(env, gym.wrappers.TimeLimit):
         env = env.env
     return env if isinstance(env, gym.wrappers.TimeLimit) else None
@@ -359,7 +398,7 @@ def log_value(x):
     return f"{x:.6g}" if isinstance(x, (float, np.floating)) else x
 
 
-def open_log(path, fields, update, last=None):
+def open_log(path, fields, update, last=None, dir_fd=None):
     """progress.csv, opened to append one row per update after `update` (the
     checkpoint's; `last`: what the checkpoint knows of that update's row, which the
     log must show): rows logged after the checkpoint are dropped, and said so, as the
@@ -380,8 +419,9 @@ def open_log(path, fields, update, last=None):
     kept = csv.DictWriter(text, fieldnames=fields)
     kept.writeheader()
     kept.writerows(rows)
-    write_atomic(path, lambda f: f.write(text.getvalue().encode()))
-    logf = open(path, "a", newline="")
+    write_atomic(path, lambda f: f.write(text.getvalue().encode()), dir_fd)
+    logf = open(path, "a", newline="") if dir_fd is None else \
+        os.fdopen(os.open(os.path.basename(path), os.O_WRONLY | os.O_APPEND, dir_fd=dir_fd), "a", newline="")
     writer = csv.DictWriter(logf, fieldnames=fields)
 
     def log(row):
@@ -461,6 +501,17 @@ NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "co
                 "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
+# what a resume may change in config.json (--total-steps), and what only records the run's history
+RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code", "resumes", "inexact_resumes",
+                     "resume_note", "resume", "evaluate", "report", "video")
+
+
+def run_settings(cfg):
+    """The settings a run was made under, as JSON: a checkpoint carries them, so that a
+    resume refuses a config.json edited since (Run.restore)."""
+    return json.dumps({k: v for k, v in sorted(vars(cfg).items()) if k not in RESUME_MAY_CHANGE})
+
+
 def upgrade_config(c):
     """A config.json of an earlier version in today's keys (the dict itself, changed)."""
     if "hidden" in c:                    # from before --hidden-pi/--hidden-v: one size for both
@@ -470,8 +521,10 @@ def upgrade_config(c):
     return c
 
 
-def write_config(out, config):
-    write_atomic(os.path.join(out, "config.json"), lambda f: f.write(json.dumps(config, indent=2).encode()))
+def write_config(out, config, dir_fd=None):
+    """config.json, strict JSON (a NaN or infinity has no place in it)."""
+    write_atomic(os.path.join(out, "config.json"),
+                 lambda f: f.write(json.dumps(config, indent=2, allow_nan=False).encode()), dir_fd)
 
 
 def package_versions():
@@ -586,9 +639,9 @@ class CheckedEnv:
     environment steps (`steps`; a resume sets it) and sums the seconds spent inside
     the env (`seconds`, the log's t_env). Everything else is the env's own."""
 
-    def __init__(self, env, env_id, ckpt_path, out):
+    def __init__(self, env, env_id, ckpt_path=None, out=None, evaluation=False):
         self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
-        self.steps, self.seconds = 0, 0.0
+        self.steps, self.seconds, self.evaluation = 0, 0.0, evaluation     # evaluation: no step numbers
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -617,9 +670,12 @@ class CheckedEnv:
             raise
         except Exception as e:           # the env's own error, or the wrong number of values returned
             raise self.failure(e, step) from e
+        except SystemExit as e:          # sys.exit in the env would end the run without a word
+            raise self.failure(RuntimeError(f"the env called sys.exit({e.code!r})"), step) from e
 
     def failure(self, e, step=None):
-        return env_failure(self.env_id, e, self.steps if step is None else step, self.ckpt_path, self.out)
+        step = None if self.evaluation else self.steps if step is None else step
+        return env_failure(self.env_id, e, step, self.ckpt_path, self.out)
 
     def checked(self, o, what, finite_what, step):
         if np.shape(o) != self.env.observation_space.shape:
@@ -634,6 +690,10 @@ class CheckedEnv:
         return o
 
     def nonfinite(self, what, step, x):
+        if self.evaluation:
+            raise FloatingPointError(f"{self.env_id} returned a non-finite {what} in an evaluation episode: {x}; "
+                                     "its return would be meaningless (check the env)" +
+                                     (f"; the last good checkpoint is {self.ckpt_path}" if self.ckpt_path else ""))
         saved = os.path.exists(self.ckpt_path)
         raise FloatingPointError(
             f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; GePPO cannot learn "
@@ -715,16 +775,18 @@ class Run:
     concern: restore (a resume), save, log (with the evaluation when one is due
     and the timings), checkpoint (when one is due), print, going (the stop: the
     step budget or a Ctrl-C) and finish. `env` is the run's CheckedEnv. Used as
-    `with Run(cfg, out) as run:`, which holds Interrupt's handlers for its length."""
+    `with Run(cfg, out, lock) as run:`, which holds Interrupt's handlers for its length;
+    lock (runs.lock_run_dir's) is the directory's descriptor, into which every file goes."""
 
-    def __init__(self, cfg, out, resume=False):
-        self.cfg, self.out, self.resume = cfg, out, resume
+    def __init__(self, cfg, out, lock, resume=False):
+        self.cfg, self.out, self.resume, self.dir_fd = cfg, out, resume, lock     # lock: the directory's descriptor
         self.ckpt = os.path.join(out, "checkpoint.npz")
         env = make_env(cfg.env, cfg.env_kwargs)
         self.env = CheckedEnv(env, cfg.env, self.ckpt, out)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
                       **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
+        self.settings = run_settings(cfg)
 
     def __enter__(self):
         Interrupt.requested, Interrupt.run_dir = False, self.out
@@ -745,6 +807,15 @@ class Run:
         cfg = self.cfg
         st = load_checkpoint(self.ckpt, like={**flat_state(S), "wall": 0.0, "gym_id": cfg.env}, env_id=cfg.env)
         check_counters(st, self.ckpt, cfg.n, cfg.M)
+        if "settings" in st:              # a checkpoint of an earlier version does not say
+            made, now = json.loads(str(st["settings"])), json.loads(self.settings)
+            changed = [k for k in {**made, **now} if made.get(k, "absent") != now.get(k, "absent")]
+            if changed:
+                k = changed[0]
+                raise SystemExit(f"error: {os.path.join(self.out, 'config.json')} says {k} = "
+                                 f"{json.dumps(now.get(k, 'absent'))}, but the run was made with {json.dumps(made.get(k, 'absent'))} "
+                                 "(the checkpoint records it): a resume goes on with the run's own settings, and "
+                                 "may change --total-steps only; restore config.json, or start a new run")
         restore_state(S, st)
         self.wall0, self.env.steps = float(st["wall"]), S.steps
         if not env_state_saveable(self.env.env):
@@ -765,22 +836,24 @@ class Run:
         """checkpoint.npz of S, never one that a resume could not continue from."""
         if self.logf and not self.logf.closed:    # the log on disk first: a power cut never leaves a checkpoint ahead of it
             os.fsync(self.logf.fileno())
-        st = {**flat_state(S), "wall": self.wall0 + time.time() - self.t0, "gym_id": self.cfg.env}
+        st = {**flat_state(S), "wall": self.wall0 + time.time() - self.t0, "gym_id": self.cfg.env,
+              "settings": self.settings}
         check_finite(f"step {S.steps}: the checkpoint", self.ckpt if S.steps > self.cfg.n or self.resume else None,
                      **{key: x for key, x in st.items() if np.asarray(x).dtype.kind == "f"})
-        save_checkpoint(self.ckpt, {**st, **self.agent})       # the action bounds may be infinite
+        save_checkpoint(self.ckpt, {**st, **self.agent}, self.dir_fd)       # the action bounds may be infinite
         self.last_ckpt = S.steps
 
     def open_log(self, S, act):
         """progress.csv, going on from S's update; act: the policy the evaluations run."""
         cfg = self.cfg
         self.act, self.start_update, self.last_ckpt, self.last_print = act, S.update, S.steps, 0.0
-        self.eval_env = make_env(cfg.env, cfg.env_kwargs) if cfg.eval_every else None
+        self.eval_env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env, self.ckpt, self.out,
+                                   evaluation=True) if cfg.eval_every else None
         self.logf, self.write = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
                                          {"steps": S.steps, "episodes": S.episodes,
-                                          "tv": S.tv_hist[-1] if S.tv_hist else ""})
+                                          "tv": S.tv_hist[-1] if S.tv_hist else ""}, self.dir_fd)
         if self.resume:
-            write_config(self.out, vars(cfg))    # once the log is known good: a new --total-steps, the resume's record
+            write_config(self.out, vars(cfg), self.dir_fd)    # once the log is known good: a new --total-steps, the resume's record
 
     def going(self, S):
         """Whether another batch of n fits the step budget and no Ctrl-C came; starts its clock."""

@@ -1861,7 +1861,7 @@ def test_files_reach_the_disk_before_their_rename_and_the_log_before_the_checkpo
     events, real_fsync, real_replace = [], os.fsync, os.replace
     name = lambda fd: os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
     monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", name(fd))), real_fsync(fd)))
-    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", os.path.basename(b))), real_replace(a, b)))
+    monkeypatch.setattr(os, "replace", lambda a, b, **kw: (events.append(("replace", os.path.basename(b))), real_replace(a, b, **kw)))
     path = str(tmp_path / "f.txt")
     runs.write_atomic(path, lambda f: f.write(b"new"))
     assert events == [("fsync", "f.txt.tmp"), ("replace", "f.txt"), ("fsync", tmp_path.name)]
@@ -3344,3 +3344,344 @@ def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypa
     assert min(size for _, size, _ in tv["notes"]) >= 9
     lo, hi = seen["r20000/Hopper-v4_tv.png"]["ylim"]
     assert hi - 0.1 > 0.07 * (hi - lo)                  # room above the top target for its label, inside the axes
+
+
+# ----------------------------------------------------------------------------
+# Wrong data never trains silently: what a hostile user tries
+# ----------------------------------------------------------------------------
+HOSTILE = '''
+import sys
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+
+class Drift(gym.Env):
+    """A point pushed by its action; `alias`: the env returns its own state array, which
+    it changes in place at the next step (a common way to write an env)."""
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def __init__(self, alias=False, nan_reward_after_seed=None, exit_at=None, reset_shape=None, width=2.0,
+                 actions=2):
+        self.alias, self.nan_seed, self.exit_at, self.reset_shape = alias, nan_reward_after_seed, exit_at, reset_shape
+        self.action_space = gym.spaces.Box(-width / 2, width / 2, (actions,), np.float32)
+        self.steps, self.poisoned = 0, False
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self.np_random.normal(size=3)
+        self.t, self.poisoned = 0, self.nan_seed is not None and seed is not None and (   # evaluations' seeds
+            self.nan_seed <= seed < self.nan_seed + 1000 or 10**9 <= seed < 10**9 + 1000)
+        if self.reset_shape:
+            return np.zeros(self.reset_shape), {}
+        return (self.state if self.alias else self.state.copy()), {}
+
+    def step(self, action):
+        self.steps, self.t = self.steps + 1, self.t + 1
+        if self.steps == self.exit_at:
+            sys.exit(3)
+        a = np.resize(np.asarray(action, float), 2)
+        self.state += 0.1 * np.array([a[0], a[1], 1.0])        # in place: an alias sees it
+        reward = float("nan") if self.poisoned else float(self.state[0] - 0.1 * a @ a)
+        o = self.state if self.alias else self.state.copy()
+        return o, reward, False, self.t >= 50, {}
+
+
+class NoisyReward(gym.Wrapper):
+    """A wrapper with a random stream of its own, which no checkpoint of geppo.py saves."""
+    def __init__(self, env):
+        super().__init__(env)
+        self.rng = np.random.default_rng(0)
+
+    def step(self, action):
+        o, r, term, trunc, info = self.env.step(action)
+        return o, r + self.rng.normal(), term, trunc, info
+
+
+def noisy_pendulum():
+    return NoisyReward(PendulumEnv())
+
+
+gym.register(id="DriftID", entry_point=__name__ + ":Drift")
+gym.register(id="NoisyID", entry_point=__name__ + ":noisy_pendulum", max_episode_steps=200)
+'''
+
+
+@pytest.fixture
+def hostile(tmp_path, monkeypatch):
+    """(id of Drift, id of a Pendulum inside a stateful wrapper), as module:EnvId."""
+    import gymnasium as gym
+    i = next(ENV_IDS)
+    module, ids = f"hostile{i}", (f"Drift{i}-v0", f"Noisy{i}-v0")
+    (tmp_path / f"{module}.py").write_text(HOSTILE.replace("DriftID", ids[0]).replace("NoisyID", ids[1]))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tuple(f"{module}:{x}" for x in ids)
+    for x in ids:
+        gym.registry.pop(x, None)
+    sys.modules.pop(module, None)
+
+
+HOSTILE_RUN = ["--n", "256", "--minibatches", "8", "--epochs", "2", "--seed", "1"]
+
+
+def test_an_env_returning_one_array_it_changes_trains_as_one_returning_fresh_arrays(tmp_path, hostile):
+    """The stored s must be the observation the action was taken in, not the next one
+    that the env wrote into the same array: the run is that of an env returning copies."""
+    fresh, alias = (str(tmp_path / x) for x in ("fresh", "alias"))
+    cli.main(["--env", hostile[0], *HOSTILE_RUN, "--total-steps", "1024", "--out", fresh])
+    cli.main(["--env", hostile[0], "--env-kwargs", '{"alias": true}', *HOSTILE_RUN, "--total-steps", "1024",
+              "--out", alias])
+    assert read_log(alias) == read_log(fresh)
+    a, f = load(alias), load(fresh)
+    assert all(np.array_equal(a[k], f[k]) for k in ("theta", "phi", "buf_s", "buf_s2", "o"))
+    assert not np.array_equal(a["buf_s"], a["buf_s2"])
+
+
+def test_a_stateful_wrapper_makes_a_resume_inexact(tmp_path, hostile, capsys):
+    """Saveability is judged on the whole wrapper chain: a classic-control env inside a
+    wrapper with its own random stream cannot be resumed bit for bit, and says so."""
+    import gymnasium as gym
+    assert runs.env_state_saveable(gym.make("Pendulum-v1"))
+    assert not runs.env_state_saveable(runs.make_env(hostile[1]))
+    out = str(tmp_path / "noisy")
+    cli.main(["--env", hostile[1], *HOSTILE_RUN, "--total-steps", "768", "--out", out])
+    cfg = json.load(open(os.path.join(out, "config.json")))
+    assert cfg["resume_exact"] is False and "cannot be saved" in cfg["resume_note"]
+
+
+@pytest.mark.parametrize("key, value", [("gamma", 0.99), ("seed", 7), ("lr_actor", 1e-3), ("dtype", "float64"),
+                                        ("env_kwargs", {"ctrl_cost_weight": 0.01}), ("epochs", 3), ("eps", 0.05),
+                                        ("nu", [0.7, 0.1, 0.1, 0.1]), ("algo", "ppo")])
+def test_a_resume_refuses_a_config_edited_after_the_checkpoint(tmp_path, key, value):
+    """The checkpoint carries the settings it was made under; config.json edited since
+    would describe a run that never happened, so a resume refuses it (naming the key),
+    and accepts a new --total-steps."""
+    out = run(tmp_path, "r", "--total-steps", "768")
+    path = os.path.join(out, "config.json")
+    good = json.load(open(path))
+    json.dump({**good, key: value}, open(path, "w"))
+    with pytest.raises(SystemExit, match=f"says {key} = .*but the run was made with"):
+        cli.main(["--resume", out, "--total-steps", "1024"])
+    json.dump(good, open(path, "w"))
+    cli.main(["--resume", out, "--total-steps", "1024"])
+    assert json.load(open(path))["total_steps"] == 1024
+
+
+def test_an_evaluation_that_meets_a_nan_stops_with_a_message(tmp_path, hostile):
+    """A NaN reward while evaluating: --evaluate and a run's --eval-every both stop, naming
+    the env and the evaluation, instead of logging a return of nan."""
+    kwargs = ["--env-kwargs", json.dumps({"nan_reward_after_seed": 10**6})]
+    out = str(tmp_path / "e")
+    with pytest.raises(FloatingPointError, match="non-finite reward in an evaluation episode"):
+        cli.main(["--env", hostile[0], *kwargs, *HOSTILE_RUN, "--total-steps", "1024", "--eval-every", "512",
+                  "--episodes", "1", "--out", out])
+    assert "eval_return" in open(os.path.join(out, "progress.csv")).readline() and "nan" not in \
+        open(os.path.join(out, "progress.csv")).read()
+    with pytest.raises(FloatingPointError, match="non-finite reward in an evaluation episode"):
+        cli.main(["--evaluate", out, "--episodes", "1"])
+
+
+def test_an_env_that_calls_sys_exit_is_named_with_the_step_and_the_checkpoint(tmp_path, hostile):
+    out = str(tmp_path / "x")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"exit_at": 600}', *HOSTILE_RUN, "--total-steps", "2048",
+                  "--out", out])
+    message = str(e.value.code)
+    assert e.value.code != 3 and "failed at environment step 600" in message
+    assert "sys.exit(3)" in message and f"--resume {out}" in message
+
+
+def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env, hostile):
+    """NaN, complex, a dict for a vector agent or entries of the wrong sizes, another
+    env's checkpoint, an rng that is not a Generator: each a clear error; actions,
+    mean and sampled, always inside the bounds; a dict in any key order."""
+    out = run(tmp_path, "box", "--env", hostile[0], "--total-steps", "768")
+    act = geppo.load_policy(out)
+    for bad in (np.array([np.nan, 0, 0]), np.array([1j, 0, 0])):
+        with pytest.raises(ValueError, match="no meaningful action"):
+            act(bad)
+    with pytest.raises(ValueError, match="a dict observation, and this agent takes a vector"):
+        act({"x": np.zeros(3)})
+    with pytest.raises(TypeError, match="rng must be a numpy Generator"):
+        act(np.zeros(3), deterministic=False, rng=0)
+    big = np.full((50, 3), 1e6) * np.random.default_rng(0).choice([-1, 1], (50, 3))
+    mean, sampled = act(big), act(big, deterministic=False, rng=np.random.default_rng(1))
+    for a in (mean, sampled):
+        assert (a >= -1).all() and (a <= 1).all()
+    assert (np.abs(sampled) == 1).any()                        # the initial std of 1 takes samples past the bounds
+    d = run(tmp_path, "dict", "--env", count_env, "--env-kwargs", '{"obs": "dict"}', "--total-steps", "768")
+    act = geppo.load_policy(d)
+    obs = {"z": np.float64(0.3), "a": np.arange(4.0).reshape(2, 2)}
+    assert np.array_equal(act(obs), act(dict(reversed(list(obs.items())))))     # the space's order, not the dict's
+    with pytest.raises(ValueError, match="'a' has 3 numbers, and this agent takes 4"):
+        act({"z": np.zeros(2), "a": np.zeros(3)})          # the right total, the wrong sizes
+    other = run(tmp_path, "other", "--env", hostile[0], "--seed", "4", "--total-steps", "768")
+    shutil.copy(os.path.join(other, "checkpoint.npz"), os.path.join(out, "checkpoint.npz"))
+    cfg = json.load(open(os.path.join(out, "config.json")))
+    json.dump({**cfg, "env": "Pendulum-v1"}, open(os.path.join(out, "config.json"), "w"))
+    with pytest.raises(ValueError, match="was trained on .*Drift.*but config.json says Pendulum-v1"):
+        geppo.load_policy(out)
+
+
+def test_settings_that_cannot_be_written_or_trained_are_refused(tmp_path, hostile, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"g": 1e400}', "--out", str(tmp_path / "inf")])
+    assert "not JSON of finite numbers" in capsys.readouterr().err and not os.path.exists(tmp_path / "inf")
+    with pytest.raises(ValueError, match="Out of range float values are not JSON compliant"):
+        runs.write_config(str(tmp_path), {"g": math.inf})
+    for kwargs, message in (({"actions": 0}, "a 1-D Box of at least one action"),
+                            ({"width": 0.0}, "action bounds of width 0"), ({"width": 1e-30}, "width 1e-30")):
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            cli.main(["--env", hostile[0], "--env-kwargs", json.dumps(kwargs), "--out", str(tmp_path / "bad")])
+    assert not os.path.exists(tmp_path / "bad")
+    assert cli.parse_args(["--total-steps", "1e6"])[1].total_steps == 10**6
+
+
+@pytest.mark.parametrize("key, value", [("lr", -1.0), ("obs_count", -5.0), ("ret_var", -1.0)])
+def test_a_checkpoint_edited_to_impossible_values_does_not_resume(tmp_path, key, value):
+    out = run(tmp_path, "c", "--total-steps", "768")
+    path = os.path.join(out, "checkpoint.npz")
+    c = dict(np.load(path))
+    c[key] = np.full_like(c[key], value)
+    np.savez(path[:-4], **c)
+    with pytest.raises(SystemExit, match=f"holds '{key}' = .*which no run reaches"):
+        cli.main(["--resume", out, "--total-steps", "1024"])
+
+
+def test_the_first_reset_is_checked_too(tmp_path, hostile):
+    with pytest.raises(SystemExit, match=r"an observation of a reset of shape \(5,\), where its observation_space "
+                                         r"has \(3,\)"):
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"reset_shape": [5]}', *HOSTILE_RUN, "--out",
+                  str(tmp_path / "r")])
+
+
+def test_a_run_writes_only_into_the_directory_it_locked(tmp_path, monkeypatch):
+    """Run A's directory is renamed while it runs and run B takes the old name: A's
+    later checkpoints and log go into its own (renamed) directory, never into B's."""
+    a, moved = str(tmp_path / "a"), str(tmp_path / "a_moved")
+    real = runs.Run.checkpoint
+
+    def checkpoint(self, S):
+        if S.steps == 512 and not os.path.exists(moved):
+            os.rename(a, moved)
+            os.makedirs(a)                                     # B's directory, under A's old name
+            open(os.path.join(a, "b.txt"), "w").write("B")
+        return real(self, S)
+    monkeypatch.setattr(runs.Run, "checkpoint", checkpoint)
+    run(tmp_path, "a", "--total-steps", "1280", "--checkpoint-every", "256")
+    assert os.listdir(a) == ["b.txt"]
+    assert int(load(moved)["steps"]) == 1280 and len(read_log(moved)) == 4
+
+
+def test_wrong_advice_is_gone(tmp_path, monkeypatch, hostile):
+    """An unreadable checkpoint is not called corrupt (deleting it would lose a whole
+    run); a run in its warm-up is not called dead; a relative --out given again from
+    another directory is the same directory."""
+    out = run(tmp_path, "w", "--total-steps", "768")
+    real = np.load
+    monkeypatch.setattr(np, "load", lambda *a, **k: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--resume", out, "--total-steps", "1024"])
+    assert "cannot read the checkpoint" in str(e.value.code) and "delete" not in str(e.value.code)
+    monkeypatch.setattr(np, "load", real)
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
+    fd = runs.try_lock(str(warm))                              # a live run, before its first checkpoint
+    try:
+        with pytest.raises(SystemExit):
+            cli.main(["--evaluate", str(warm)])
+    finally:
+        os.close(fd)
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    monkeypatch.chdir(sub)
+    with pytest.raises(SystemExit):                            # dies in its warm-up, config.json alone
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"exit_at": 100}', *HOSTILE_RUN, "--out", "rel"])
+    assert os.listdir(sub / "rel") == ["config.json"]
+    monkeypatch.chdir(tmp_path)
+    cli.main(["--env", hostile[0], *HOSTILE_RUN, "--total-steps", "512", "--out", os.path.join("sub", "rel")])
+    assert runs.died_before_checkpoint(str(sub / "rel")) is False and os.path.exists(sub / "rel" / "checkpoint.npz")
+
+
+def test_wrong_advice_warm_up_message(tmp_path, capsys):
+    out = run(tmp_path, "w", "--total-steps", "768")
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
+    fd = runs.try_lock(str(warm))
+    try:
+        with pytest.raises(SystemExit):
+            cli.main(["--evaluate", str(warm)])
+    finally:
+        os.close(fd)
+    assert "has no checkpoint yet: a geppo.py process is running that run" in capsys.readouterr().err
+
+
+def test_plot_speaks_of_runs_without_a_finished_episode_and_of_a_bad_md_path(tmp_path, capsys):
+    out = run(tmp_path / "root", "x", "--total-steps", "768")
+    rows = list(csv.DictReader(open(os.path.join(out, "progress.csv"))))
+    with open(os.path.join(out, "progress.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows([{**r, "return_mean": ""} for r in rows])
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "root"), "--table", "--no-plots", "--partial"])
+    assert "logs no finished episode" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "root"), "--table", "--no-plots", "--md", str(tmp_path)])
+    assert "is a directory; give the Markdown file" in capsys.readouterr().err
+
+
+def test_every_row_is_in_one_minibatch_an_epoch_when_the_count_does_not_divide_it(tmp_path, monkeypatch):
+    calls = record(monkeypatch, nets, "value_loss")
+    run(tmp_path, "mb", "--n", "250", "--minibatches", "8", "--total-steps", "500")
+    first = [c["in"]["s"] for c in calls[:16]]                # the one update: 2 epochs x 8 minibatches
+    for epoch in (first[:8], first[8:]):
+        rows = np.concatenate(epoch)
+        assert len(rows) == 250 and len(np.unique(rows, axis=0)) == 250
+        assert {len(x) for x in epoch} == {31, 32}
+
+
+def test_the_update_stops_when_only_the_value_parameters_go_non_finite(tmp_path, monkeypatch):
+    real, count = nets.adam_step, [0]
+
+    def adam_step(params, grad, opt, rates):
+        real(params, grad, opt, rates)
+        count[0] += 1
+        if count[0] == 16:                                     # the update's last step: the losses stay finite
+            params[-1] = np.nan
+    monkeypatch.setattr(nets, "adam_step", adam_step)
+    with pytest.raises(FloatingPointError, match=r"update 1 \(step 512\): the value parameters became non-finite"):
+        run(tmp_path, "v", "--total-steps", "768")
+
+
+def test_an_inexact_resume_cuts_the_episode_as_a_truncation(tmp_path, count_env, monkeypatch):
+    """The episode a resume of an unsaveable env cuts ends like a time limit (V-trace
+    bootstraps it from the stored next observation), not like a termination."""
+    out = run(tmp_path, "cut", "--env", count_env, "--total-steps", "768")
+    calls = record(monkeypatch, vtrace, "vtrace")
+    cli.main(["--resume", out, "--total-steps", "1024"])
+    v = calls[0]["in"]
+    cut = 2 * 256 - 1                                          # the last step before the resume, in the buffer
+    assert v["ends"][cut] and not v["terminated"][cut] and not v["terminated"].any()
+
+
+def test_an_evaluation_is_due_whenever_a_multiple_of_eval_every_is_crossed(tmp_path):
+    out = run(tmp_path, "ev", "--total-steps", "2048", "--eval-every", "300", "--episodes", "1")
+    rows = read_log(out)
+    due = [int(r["steps"]) for r in rows if r["eval_return"] != ""]
+    assert due == [s for s in range(512, 2049, 256) if s // 300 > (s - 256) // 300] == [512, 768, 1024, 1280, 1536,
+                                                                                          2048]
+
+
+def test_the_sweeps_settings_check_sees_seeds_of_two_digits(tmp_path, capsys):
+    root = tmp_path / "root"
+    out = run(tmp_path, "seed12", "--total-steps", "768", "--gamma", "0.99")
+    (root).mkdir()
+    shutil.copytree(out, root / "Hopper-v4__geppo__12")
+    os.remove(root / "Hopper-v4__geppo__12" / "checkpoint.npz")
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Hopper-v4", "--algos", "geppo", "--seeds", "0", "--root", str(root), "--dry-run"])
+    assert "Hopper-v4__geppo__12 was started with --" in capsys.readouterr().err
