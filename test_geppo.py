@@ -2939,3 +2939,120 @@ def test_bench_quick_reports_every_ratio(tmp_path):
     lim = R["env"]["env_sps_runs"]              # each run against the mean of the limits beside it
     assert R["geppo"]["ratio"] == R["geppo"]["sps"] / np.mean(lim[:2]) and R["ppo"]["ratio_runs"] == [
         R["ppo"]["sps"] / np.mean(lim[1:])]
+
+
+# ----------------------------------------------------------------------------
+# Reproduction: a shipped run made again, under its packages and BLAS kernel
+# ----------------------------------------------------------------------------
+LOCK_FILE = os.path.join(HERE, "requirements-lock.txt")
+REPRO_UPDATES = 4                              # the rows compared: a few updates, seconds of training
+CHEAP_ENVS = ("Hopper-v4", "HalfCheetah-v4")   # the cheapest simulators of the shipped runs
+THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def locked_versions(path=LOCK_FILE):
+    """{name: version} of the lock file's `name==version` lines."""
+    pins = {}
+    for line in open(path):
+        line = line.split("#")[0].strip()
+        if line:
+            name, sep, ver = line.partition("==")
+            assert sep and ver, f"{path}: {line!r} is not name==version"
+            pins[name.strip()] = ver.strip()
+    return pins
+
+
+def installed_version(name):
+    from importlib.metadata import version, PackageNotFoundError
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def shipped_runs_with_a_kernel(root=HERE):
+    """(run directory, config, its first REPRO_UPDATES rows) of every shipped run under
+    results/runs* whose config.json records the BLAS kernels it ran on (runs since
+    6e3feef do), made by committed code, and not resumed within those rows (a resume
+    may have run under other packages)."""
+    for path in sorted(Path(root, "results").glob("runs*/*/config.json")):
+        cfg = json.load(open(path))
+        if not cfg.get("blas") or (cfg.get("code") or {}).get("modified") != []:
+            continue
+        rows = read_log(str(path.parent), drop_time=False)[:REPRO_UPDATES]
+        if len(rows) == REPRO_UPDATES and all(r["steps"] >= int(rows[-1]["steps"]) for r in cfg.get("resumes", [])):
+            yield path.parent, cfg, rows
+
+
+def without_flag(argv, flag):
+    """argv less `flag VALUE` and `flag=VALUE`."""
+    out, skip = [], False
+    for word in argv:
+        if skip:
+            skip = False
+        elif word == flag:
+            skip = True
+        elif not word.startswith(flag + "="):
+            out.append(word)
+    return out
+
+
+def test_without_flag_drops_both_spellings():
+    assert without_flag(["--env", "Hopper-v4", "--out", "a", "--seed", "5", "--out=b"], "--out") == [
+        "--env", "Hopper-v4", "--seed", "5"]
+
+
+def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
+    """Under the packages of requirements-lock.txt and the OpenBLAS kernel a shipped run
+    records, its command (with another --out, and --total-steps for REPRO_UPDATES
+    updates) gives its first rows of progress.csv again, every column but the timings:
+    a seed is a run, and the current code still makes the shipped logs. Elsewhere the
+    test is skipped, saying what differs: other versions or another kernel give another
+    trajectory from the same seed (another sample of the same algorithm)."""
+    differ = [f"{name} {installed_version(name) or 'not'} installed, {ver} locked"
+              for name, ver in locked_versions().items() if installed_version(name) != ver]
+    if differ:
+        pytest.skip("the installed packages are not requirements-lock.txt's (pip install -r requirements-lock.txt "
+                    "to run this test): " + "; ".join(differ))
+    candidates = list(shipped_runs_with_a_kernel())
+    if not candidates:
+        pytest.skip("no shipped run under results/runs* records its BLAS kernel yet (config.json's 'blas')")
+    versions, kernels = runs.package_versions(), runs.blas_kernels()
+
+    def differences(cfg):
+        return ([f"{name}: {versions.get(name)} here, {ver} in the run" for name, ver in cfg["versions"].items()
+                 if versions.get(name) != ver] +
+                [f"{lib}'s OpenBLAS kernel: {kernels.get(lib)} here, {kernel} in the run"
+                 for lib, kernel in cfg["blas"].items() if kernels.get(lib) != kernel])
+
+    cost = lambda c: (c[1]["env"] not in CHEAP_ENVS, float(c[2][-1]["time"]))    # its own seconds for those rows
+    matching = [c for c in candidates if not differences(c[1])]
+    if not matching:
+        d, cfg, _ = min(candidates, key=cost)
+        pytest.skip(f"no shipped run was made under this machine's versions and BLAS kernels: {d.parent.name}/{d.name} "
+                    f"differs in {'; '.join(differences(cfg))}" +
+                    (f" (and {len(candidates) - 1} other runs that record a kernel differ too)"
+                     if len(candidates) > 1 else ""))
+    d, cfg, shipped = min(matching, key=cost)
+    argv = shlex.split(cfg["command"])                       # python geppo.py --env ... --out ...
+    argv = argv[next(i for i, w in enumerate(argv) if os.path.basename(w) == "geppo.py") + 1:]
+    out = tmp_path / "again"
+    cmd = [sys.executable, "geppo.py", *without_flag(without_flag(argv, "--out"), "--total-steps"),
+           "--out", str(out), "--total-steps", shipped[-1]["steps"]]
+    proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=900,
+                          env={**os.environ, **dict.fromkeys(THREADS, "1")})     # one thread, as sweep.py runs them
+    assert proc.returncode == 0, f"{shlex.join(cmd)} failed:\n{proc.stderr[-3000:]}"
+    made = json.load(open(out / "config.json"))
+    assert (made["versions"], made["blas"]) == (cfg["versions"], cfg["blas"]), "the run's process saw other ones"
+    again = read_log(str(out))
+    shipped = [{k: v for k, v in r.items() if k not in runs.TIME_COLUMNS} for r in shipped]
+    settings = lambda c: {k: v for k, v in c.items() if k not in runs.NOT_SETTINGS and k != "total_steps"}
+    changed = sorted(k for k in settings(cfg).keys() | settings(made).keys() if cfg.get(k) != made.get(k))
+    where = f"{d.parent.name}/{d.name} (made at {cfg['code']['commit'][:7]})" + (
+        f"; settings now other than the run's: {changed}" if changed else "")
+    assert [list(r) for r in again] == [list(r) for r in shipped], f"{where}: other columns"
+    for i, (a, s) in enumerate(zip(again, shipped)):
+        diff = {k: (s[k], a[k]) for k in s if a[k] != s[k]}
+        assert not diff, f"{where}: row {i + 1} (steps {s['steps']}) differs, {{column: (shipped, now)}}: {diff}"
+    assert len(again) == len(shipped) == REPRO_UPDATES
+
