@@ -3056,3 +3056,37 @@ def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
         assert not diff, f"{where}: row {i + 1} (steps {s['steps']}) differs, {{column: (shipped, now)}}: {diff}"
     assert len(again) == len(shipped) == REPRO_UPDATES
 
+
+# ----------------------------------------------------------------------------
+# pyproject.toml: the wheel of the flat modules
+# ----------------------------------------------------------------------------
+def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
+    """pip wheel . (setuptools, no network) makes a wheel that holds every module of the
+    repository, each .py here but the tests, and nothing else besides its metadata; it
+    requires what requirements.txt does, with the same lower bounds."""
+    from importlib.util import find_spec
+    if find_spec("setuptools") is None:
+        pytest.skip("setuptools is not installed: pip install 'setuptools>=70.1' to build the wheel without a network")
+    if find_spec("setuptools.command.bdist_wheel") is None and find_spec("wheel") is None:
+        pytest.skip("this setuptools makes no wheel without the wheel package: pip install 'setuptools>=70.1' "
+                    "(or wheel) to build it without a network")
+    src = tmp_path / "src"                      # a copy: a build leaves build/ and *.egg-info/ beside the sources
+    src.mkdir()
+    for f in os.listdir(HERE):
+        if os.path.isfile(os.path.join(HERE, f)) and not f.startswith("."):
+            shutil.copy(os.path.join(HERE, f), src)
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
+                           "-w", str(tmp_path / "dist"), str(src)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    import zipfile
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    modules = {f for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")}
+    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "runs.py"} <= modules
+    assert {n for n in names if ".dist-info/" not in n} == modules
+    (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
+    requires = [line.split(":", 1)[1].replace(" ", "") for line in zipfile.ZipFile(wheel).read(meta).decode().splitlines()
+                if line.startswith("Requires-Dist:")]
+    wanted = [line.split("#")[0].strip().replace(" ", "") for line in open(os.path.join(HERE, "requirements.txt"))]
+    assert sorted(r for r in requires if "extra==" not in r) == sorted(w for w in wanted if w)
+    assert 'matplotlib;extra=="plot"' in requires
