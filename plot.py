@@ -204,11 +204,23 @@ def load_run(d):
                          "move it out from under the root, or plot a root that holds runs only")
     upgrade_config(cfg)
     steps = int(col["steps"][-1]) if rows else 0
-    settings = {k: json.dumps(v, sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
+    settings = {k: json.dumps(rounded(v), sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
             "minutes": minutes, "curve": curve, "tv": tv}
+
+
+def rounded(x):
+    """A setting with its floats to 12 significant digits: runs of one setting made by
+    versions whose solver left another round-off in nu (as sweep.py compares them)."""
+    if isinstance(x, float):
+        return float(f"{x:.12g}")
+    if isinstance(x, list):
+        return [rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: rounded(v) for k, v in x.items()}
+    return x
 
 
 def parse_seeds(tokens):

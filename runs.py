@@ -642,6 +642,7 @@ class CheckedEnv:
     def __init__(self, env, env_id, ckpt_path=None, out=None, evaluation=False):
         self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
         self.steps, self.seconds, self.evaluation = 0, 0.0, evaluation     # evaluation: no step numbers
+        self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -701,7 +702,7 @@ class CheckedEnv:
                                           "and no checkpoint was written"))
 
     def get_state(self):
-        return get_env_state(self.env)
+        return get_env_state(self.env) if self.saveable else {}
 
     def set_state(self, st):
         set_env_state(self.env, st)
@@ -757,7 +758,7 @@ def restore_state(S, st):
                 if not k.startswith("_"):
                     get(x, k, f"{name}_{k}", v)
         elif isinstance(x, CheckedEnv):
-            if env_state_saveable(x.env):
+            if x.saveable:
                 x.set_state({k: st[f"{name}_{k}"] for k in ("sim", "elapsed", "np_random")})
         elif isinstance(x, np.random.Generator):
             set_rng_state(x.bit_generator, st[name], name)
@@ -783,6 +784,8 @@ class Run:
         self.ckpt = os.path.join(out, "checkpoint.npz")
         env = make_env(cfg.env, cfg.env_kwargs)
         self.env = CheckedEnv(env, cfg.env, self.ckpt, out)
+        # the env's position is saved only when config.json says so: a resume must find what the run saved
+        self.env.saveable = self.env.saveable and getattr(cfg, "resume_exact", True)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
                       **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
@@ -818,7 +821,7 @@ class Run:
                                  "may change --total-steps only; restore config.json, or start a new run")
         restore_state(S, st)
         self.wall0, self.env.steps = float(st["wall"]), S.steps
-        if not env_state_saveable(self.env.env):
+        if not self.env.saveable:
             # The env's position was not saved (config.json says so): go on from a fresh
             # episode. The cut one is not counted as finished, and V-trace must not run
             # across the cut, so its last step ends the piece as a time limit would
@@ -829,7 +832,7 @@ class Run:
         if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
             cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
                                                             "blas": blas_kernels(), "code": code_version()}]
-            if not env_state_saveable(self.env.env):
+            if not self.env.saveable:
                 record_inexact_resume(cfg, S.steps)
 
     def save(self, S):

@@ -2292,7 +2292,7 @@ def test_video_of_a_mujoco_agent(tmp_path):
     assert f"wrote {len(frames)} frames (25 a second)" in proc.stdout              # Hopper renders 125 a second
 
 
-OUTPUT_DIRS = ("runs", ".venv")     # made by the README's commands, ignored by git: never repository paths
+OUTPUT_DIRS = ("runs", ".venv", ".venv-lock")     # made by the README's commands, ignored by git: never repository paths
 
 
 # ----------------------------------------------------------------------------
@@ -2439,9 +2439,13 @@ def test_readme_results_are_the_shipped_logs():
     blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
     kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
     envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
-    assert kinds("README.md") == {("results/runs", envs, "average"), ("results/runs_wide", envs, "average")}
-    assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 8
-    assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend"}
+    five = envs + " --seeds 0-4"                   # the main experiment's first five seeds (more are added)
+    assert kinds("README.md") == {("results/runs", five, "average"), ("results/runs_wide", envs, "average"),
+                                  ("results/runs", five, "headline")}
+    assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 14
+    assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend", "headline",
+                                                                  "reach", "robust"}
+    assert ("results/runs", envs, "average") in kinds("docs/results.md")        # every seed shipped so far
     cwd = os.getcwd()
     os.chdir(HERE)                                 # the blocks name their roots relative to the repository
     try:
@@ -2502,7 +2506,7 @@ def test_remade_runs_have_the_numbers_the_readme_reported_before():
             algo = {"GePPO": "geppo", "PPO": "ppo", "PPO-Adapt": "ppo-adapt"}[m.group(1)]
             for seed, value in re.findall(r"(\d+): (-?[\d.]+)", m.group(2)):
                 before[env, algo, int(seed)] = value
-    s = plot.summarise(os.path.join(HERE, "results", "runs"))
+    s = plot.summarise(os.path.join(HERE, "results", "runs"), seeds=range(5))    # seeds 5-9 came later
     now = {(env, algo, r["seed"]): f"{a:.1f}" for (env, algo), g in s["groups"].items()
            for r, a in zip(g["runs"], g["average"])}
     common = sorted(set(before) & set(now))
