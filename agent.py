@@ -17,11 +17,12 @@ from runs import load_checkpoint, upgrade_config, env_failure, time_limit
 EVAL_CAP = 1000     # steps of an evaluation episode on an env without a time limit (MuJoCo's own is 1000)
 
 
-def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None):
+def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None, progress=None):
     """Mean and std of the undiscounted return of act(o) (policy_act's mean action),
     each episode reset with its own seed so evaluations never touch the training stream,
     and how many episodes were cut at EVAL_CAP steps (only on an env without a time limit).
-    With a list `frames`, every frame_every-th image of env.render() is appended to it.
+    With a list `frames`, every frame_every-th image of env.render() is appended to it,
+    and progress(len(frames)) called after each (a video's console line).
     failure(e): the error to raise when the env raises e (default: env_failure's)."""
     returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
     failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e))
@@ -31,6 +32,8 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None)
         while not done and t < cap:
             if frames is not None and t % frame_every == 0:
                 frames.append(env.render())
+                if progress:
+                    progress(len(frames))
             try:
                 o, r, term, trunc, _ = env.step(act(o))
                 total, t = total + float(r), t + 1

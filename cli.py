@@ -18,6 +18,7 @@ import json
 import math
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -26,7 +27,7 @@ import weights
 from agent import EVAL_CAP, evaluate, load_policy
 from geppo import ALGOS
 from runs import (Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, make_env, check_renders, env_failure,
-                  report, upgrade_config)
+                  report, upgrade_config, time_limit)
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 
@@ -277,18 +278,47 @@ def evaluate_run(parser, args):
     if ckpt["obs_mean"].size != env.observation_space.shape[0]:
         parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_mean'].size}, and {cfg.env} "
                      f"gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
-    frames, every = None, 1
+    frames, every, progress = None, 1, None
     if args.video:
         check_renders(env, cfg.env, f"python geppo.py --evaluate {args.evaluate} --video {args.video}")
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
-    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every, lambda e: env_failure(cfg.env, e))
+        limit = time_limit(env)
+        progress = video_progress(args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every))
+    mean, std, capped = evaluate(env, act, args.episodes, 10**9, frames, every, lambda e: env_failure(cfg.env, e),
+                                 progress)
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
           + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))
     if args.video:
+        print(f"writing {len(frames):,} frames to {args.video}", flush=True)
         iio.imwrite(args.video, np.stack(frames), duration=1000 * every / fps, loop=0)     # ms a frame, looping
-        print(f"wrote {len(frames)} frames ({fps / every:.0f} a second) to {args.video}")
+        # the GIF writer merges a frame identical to the one before into it (shown for longer): count what it kept
+        kept = iio.improps(args.video, index=...).shape[0]
+        chosen = {"camera_name", "camera_id"} & set(cfg.env_kwargs)          # the user's camera, else make_env's
+        camera = None if chosen else getattr(env.unwrapped, "camera_name", None)
+        print(f"wrote {args.video}: {kept:,} frames, {fps / every:.0f} a second, {len(frames) * every / fps:.1f} s"
+              + (f" (of the {len(frames):,} rendered, {len(frames) - kept:,} were identical to the one before, "
+                 "which is shown for longer instead)" if kept < len(frames) else "")
+              + (f"; filmed by the model's camera '{camera}', which follows the agent" if camera else ""))
+
+
+PROGRESS_SECONDS = 5       # between console lines of a long render
+
+
+def video_progress(most):
+    """progress(count) for evaluate: a console line every PROGRESS_SECONDS while a video
+    renders, with the frames so far of at most `most` (episodes may end sooner)."""
+    start = last = time.time()
+
+    def progress(count):
+        nonlocal last
+        now = time.time()
+        if now - last >= PROGRESS_SECONDS:
+            last = now
+            left = (now - start) / count * (most - count)
+            print(f"rendering: {count:,} of at most {most:,} frames, {left / 60:.1f} min left at most", flush=True)
+    return progress
 
 
 def main(argv=None):

@@ -178,7 +178,9 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     GePPO here handles: a 1-D Box action space; observations in a 1-D Box, or a Dict
     of Boxes, flattened by Gymnasium's FlattenObservation (so dm_control tasks work
     through shimmy). env_id is anything gym.make takes, 'module:EnvId' too: gym.make
-    imports the module, which registers EnvId, so a resumed run finds it again."""
+    imports the module, which registers EnvId, so a resumed run finds it again.
+    render_mode "rgb_array" (a video) films through the model's tracking camera where it
+    has one (tracking_camera) and env_kwargs choose no other, so the agent stays in view."""
     import gymnasium as gym
     spaces = gym.spaces
     kwargs = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
@@ -200,6 +202,15 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
                  "e.g. PYTHONPATH=. python geppo.py ...)") if ":" in env_id and isinstance(e, ImportError) else ""
         raise SystemExit(f"error: could not create '{named}': {type(e).__name__}: {e}{where}")
+    camera = tracking_camera(env) if render_mode == "rgb_array" and not {"camera_name", "camera_id"} & set(kwargs) else {}
+    if camera:          # Gymnasium's default view is a free camera that stays where the agent started
+        try:
+            tracked = gym.make(env_id, **kwargs, **camera)
+        except Exception:
+            tracked = None          # an env that takes no camera at make time: its own view
+        if tracked is not None:
+            env.close()
+            env = tracked
     act, obs = env.action_space, env.observation_space
     if not (isinstance(act, spaces.Box) and len(act.shape) == 1):
         env.close()
@@ -214,6 +225,28 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
                          "vector, a 1-D Box, or a Dict of Boxes, which it flattens: its networks are MLPs, with no "
                          "convolutions for images, so wrap the env to give a vector first")
     return env
+
+
+def tracking_camera(env):
+    """The gym.make keyword that films env through its MuJoCo model's camera that follows
+    the agent: {"camera_name": "track"} for Gymnasium's locomotion tasks (their models name
+    it so, mode trackcom), else the first camera in a tracking mode; {} for an env with no
+    MuJoCo model or no such camera (its default view is kept)."""
+    model = getattr(env.unwrapped, "model", None)
+    try:
+        import mujoco
+    except ImportError:
+        return {}
+    if not isinstance(model, mujoco.MjModel):
+        return {}
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0:
+        return {"camera_name": "track"}
+    tracking = {int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK), int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)}
+    ids = [i for i in range(model.ncam) if int(model.cam_mode[i]) in tracking]
+    if not ids:
+        return {}
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, ids[0])
+    return {"camera_name": name} if name else {"camera_id": ids[0]}
 
 
 def check_renders(env, env_id, command):

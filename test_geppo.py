@@ -1956,7 +1956,7 @@ class CountEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None,
-                 fail_at=None, bad_obs_at=None, fail_seed=None):
+                 fail_at=None, bad_obs_at=None, fail_seed=None, still=False):
         box = lambda shape, dtype=np.float32: gym.spaces.Box(-5.0, 5.0, shape, dtype)
         image = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
         self.observation_space = {"box": box((3,)), "box2d": box((4, 4)), "image": image,
@@ -1964,7 +1964,7 @@ class CountEnv(gym.Env):
                                   "dict_image": gym.spaces.Dict({"z": box(()), "pixels": image})}[obs]
         self.action_space = gym.spaces.Box(-1.0, 1.0, tuple(action_shape), np.float32)
         self.metadata = {**self.metadata, "render_fps": fps}
-        self.length, self.render_error, self.render_mode, self.t = length, render_error, render_mode, 0
+        self.length, self.render_error, self.render_mode, self.t, self.still = length, render_error, render_mode, 0, still
         self.fail_at, self.bad_obs_at, self.steps = fail_at, bad_obs_at, 0     # counted over all episodes
         self.fail_seed = self.doomed = fail_seed                                # fail after reset(seed=fail_seed)
 
@@ -1984,7 +1984,7 @@ class CountEnv(gym.Env):
     def render(self):
         if self.render_error:
             raise RuntimeError(self.render_error)
-        return np.full((16, 16, 3), self.t * 37 % 256, np.uint8)    # consecutive frames differ
+        return np.full((16, 16, 3), 0 if self.still else self.t * 37 % 256, np.uint8)    # consecutive frames differ
 
 
 gym.register(id="ENV_ID", entry_point=__name__ + ":CountEnv")
@@ -2228,16 +2228,30 @@ def test_envs_it_cannot_train_are_refused_before_anything_is_written(tmp_path, c
 
 def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatch):
     """--evaluate --video writes the mean-action episodes as a GIF, at most 30 frames
-    per simulated second; a renderer that fails says what to set."""
+    per simulated second, shows its progress while it renders, and says how many frames
+    the GIF holds: the writer merges a frame identical to the one before into it (an
+    agent out of the picture leaves only the floor), so it counts them in the file.
+    A renderer that fails says what to set."""
     iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
     out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20, "fps": 125}', "--total-steps", "768")
     gif = str(tmp_path / "agent.gif")
+    monkeypatch.setattr(cli, "PROGRESS_SECONDS", 0)        # a progress line at every frame
+    capsys.readouterr()
     cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
-    assert "wrote 8 frames (25 a second)" in capsys.readouterr().out       # every 5th of 2 x 20 steps at 125 fps
+    printed = capsys.readouterr().out
+    assert f"wrote {gif}: 8 frames, 25 a second, 0.3 s\n" in printed     # every 5th of 2 x 20 steps at 125 fps
+    for count in (1, 8):                                    # CountEnv has no TimeLimit: at most EVAL_CAP steps each
+        assert f"rendering: {count} of at most 400 frames" in printed
     assert iio.imread(gif, index=None).shape == (8, 16, 16, 3)
     assert iio.immeta(gif)["duration"] == 40
     cfg_path = os.path.join(out, "config.json")
     cfg = json.load(open(cfg_path))
+    cfg["env_kwargs"]["still"] = True                       # every frame the same picture
+    json.dump(cfg, open(cfg_path, "w"))
+    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    held = iio.improps(gif, index=...).shape[0]
+    assert held == 1 and f"wrote {gif}: {held} frames, 25 a second, 0.3 s (of the 8 rendered, 7 were identical to " \
+        "the one before, which is shown for longer instead)" in capsys.readouterr().out
     cfg["env_kwargs"]["render_error"] = "no OpenGL context"
     json.dump(cfg, open(cfg_path, "w"))
     cases = [(None, ["--evaluate", out, "--video", gif], "without a display set MUJOCO_GL=egl"),
@@ -2252,6 +2266,27 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
         with pytest.raises(SystemExit) as e:
             cli.main(argv)
         assert message in str(e.value.code) + capsys.readouterr().err, argv
+
+
+@pytest.mark.filterwarnings("ignore:.*is out of date")
+def test_a_video_films_through_the_models_tracking_camera():
+    """HalfCheetah's default view stays where the cheetah started, which leaves it within
+    two seconds: a video renders through the model's camera 'track' (mode trackcom, as in
+    each of Gymnasium's locomotion tasks), unless the env has none or env_kwargs choose
+    one. Training makes the env as before. No OpenGL context is needed to see it."""
+    import mujoco
+    env = runs.make_env("HalfCheetah-v4", render_mode="rgb_array")
+    u = env.unwrapped
+    assert u.camera_name == "track" and u.mujoco_renderer.camera_id == \
+        mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0
+    assert runs.tracking_camera(env) == {"camera_name": "track"}
+    for env_id in ("Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5", "Humanoid-v5"):
+        assert runs.make_env(env_id, render_mode="rgb_array").unwrapped.camera_name == "track", env_id
+    assert runs.make_env("HalfCheetah-v4").unwrapped.camera_name is None                # training: no camera asked
+    assert runs.make_env("HalfCheetah-v4", {"camera_id": -1}, render_mode="rgb_array").unwrapped.camera_id == -1
+    pendulum = runs.make_env("InvertedPendulum-v4", render_mode="rgb_array")             # its model has no camera
+    assert runs.tracking_camera(pendulum) == {} and pendulum.unwrapped.camera_name is None
+    assert runs.tracking_camera(runs.make_env("Pendulum-v1")) == {}                     # no MuJoCo model at all
 
 
 def test_a_renderer_that_needs_a_package_says_install_it():
@@ -2289,7 +2324,8 @@ def test_video_of_a_mujoco_agent(tmp_path):
     assert proc.returncode == 0, proc.stderr
     frames = iio.imread(gif, index=None)
     assert frames.ndim == 4 and frames.shape[1:] == (64, 64, 3) and len(frames) >= 2
-    assert f"wrote {len(frames)} frames (25 a second)" in proc.stdout              # Hopper renders 125 a second
+    assert f"wrote {gif}: {len(frames)} frames, 25 a second" in proc.stdout              # Hopper renders 125 a second
+    assert "filmed by the model's camera 'track', which follows the agent" in proc.stdout
 
 
 OUTPUT_DIRS = ("runs", ".venv")     # made by the README's commands, ignored by git: never repository paths
