@@ -424,13 +424,50 @@ def open_log(path, fields, update, last=None):
 
 
 def print_progress(row, finished, cfg, now):
-    """One console line: steps, return, TV step against eps/2, lr, speed, time left."""
+    """One console line: steps, return (the mean of the episodes that ended in this batch),
+    the evaluation when one ran (--eval-every), TV step against eps/2, lr, speed, time left."""
     steps, n = row["steps"], cfg.n
     sps = (steps - n) / max(row["time"], 1e-9)
-    ret = f"{np.mean(finished):9.1f}" if finished else "        -"
-    print(f"steps {steps:>9,} | return {ret} | tv {row['tv']:.4f} / {row['tv_target']:.4f} | lr {row['lr_actor']:.2e} | "
-          f"{row['sps']:,.0f} sps | {(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
+    ret = f"{np.mean(finished):9.1f}" if finished else "no episode ended"
+    evaluation = f" | eval {row['eval_return']:9.1f}" if row.get("eval_return", "") != "" else ""
+    print(f"steps {steps:>9,} | return {ret}{evaluation} | tv {row['tv']:.4f} / {row['tv_target']:.4f} | "
+          f"lr {row['lr_actor']:.2e} | {row['sps']:,.0f} sps | "
+          f"{(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
     return now
+
+
+def minutes(seconds):
+    """A duration as the console says it: seconds under a minute, else minutes."""
+    return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.1f} min"
+
+
+def python_command():
+    """This Python as the user can paste it in the working directory: `python` (or
+    `python3`) when that name on PATH is this interpreter (an activated venv), else its
+    path, relative below the working directory (.venv/bin/python), absolute elsewhere.
+    Paths are compared unresolved: a venv's python is a link to the system's, which
+    does not see the venv's packages."""
+    import shutil
+    exe = os.path.abspath(sys.executable)
+    for name in ("python", "python3"):
+        found = shutil.which(name)
+        if found and os.path.abspath(found) == exe:
+            return name
+    return below_cwd(exe)
+
+
+def below_cwd(path):
+    """path relative to the working directory when it lies below it, else absolute."""
+    relative = os.path.relpath(path)
+    return os.path.abspath(path) if relative.startswith(os.pardir) else relative
+
+
+def geppo_command(*args):
+    """The command line that runs geppo.py with args, for the user to paste: this Python
+    (python_command) and geppo.py (relative below the working directory)."""
+    import shlex
+    return shlex.join([python_command(), below_cwd(os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")),
+                       *args])
 
 
 def report(run_dir):
@@ -789,6 +826,7 @@ class Run:
             S.ep.update(ret=0.0, G=0.0)
             S.buf["done"][-1] = True
         if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
+            print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
             cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
                                                             "blas": blas_kernels(), "code": code_version()}]
             if not env_state_saveable(self.env.env):
@@ -848,7 +886,7 @@ class Run:
 
     def print(self, row, finished):
         now = time.time()
-        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps:
+        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps or row["eval_return"] != "":
             self.last_print = print_progress(row, finished, self.cfg, now)
 
     def finish(self, S):
@@ -857,10 +895,35 @@ class Run:
         self.logf.close()
         self.save(S)
         Interrupt.stopped_early = S.steps + self.cfg.n <= self.cfg.total_steps   # False: the signal came in the last update
-        if Interrupt.stopped_early:
-            print(f"stopped at step {S.steps:,}; continue with: python geppo.py --resume {self.out}")
-        elif self.resume and S.update == self.start_update:
+        if self.resume and S.update == self.start_update and not Interrupt.stopped_early:
             print(f"{self.out} has finished: {S.steps:,} of {self.cfg.total_steps:,} steps; raise --total-steps to go on")
+            return
+        print("\n".join(self.summary(S)), flush=True)
+
+    def summary(self, S):
+        """The lines that end a run on the console: the steps reached of those asked, the
+        wall time, the last return (and evaluation), the run directory, and the commands
+        that evaluate and film the saved agent, as the user can paste them."""
+        cfg, out, wall = self.cfg, self.out, self.wall0 + time.time() - self.t0
+        rows = read_progress(os.path.join(out, "progress.csv"))
+        last = lambda c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
+        ret, evaluation = last("return_mean"), last("eval_return")
+        head = (f"stopped at step {S.steps:,} of {cfg.total_steps:,}" if Interrupt.stopped_early else
+                f"finished: {S.steps:,} of the {cfg.total_steps:,} steps asked (--total-steps is rounded down to "
+                f"whole batches of n = {cfg.n:,})" if S.steps < cfg.total_steps else f"finished: {S.steps:,} steps")
+        session = f" ({minutes(time.time() - self.t0)} of it in this session)" if self.resume else ""
+        mujoco = sys.modules.get("mujoco")              # a MuJoCo env without a display renders with MUJOCO_GL
+        gl = mujoco and isinstance(getattr(self.env.unwrapped, "model", None), mujoco.MjModel) and (
+            os.environ.get("MUJOCO_GL") or (None if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                                            else "egl"))
+        return [f"{head} in {minutes(wall)}{session}",
+                "  last return    " + (f"{ret[0]:.1f} at step {ret[1]:,}" if ret else "none: no episode has ended yet")
+                + (f"; last evaluation {evaluation[0]:.1f} at step {evaluation[1]:,} (mean action)" if evaluation else ""),
+                f"  run directory  {out}",
+                f"  evaluate it    {geppo_command('--evaluate', out, '--episodes', '10')}",
+                f"  watch it       {f'MUJOCO_GL={gl} ' if gl else ''}"
+                f"{geppo_command('--evaluate', out, '--episodes', '1', '--video', os.path.join(out, 'agent.gif'))}"
+                ] + ([f"  continue with  {geppo_command('--resume', out)}"] if Interrupt.stopped_early else [])
 
 
 def new_run_dir(parser, cfg, argv):

@@ -1831,6 +1831,66 @@ def test_a_signal_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch
         assert int(load(out)["steps"]) == 1280
 
 
+def test_the_console_says_how_a_run_went_and_what_to_type_next(tmp_path, count_env, capsys, monkeypatch):
+    """A batch in which no episode ended says so in words; an evaluation (--eval-every)
+    is on the console line of its update; the run ends with the steps reached of those
+    asked (--total-steps rounded down to whole batches of n), the wall time, the last
+    return and evaluation, the run directory, and the commands to evaluate and film the
+    agent, which run as pasted. A resume says where it goes on from, and its summary
+    names the MUJOCO_GL a MuJoCo video needs without a display."""
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL"):
+        monkeypatch.delenv(name, raising=False)
+    out = run(tmp_path, "own", "--env", count_env, "--env-kwargs", '{"length": 600}', "--total-steps", "1000",
+              "--eval-every", "512", "--episodes", "1")
+    lines = capsys.readouterr().out.splitlines()
+    steps = {int(line.split("|")[0].split()[1].replace(",", "")): line for line in lines if line.startswith("steps ")}
+    assert steps[512].startswith("steps       512 | return no episode ended | eval     600.0 | tv ")   # ends at 600
+    assert steps[768].startswith("steps       768 | return     600.0 | tv ")
+    geppo_py = runs.below_cwd(os.path.join(HERE, "geppo.py"))
+    end = lines[lines.index(steps[768]) + 1:]
+    assert re.fullmatch(r"finished: 768 of the 1,000 steps asked \(--total-steps is rounded down to whole batches of "
+                        r"n = 256\) in \d+ s", end[0]), end[0]
+    assert end[1:] == ["  last return    600.0 at step 768; last evaluation 600.0 at step 512 (mean action)",
+                       f"  run directory  {out}",
+                       f"  evaluate it    {shlex.join([runs.python_command(), geppo_py, '--evaluate', out, '--episodes', '10'])}",
+                       "  watch it       " + shlex.join([runs.python_command(), geppo_py, "--evaluate", out, "--episodes",
+                                                         "1", "--video", os.path.join(out, "agent.gif")])]
+    proc = subprocess.run(shlex.split(end[3].split(maxsplit=2)[2]), capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(tmp_path)})        # CountEnv's module, for a new process
+    assert proc.returncode == 0 and "return 600.0 +- 0.0 over 10 episodes" in proc.stdout, proc.stderr
+
+    part = run(tmp_path, "part", "--total-steps", "768")                          # Hopper: a MuJoCo video
+    capsys.readouterr()
+    cli.main(["--resume", part, "--total-steps", "1024"])
+    lines = capsys.readouterr().out.splitlines()
+    assert f"resuming {part} from step 768 (update 2) to 1,024 steps" in lines
+    assert re.fullmatch(r"finished: 1,024 steps in \d+ s \(\d+ s of it in this session\)", lines[-5]), lines[-5]
+    assert lines[-1].startswith(f"  watch it       MUJOCO_GL=egl {runs.python_command()} ")
+    cli.main(["--resume", part, "--total-steps", "1024"])                         # nothing left to do: no "resuming"
+    assert capsys.readouterr().out.splitlines() == [f"{part} has finished: 1,024 of 1,024 steps; raise --total-steps "
+                                                    "to go on"]
+
+
+def test_the_python_a_command_names_is_the_one_the_user_ran(tmp_path, monkeypatch):
+    """The summary's commands start with the interpreter of this run as the user can
+    paste it: `python` when PATH finds this one (an activated venv), the venv's path
+    relative to the working directory when it lies below it, else its absolute path;
+    never the system Python a venv's python links to."""
+    venv = tmp_path / ".venv" / "bin"
+    venv.mkdir(parents=True)
+    (venv / "python").symlink_to(sys.executable)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "executable", str(venv / "python"))
+    monkeypatch.setenv("PATH", os.path.dirname(os.path.realpath(sys.executable)))
+    assert runs.python_command() == ".venv/bin/python"                           # not activated
+    monkeypatch.setenv("PATH", f"{venv}{os.pathsep}{os.environ['PATH']}")
+    assert runs.python_command() == "python"                                     # activated
+    monkeypatch.chdir(HERE)
+    monkeypatch.setenv("PATH", "")
+    assert runs.python_command() == str(venv / "python")                         # elsewhere: absolute
+    assert runs.geppo_command("--evaluate", "my runs/x") == f"{venv / 'python'} geppo.py --evaluate 'my runs/x'"
+
+
 def test_report_when_no_episode_has_finished(tmp_path):
     out = run(tmp_path, "r", "--total-steps", "768")
     log = os.path.join(out, "progress.csv")
