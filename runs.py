@@ -194,9 +194,14 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         ids = [k for k, spec in gym.registry.items()     # a module's own ids: those whose entry point it holds
                if not module or home(spec).split(".")[0] == module.split(".")[0]]
         close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)
-        hint = (f" Did you mean {', '.join(prefix + c for c in close)}?" if close else
+        # an id another package registers (shimmy's dm_control/...) needs that package imported in a new process
+        imports = lambda c: prefix or ("" if (top := home(gym.registry[c]).split(".")[0]) in ("gymnasium", "__main__")
+                                       else f"{top}:")
+        hint = (f" Did you mean {', '.join(imports(c) + c for c in close)}?" if close else
                 f" The module {module} was imported, but registers no env of that name: give the id it passes to "
                 "gym.register" if module else f" ({e})")
+        if not module and isinstance(e, gym.error.NamespaceNotFound):
+            hint = namespace_hint(name) or hint
         raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
     except Exception as e:  # a missing simulator, a bad install, a keyword the env does not take: say which env and why
         where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
@@ -225,6 +230,39 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
                          "vector, a 1-D Box, or a Dict of Boxes, which it flattens: its networks are MLPs, with no "
                          "convolutions for images, so wrap the env to give a vector first")
     return env
+
+
+# namespaces of ids that a module of another name registers when imported, and what installs it
+NAMESPACE_MODULES = {"dm_control": ("shimmy", "shimmy[dm-control]")}
+
+
+def namespace_hint(env_id):
+    """For namespace/Name-vN whose namespace gym.make does not know, as nothing imported
+    the module that registers it: that module (NAMESPACE_MODULES', or one named as the
+    namespace), imported here to see, and the id that imports it first, module:env_id,
+    as make_env's hint; what to install when the known module is missing; else None."""
+    import importlib
+    import importlib.util
+    import gymnasium as gym
+    namespace = env_id.split("/")[0]
+    known = NAMESPACE_MODULES.get(namespace)
+    for module in dict.fromkeys(([known[0]] if known else []) + [namespace]):
+        if not module.isidentifier() or importlib.util.find_spec(module) is None:
+            continue
+        try:
+            importlib.import_module(module)
+        except Exception:                  # a module that does not import: not the one
+            continue
+        ids = [k for k in gym.registry if k.startswith(namespace + "/")]
+        close = [env_id] if env_id in ids else difflib.get_close_matches(env_id, ids, n=3, cutoff=0.5)
+        if close:
+            return (f" The module {module} registers the namespace {namespace} when imported, which gym.make does "
+                    f"not do by itself: " + ("give" if close == [env_id] else "did you mean") + " "
+                    + ", ".join(f"{module}:{c}" for c in close) + ("" if close == [env_id] else "?"))
+    if known:
+        return (f" The namespace {namespace} is registered by the module {known[0]} when imported: "
+                f"pip install '{known[1]}', then give {known[0]}:{env_id}")
+    return None
 
 
 def tracking_camera(env):

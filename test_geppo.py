@@ -2118,6 +2118,47 @@ def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, c
             cli.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
 
 
+def test_a_namespaced_id_whose_module_is_not_imported_names_the_id_that_imports_it(tmp_path, monkeypatch):
+    """dm_control/cartpole-swingup-v0 is registered by shimmy when imported, which gym.make
+    does not do for a bare id: the message gives shimmy:dm_control/..., and says what to
+    install while shimmy is missing; a module named as its namespace the same. Here a
+    fake shimmy in tmp_path registers the id (shimmy need not be installed)."""
+    import importlib
+    if any(k.startswith(("dm_control/", "myspace/")) for k in gym.registry):
+        pytest.skip("a dm_control/ id is registered already: the namespace is known here")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    env_id = "dm_control/cartpole-swingup-v0"
+    if importlib.util.find_spec("shimmy") is None:
+        with pytest.raises(SystemExit, match=re.escape(f"registered by the module shimmy when imported: pip install "
+                                                       f"'shimmy[dm-control]', then give shimmy:{env_id}")):
+            runs.make_env(env_id)
+    for module, namespaced in (("shimmy", env_id), ("myspace", "myspace/Thing-v0")):
+        (tmp_path / f"{module}.py").write_text(ENV_MODULE.replace("ENV_ID", namespaced))
+        importlib.invalidate_caches()
+
+        def fresh():              # as in a new process: the module not imported, its id not registered
+            gym.registry.pop(namespaced, None)
+            sys.modules.pop(module, None)
+        try:
+            fresh()
+            with pytest.raises(SystemExit, match=re.escape(f"The module {module} registers the namespace "
+                                                           f"{namespaced.split('/')[0]} when imported, which gym.make "
+                                                           f"does not do by itself: give {module}:{namespaced}")):
+                runs.make_env(namespaced)
+            typo = namespaced.replace("-v0", "x-v0")
+            fresh()
+            with pytest.raises(SystemExit, match=re.escape(f"did you mean {module}:{namespaced}?")):
+                runs.make_env(typo)
+            with pytest.raises(SystemExit, match=re.escape(f"Did you mean {module}:{namespaced}?")):
+                runs.make_env(typo)                        # the module imported now: the id still names it
+            fresh()
+            assert runs.make_env(f"{module}:{namespaced}").observation_space.shape == (3,)     # the id it gave
+        finally:
+            fresh()
+    with pytest.raises(SystemExit, match=re.escape("(Namespace nowhere not found.")):           # Gymnasium's own
+        runs.make_env("nowhere/Thing-v0")
+
+
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
     """--env module:EnvId imports the module that registers EnvId; --env-kwargs reach
     gym.make; config.json records both and --evaluate and --report use them again."""
