@@ -200,7 +200,9 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     GePPO here handles: a 1-D Box action space; observations in a 1-D Box, or a Dict
     of Boxes, flattened by Gymnasium's FlattenObservation (so dm_control tasks work
     through shimmy). env_id is anything gym.make takes, 'module:EnvId' too: gym.make
-    imports the module, which registers EnvId, so a resumed run finds it again."""
+    imports the module, which registers EnvId, so a resumed run finds it again.
+    render_mode "rgb_array" (a video) films through the model's tracking camera where it
+    has one (tracking_camera) and env_kwargs choose no other, so the agent stays in view."""
     import gymnasium as gym
     spaces = gym.spaces
     kwargs = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
@@ -214,14 +216,28 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         ids = [k for k, spec in gym.registry.items()     # a module's own ids: those whose entry point it holds
                if not module or home(spec).split(".")[0] == module.split(".")[0]]
         close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)
-        hint = (f" Did you mean {', '.join(prefix + c for c in close)}?" if close else
+        # an id another package registers (shimmy's dm_control/...) needs that package imported in a new process
+        imports = lambda c: prefix or ("" if (top := home(gym.registry[c]).split(".")[0]) in ("gymnasium", "__main__")
+                                       else f"{top}:")
+        hint = (f" Did you mean {', '.join(imports(c) + c for c in close)}?" if close else
                 f" The module {module} was imported, but registers no env of that name: give the id it passes to "
                 "gym.register" if module else f" ({e})")
+        if not module and isinstance(e, gym.error.NamespaceNotFound):
+            hint = namespace_hint(name) or hint
         raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
     except Exception as e:  # a missing simulator, a bad install, a keyword the env does not take: say which env and why
         where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
                  "e.g. PYTHONPATH=. python geppo.py ...)") if ":" in env_id and isinstance(e, ImportError) else ""
         raise SystemExit(f"error: could not create '{named}': {type(e).__name__}: {e}{where}")
+    camera = tracking_camera(env) if render_mode == "rgb_array" and not {"camera_name", "camera_id"} & set(kwargs) else {}
+    if camera:          # Gymnasium's default view is a free camera that stays where the agent started
+        try:
+            tracked = gym.make(env_id, **kwargs, **camera)
+        except Exception:
+            tracked = None          # an env that takes no camera at make time: its own view
+        if tracked is not None:
+            env.close()
+            env = tracked
     act, obs = env.action_space, env.observation_space
     if not (isinstance(act, spaces.Box) and len(act.shape) == 1 and act.shape[0] > 0):
         env.close()
@@ -243,6 +259,61 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
                          "vector, a 1-D Box, or a Dict of Boxes, which it flattens: its networks are MLPs, with no "
                          "convolutions for images, so wrap the env to give a vector first")
     return env
+
+
+# namespaces of ids that a module of another name registers when imported, and what installs it
+NAMESPACE_MODULES = {"dm_control": ("shimmy", "shimmy[dm-control]")}
+
+
+def namespace_hint(env_id):
+    """For namespace/Name-vN whose namespace gym.make does not know, as nothing imported
+    the module that registers it: that module (NAMESPACE_MODULES', or one named as the
+    namespace), imported here to see, and the id that imports it first, module:env_id,
+    as make_env's hint; what to install when the known module is missing; else None."""
+    import importlib
+    import importlib.util
+    import gymnasium as gym
+    namespace = env_id.split("/")[0]
+    known = NAMESPACE_MODULES.get(namespace)
+    for module in dict.fromkeys(([known[0]] if known else []) + [namespace]):
+        if not module.isidentifier() or importlib.util.find_spec(module) is None:
+            continue
+        try:
+            importlib.import_module(module)
+        except Exception:                  # a module that does not import: not the one
+            continue
+        ids = [k for k in gym.registry if k.startswith(namespace + "/")]
+        close = [env_id] if env_id in ids else difflib.get_close_matches(env_id, ids, n=3, cutoff=0.5)
+        if close:
+            return (f" The module {module} registers the namespace {namespace} when imported, which gym.make does "
+                    f"not do by itself: " + ("give" if close == [env_id] else "did you mean") + " "
+                    + ", ".join(f"{module}:{c}" for c in close) + ("" if close == [env_id] else "?"))
+    if known:
+        return (f" The namespace {namespace} is registered by the module {known[0]} when imported: "
+                f"pip install '{known[1]}', then give {known[0]}:{env_id}")
+    return None
+
+
+def tracking_camera(env):
+    """The gym.make keyword that films env through its MuJoCo model's camera that follows
+    the agent: {"camera_name": "track"} for Gymnasium's locomotion tasks (their models name
+    it so, mode trackcom), else the first camera in a tracking mode; {} for an env with no
+    MuJoCo model or no such camera (its default view is kept)."""
+    model = getattr(env.unwrapped, "model", None)
+    try:
+        import mujoco
+    except ImportError:
+        return {}
+    if not isinstance(model, mujoco.MjModel):
+        return {}
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0:
+        return {"camera_name": "track"}
+    tracking = {int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK), int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)}
+    ids = [i for i in range(model.ncam) if int(model.cam_mode[i]) in tracking]
+    if not ids:
+        return {}
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, ids[0])
+    return {"camera_name": name} if name else {"camera_id": ids[0]}
 
 
 def check_renders(env, env_id, command):
@@ -431,13 +502,50 @@ def open_log(path, fields, update, last=None, dir_fd=None):
 
 
 def print_progress(row, finished, cfg, now):
-    """One console line: steps, return, TV step against eps/2, lr, speed, time left."""
+    """One console line: steps, return (the mean of the episodes that ended in this batch),
+    the evaluation when one ran (--eval-every), TV step against eps/2, lr, speed, time left."""
     steps, n = row["steps"], cfg.n
     sps = (steps - n) / max(row["time"], 1e-9)
-    ret = f"{np.mean(finished):9.1f}" if finished else "        -"
-    print(f"steps {steps:>9,} | return {ret} | tv {row['tv']:.4f} / {row['tv_target']:.4f} | lr {row['lr_actor']:.2e} | "
-          f"{row['sps']:,.0f} sps | {(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
+    ret = f"{np.mean(finished):9.1f}" if finished else "no episode ended"
+    evaluation = f" | eval {row['eval_return']:9.1f}" if row.get("eval_return", "") != "" else ""
+    print(f"steps {steps:>9,} | return {ret}{evaluation} | tv {row['tv']:.4f} / {row['tv_target']:.4f} | "
+          f"lr {row['lr_actor']:.2e} | {row['sps']:,.0f} sps | "
+          f"{(cfg.total_steps - steps) / max(sps, 1e-9) / 60:.1f} min left", flush=True)
     return now
+
+
+def minutes(seconds):
+    """A duration as the console says it: seconds under a minute, else minutes."""
+    return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.1f} min"
+
+
+def python_command():
+    """This Python as the user can paste it in the working directory: `python` (or
+    `python3`) when that name on PATH is this interpreter (an activated venv), else its
+    path, relative below the working directory (.venv/bin/python), absolute elsewhere.
+    Paths are compared unresolved: a venv's python is a link to the system's, which
+    does not see the venv's packages."""
+    import shutil
+    exe = os.path.abspath(sys.executable)
+    for name in ("python", "python3"):
+        found = shutil.which(name)
+        if found and os.path.abspath(found) == exe:
+            return name
+    return below_cwd(exe)
+
+
+def below_cwd(path):
+    """path relative to the working directory when it lies below it, else absolute."""
+    relative = os.path.relpath(path)
+    return os.path.abspath(path) if relative.startswith(os.pardir) else relative
+
+
+def geppo_command(*args):
+    """The command line that runs geppo.py with args, for the user to paste: this Python
+    (python_command) and geppo.py (relative below the working directory)."""
+    import shlex
+    return shlex.join([python_command(), below_cwd(os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")),
+                       *args])
 
 
 def report(run_dir):
@@ -830,6 +938,7 @@ class Run:
             S.ep.update(ret=0.0, G=0.0)
             S.buf["done"][-1] = True
         if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
+            print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
             cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
                                                             "blas": blas_kernels(), "code": code_version()}]
             if not self.env.saveable:
@@ -891,7 +1000,7 @@ class Run:
 
     def print(self, row, finished):
         now = time.time()
-        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps:
+        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps or row["eval_return"] != "":
             self.last_print = print_progress(row, finished, self.cfg, now)
 
     def finish(self, S):
@@ -900,10 +1009,35 @@ class Run:
         self.logf.close()
         self.save(S)
         Interrupt.stopped_early = S.steps + self.cfg.n <= self.cfg.total_steps   # False: the signal came in the last update
-        if Interrupt.stopped_early:
-            print(f"stopped at step {S.steps:,}; continue with: python geppo.py --resume {self.out}")
-        elif self.resume and S.update == self.start_update:
+        if self.resume and S.update == self.start_update and not Interrupt.stopped_early:
             print(f"{self.out} has finished: {S.steps:,} of {self.cfg.total_steps:,} steps; raise --total-steps to go on")
+            return
+        print("\n".join(self.summary(S)), flush=True)
+
+    def summary(self, S):
+        """The lines that end a run on the console: the steps reached of those asked, the
+        wall time, the last return (and evaluation), the run directory, and the commands
+        that evaluate and film the saved agent, as the user can paste them."""
+        cfg, out, wall = self.cfg, self.out, self.wall0 + time.time() - self.t0
+        rows = read_progress(os.path.join(out, "progress.csv"))
+        last = lambda c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
+        ret, evaluation = last("return_mean"), last("eval_return")
+        head = (f"stopped at step {S.steps:,} of {cfg.total_steps:,}" if Interrupt.stopped_early else
+                f"finished: {S.steps:,} of the {cfg.total_steps:,} steps asked (--total-steps is rounded down to "
+                f"whole batches of n = {cfg.n:,})" if S.steps < cfg.total_steps else f"finished: {S.steps:,} steps")
+        session = f" ({minutes(time.time() - self.t0)} of it in this session)" if self.resume else ""
+        mujoco = sys.modules.get("mujoco")              # a MuJoCo env without a display renders with MUJOCO_GL
+        gl = mujoco and isinstance(getattr(self.env.unwrapped, "model", None), mujoco.MjModel) and (
+            os.environ.get("MUJOCO_GL") or (None if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                                            else "egl"))
+        return [f"{head} in {minutes(wall)}{session}",
+                "  last return    " + (f"{ret[0]:.1f} at step {ret[1]:,}" if ret else "none: no episode has ended yet")
+                + (f"; last evaluation {evaluation[0]:.1f} at step {evaluation[1]:,} (mean action)" if evaluation else ""),
+                f"  run directory  {out}",
+                f"  evaluate it    {geppo_command('--evaluate', out, '--episodes', '10')}",
+                f"  watch it       {f'MUJOCO_GL={gl} ' if gl else ''}"
+                f"{geppo_command('--evaluate', out, '--episodes', '1', '--video', os.path.join(out, 'agent.gif'))}"
+                ] + ([f"  continue with  {geppo_command('--resume', out)}"] if Interrupt.stopped_early else [])
 
 
 def new_run_dir(parser, cfg, argv):

@@ -1831,6 +1831,66 @@ def test_a_signal_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch
         assert int(load(out)["steps"]) == 1280
 
 
+def test_the_console_says_how_a_run_went_and_what_to_type_next(tmp_path, count_env, capsys, monkeypatch):
+    """A batch in which no episode ended says so in words; an evaluation (--eval-every)
+    is on the console line of its update; the run ends with the steps reached of those
+    asked (--total-steps rounded down to whole batches of n), the wall time, the last
+    return and evaluation, the run directory, and the commands to evaluate and film the
+    agent, which run as pasted. A resume says where it goes on from, and its summary
+    names the MUJOCO_GL a MuJoCo video needs without a display."""
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL"):
+        monkeypatch.delenv(name, raising=False)
+    out = run(tmp_path, "own", "--env", count_env, "--env-kwargs", '{"length": 600}', "--total-steps", "1000",
+              "--eval-every", "512", "--episodes", "1")
+    lines = capsys.readouterr().out.splitlines()
+    steps = {int(line.split("|")[0].split()[1].replace(",", "")): line for line in lines if line.startswith("steps ")}
+    assert steps[512].startswith("steps       512 | return no episode ended | eval     600.0 | tv ")   # ends at 600
+    assert steps[768].startswith("steps       768 | return     600.0 | tv ")
+    geppo_py = runs.below_cwd(os.path.join(HERE, "geppo.py"))
+    end = lines[lines.index(steps[768]) + 1:]
+    assert re.fullmatch(r"finished: 768 of the 1,000 steps asked \(--total-steps is rounded down to whole batches of "
+                        r"n = 256\) in \d+ s", end[0]), end[0]
+    assert end[1:] == ["  last return    600.0 at step 768; last evaluation 600.0 at step 512 (mean action)",
+                       f"  run directory  {out}",
+                       f"  evaluate it    {shlex.join([runs.python_command(), geppo_py, '--evaluate', out, '--episodes', '10'])}",
+                       "  watch it       " + shlex.join([runs.python_command(), geppo_py, "--evaluate", out, "--episodes",
+                                                         "1", "--video", os.path.join(out, "agent.gif")])]
+    proc = subprocess.run(shlex.split(end[3].split(maxsplit=2)[2]), capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(tmp_path)})        # CountEnv's module, for a new process
+    assert proc.returncode == 0 and "return 600.0 +- 0.0 over 10 episodes" in proc.stdout, proc.stderr
+
+    part = run(tmp_path, "part", "--total-steps", "768")                          # Hopper: a MuJoCo video
+    capsys.readouterr()
+    cli.main(["--resume", part, "--total-steps", "1024"])
+    lines = capsys.readouterr().out.splitlines()
+    assert f"resuming {part} from step 768 (update 2) to 1,024 steps" in lines
+    assert re.fullmatch(r"finished: 1,024 steps in \d+ s \(\d+ s of it in this session\)", lines[-5]), lines[-5]
+    assert lines[-1].startswith(f"  watch it       MUJOCO_GL=egl {runs.python_command()} ")
+    cli.main(["--resume", part, "--total-steps", "1024"])                         # nothing left to do: no "resuming"
+    assert capsys.readouterr().out.splitlines() == [f"{part} has finished: 1,024 of 1,024 steps; raise --total-steps "
+                                                    "to go on"]
+
+
+def test_the_python_a_command_names_is_the_one_the_user_ran(tmp_path, monkeypatch):
+    """The summary's commands start with the interpreter of this run as the user can
+    paste it: `python` when PATH finds this one (an activated venv), the venv's path
+    relative to the working directory when it lies below it, else its absolute path;
+    never the system Python a venv's python links to."""
+    venv = tmp_path / ".venv" / "bin"
+    venv.mkdir(parents=True)
+    (venv / "python").symlink_to(sys.executable)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "executable", str(venv / "python"))
+    monkeypatch.setenv("PATH", os.path.dirname(os.path.realpath(sys.executable)))
+    assert runs.python_command() == ".venv/bin/python"                           # not activated
+    monkeypatch.setenv("PATH", f"{venv}{os.pathsep}{os.environ['PATH']}")
+    assert runs.python_command() == "python"                                     # activated
+    monkeypatch.chdir(HERE)
+    monkeypatch.setenv("PATH", "")
+    assert runs.python_command() == str(venv / "python")                         # elsewhere: absolute
+    assert runs.geppo_command("--evaluate", "my runs/x") == f"{venv / 'python'} geppo.py --evaluate 'my runs/x'"
+
+
 def test_report_when_no_episode_has_finished(tmp_path):
     out = run(tmp_path, "r", "--total-steps", "768")
     log = os.path.join(out, "progress.csv")
@@ -1956,7 +2016,7 @@ class CountEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None,
-                 fail_at=None, bad_obs_at=None, fail_seed=None):
+                 fail_at=None, bad_obs_at=None, fail_seed=None, still=False):
         box = lambda shape, dtype=np.float32: gym.spaces.Box(-5.0, 5.0, shape, dtype)
         image = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
         self.observation_space = {"box": box((3,)), "box2d": box((4, 4)), "image": image,
@@ -1964,7 +2024,7 @@ class CountEnv(gym.Env):
                                   "dict_image": gym.spaces.Dict({"z": box(()), "pixels": image})}[obs]
         self.action_space = gym.spaces.Box(-1.0, 1.0, tuple(action_shape), np.float32)
         self.metadata = {**self.metadata, "render_fps": fps}
-        self.length, self.render_error, self.render_mode, self.t = length, render_error, render_mode, 0
+        self.length, self.render_error, self.render_mode, self.t, self.still = length, render_error, render_mode, 0, still
         self.fail_at, self.bad_obs_at, self.steps = fail_at, bad_obs_at, 0     # counted over all episodes
         self.fail_seed = self.doomed = fail_seed                                # fail after reset(seed=fail_seed)
 
@@ -1984,7 +2044,7 @@ class CountEnv(gym.Env):
     def render(self):
         if self.render_error:
             raise RuntimeError(self.render_error)
-        return np.full((16, 16, 3), self.t * 37 % 256, np.uint8)    # consecutive frames differ
+        return np.full((16, 16, 3), 0 if self.still else self.t * 37 % 256, np.uint8)    # consecutive frames differ
 
 
 gym.register(id="ENV_ID", entry_point=__name__ + ":CountEnv")
@@ -2056,6 +2116,47 @@ def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, c
                                                      "that name")):
         with pytest.raises(SystemExit, match=re.escape(message)):
             cli.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
+
+
+def test_a_namespaced_id_whose_module_is_not_imported_names_the_id_that_imports_it(tmp_path, monkeypatch):
+    """dm_control/cartpole-swingup-v0 is registered by shimmy when imported, which gym.make
+    does not do for a bare id: the message gives shimmy:dm_control/..., and says what to
+    install while shimmy is missing; a module named as its namespace the same. Here a
+    fake shimmy in tmp_path registers the id (shimmy need not be installed)."""
+    import importlib
+    if any(k.startswith(("dm_control/", "myspace/")) for k in gym.registry):
+        pytest.skip("a dm_control/ id is registered already: the namespace is known here")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    env_id = "dm_control/cartpole-swingup-v0"
+    if importlib.util.find_spec("shimmy") is None:
+        with pytest.raises(SystemExit, match=re.escape(f"registered by the module shimmy when imported: pip install "
+                                                       f"'shimmy[dm-control]', then give shimmy:{env_id}")):
+            runs.make_env(env_id)
+    for module, namespaced in (("shimmy", env_id), ("myspace", "myspace/Thing-v0")):
+        (tmp_path / f"{module}.py").write_text(ENV_MODULE.replace("ENV_ID", namespaced))
+        importlib.invalidate_caches()
+
+        def fresh():              # as in a new process: the module not imported, its id not registered
+            gym.registry.pop(namespaced, None)
+            sys.modules.pop(module, None)
+        try:
+            fresh()
+            with pytest.raises(SystemExit, match=re.escape(f"The module {module} registers the namespace "
+                                                           f"{namespaced.split('/')[0]} when imported, which gym.make "
+                                                           f"does not do by itself: give {module}:{namespaced}")):
+                runs.make_env(namespaced)
+            typo = namespaced.replace("-v0", "x-v0")
+            fresh()
+            with pytest.raises(SystemExit, match=re.escape(f"did you mean {module}:{namespaced}?")):
+                runs.make_env(typo)
+            with pytest.raises(SystemExit, match=re.escape(f"Did you mean {module}:{namespaced}?")):
+                runs.make_env(typo)                        # the module imported now: the id still names it
+            fresh()
+            assert runs.make_env(f"{module}:{namespaced}").observation_space.shape == (3,)     # the id it gave
+        finally:
+            fresh()
+    with pytest.raises(SystemExit, match=re.escape("(Namespace nowhere not found.")):           # Gymnasium's own
+        runs.make_env("nowhere/Thing-v0")
 
 
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
@@ -2228,16 +2329,30 @@ def test_envs_it_cannot_train_are_refused_before_anything_is_written(tmp_path, c
 
 def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatch):
     """--evaluate --video writes the mean-action episodes as a GIF, at most 30 frames
-    per simulated second; a renderer that fails says what to set."""
+    per simulated second, shows its progress while it renders, and says how many frames
+    the GIF holds: the writer merges a frame identical to the one before into it (an
+    agent out of the picture leaves only the floor), so it counts them in the file.
+    A renderer that fails says what to set."""
     iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
     out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20, "fps": 125}', "--total-steps", "768")
     gif = str(tmp_path / "agent.gif")
+    monkeypatch.setattr(cli, "PROGRESS_SECONDS", 0)        # a progress line at every frame
+    capsys.readouterr()
     cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
-    assert "wrote 8 frames (25 a second)" in capsys.readouterr().out       # every 5th of 2 x 20 steps at 125 fps
+    printed = capsys.readouterr().out
+    assert f"wrote {gif}: 8 frames, 25 a second, 0.3 s\n" in printed     # every 5th of 2 x 20 steps at 125 fps
+    for count in (1, 8):                                    # CountEnv has no TimeLimit: at most EVAL_CAP steps each
+        assert f"rendering: {count} of at most 400 frames" in printed
     assert iio.imread(gif, index=None).shape == (8, 16, 16, 3)
     assert iio.immeta(gif)["duration"] == 40
     cfg_path = os.path.join(out, "config.json")
     cfg = json.load(open(cfg_path))
+    cfg["env_kwargs"]["still"] = True                       # every frame the same picture
+    json.dump(cfg, open(cfg_path, "w"))
+    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    held = iio.improps(gif, index=...).shape[0]
+    assert held == 1 and f"wrote {gif}: {held} frames, 25 a second, 0.3 s (of the 8 rendered, 7 were identical to " \
+        "the one before, which is shown for longer instead)" in capsys.readouterr().out
     cfg["env_kwargs"]["render_error"] = "no OpenGL context"
     json.dump(cfg, open(cfg_path, "w"))
     cases = [(None, ["--evaluate", out, "--video", gif], "without a display set MUJOCO_GL=egl"),
@@ -2252,6 +2367,27 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
         with pytest.raises(SystemExit) as e:
             cli.main(argv)
         assert message in str(e.value.code) + capsys.readouterr().err, argv
+
+
+@pytest.mark.filterwarnings("ignore:.*is out of date")
+def test_a_video_films_through_the_models_tracking_camera():
+    """HalfCheetah's default view stays where the cheetah started, which leaves it within
+    two seconds: a video renders through the model's camera 'track' (mode trackcom, as in
+    each of Gymnasium's locomotion tasks), unless the env has none or env_kwargs choose
+    one. Training makes the env as before. No OpenGL context is needed to see it."""
+    import mujoco
+    env = runs.make_env("HalfCheetah-v4", render_mode="rgb_array")
+    u = env.unwrapped
+    assert u.camera_name == "track" and u.mujoco_renderer.camera_id == \
+        mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0
+    assert runs.tracking_camera(env) == {"camera_name": "track"}
+    for env_id in ("Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5", "Humanoid-v5"):
+        assert runs.make_env(env_id, render_mode="rgb_array").unwrapped.camera_name == "track", env_id
+    assert runs.make_env("HalfCheetah-v4").unwrapped.camera_name is None                # training: no camera asked
+    assert runs.make_env("HalfCheetah-v4", {"camera_id": -1}, render_mode="rgb_array").unwrapped.camera_id == -1
+    pendulum = runs.make_env("InvertedPendulum-v4", render_mode="rgb_array")             # its model has no camera
+    assert runs.tracking_camera(pendulum) == {} and pendulum.unwrapped.camera_name is None
+    assert runs.tracking_camera(runs.make_env("Pendulum-v1")) == {}                     # no MuJoCo model at all
 
 
 def test_a_renderer_that_needs_a_package_says_install_it():
@@ -2289,7 +2425,8 @@ def test_video_of_a_mujoco_agent(tmp_path):
     assert proc.returncode == 0, proc.stderr
     frames = iio.imread(gif, index=None)
     assert frames.ndim == 4 and frames.shape[1:] == (64, 64, 3) and len(frames) >= 2
-    assert f"wrote {len(frames)} frames (25 a second)" in proc.stdout              # Hopper renders 125 a second
+    assert f"wrote {gif}: {len(frames)} frames, 25 a second" in proc.stdout              # Hopper renders 125 a second
+    assert "filmed by the model's camera 'track', which follows the agent" in proc.stdout
 
 
 OUTPUT_DIRS = ("runs", ".venv", ".venv-lock")     # made by the README's commands, ignored by git: never repository paths
