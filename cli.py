@@ -319,6 +319,10 @@ def evaluate_run(parser, args):
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
           + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))
     if args.video:
+        shapes = sorted({np.shape(f) for f in frames}, key=str)
+        if len(shapes) > 1:              # np.stack would fail deep inside NumPy
+            raise SystemExit(f"error: {cfg.env}'s render() gave frames of {len(shapes)} sizes ({shapes[0]} and "
+                             f"{shapes[1]}, ...); a GIF's frames are of one size: make the env render at a fixed size")
         print(f"writing {len(frames):,} frames to {args.video}", flush=True)
         iio.imwrite(args.video, np.stack(frames), duration=1000 * every / fps, loop=0)     # ms a frame, looping
         # the GIF writer merges a frame identical to the one before into it (shown for longer): count what it kept

@@ -2016,7 +2016,7 @@ class CountEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, length=100, obs="box", action_shape=(2,), fps=30, render_error=None, render_mode=None,
-                 fail_at=None, bad_obs_at=None, fail_seed=None, still=False):
+                 fail_at=None, bad_obs_at=None, fail_seed=None, still=False, growing=False):
         box = lambda shape, dtype=np.float32: gym.spaces.Box(-5.0, 5.0, shape, dtype)
         image = gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)
         self.observation_space = {"box": box((3,)), "box2d": box((4, 4)), "image": image,
@@ -2025,6 +2025,7 @@ class CountEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, tuple(action_shape), np.float32)
         self.metadata = {**self.metadata, "render_fps": fps}
         self.length, self.render_error, self.render_mode, self.t, self.still = length, render_error, render_mode, 0, still
+        self.growing = growing                                                  # frames of changing sizes
         self.fail_at, self.bad_obs_at, self.steps = fail_at, bad_obs_at, 0     # counted over all episodes
         self.fail_seed = self.doomed = fail_seed                                # fail after reset(seed=fail_seed)
 
@@ -2044,7 +2045,8 @@ class CountEnv(gym.Env):
     def render(self):
         if self.render_error:
             raise RuntimeError(self.render_error)
-        return np.full((16, 16, 3), 0 if self.still else self.t * 37 % 256, np.uint8)    # consecutive frames differ
+        size = 16 + self.t % 3 if self.growing else 16
+        return np.full((size, 16, 3), 0 if self.still else self.t * 37 % 256, np.uint8)    # consecutive frames differ
 
 
 gym.register(id="ENV_ID", entry_point=__name__ + ":CountEnv")
@@ -3976,3 +3978,12 @@ def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
     wanted = [line.split("#")[0].strip().replace(" ", "") for line in open(os.path.join(HERE, "requirements.txt"))]
     assert sorted(r for r in requires if "extra==" not in r) == sorted(w for w in wanted if w)
     assert 'matplotlib;extra=="plot"' in requires
+
+
+def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path, count_env):
+    pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    out = run(tmp_path, "grow", "--env", count_env, "--env-kwargs", '{"length": 20, "growing": true}',
+              "--total-steps", "768")
+    with pytest.raises(SystemExit, match="render\\(\\) gave frames of 3 sizes"):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", str(tmp_path / "g.gif")])
+    assert not os.path.exists(tmp_path / "g.gif")
