@@ -474,7 +474,7 @@ def open_log(path, fields, update, last=None, dir_fd=None):
     checkpoint's; `last`: what the checkpoint knows of that update's row, which the
     log must show): rows logged after the checkpoint are dropped, and said so, as the
     run logs those updates anew; the kept rows are written aside and renamed, never
-    lost. Returns the file and a function that writes and flushes one row."""
+    lost. Returns the file, a function that writes and flushes one row, and the rows kept."""
     rows = read_progress(path, update, fields) if update else []
     differ = [f"{k} {rows[-1][k]} against {log_value(v)}" for k, v in (last or {}).items()
               if rows and rows[-1][k] != str(log_value(v))]
@@ -498,7 +498,7 @@ def open_log(path, fields, update, last=None, dir_fd=None):
     def log(row):
         writer.writerow({c: log_value(row[c]) for c in fields})
         logf.flush()
-    return logf, log
+    return logf, log, rows
 
 
 def print_progress(row, finished, cfg, now):
@@ -961,9 +961,12 @@ class Run:
         self.act, self.start_update, self.last_ckpt, self.last_print = act, S.update, S.steps, 0.0
         self.eval_env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env, self.ckpt, self.out,
                                    evaluation=True) if cfg.eval_every else None
-        self.logf, self.write = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
-                                         {"steps": S.steps, "episodes": S.episodes,
-                                          "tv": S.tv_hist[-1] if S.tv_hist else ""}, self.dir_fd)
+        self.logf, self.write, rows = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
+                                               {"steps": S.steps, "episodes": S.episodes,
+                                                "tv": S.tv_hist[-1] if S.tv_hist else ""}, self.dir_fd)
+        # the last return and evaluation logged, for the summary: kept here, as the directory may move
+        self.last = {c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
+                     for c in ("return_mean", "eval_return")}
         if self.resume:
             write_config(self.out, vars(cfg), self.dir_fd)    # once the log is known good: a new --total-steps, the resume's record
 
@@ -993,6 +996,7 @@ class Run:
         row.update(sps=n / (now - self.t_iter), time=self.wall0 + now - self.t0, t_env=self.env.seconds,
                    t_policy=self.t_rollout - self.env.seconds, t_update=t_update)
         self.write(row)
+        self.last.update({c: (float(row[c]), steps) for c in self.last if row[c] != ""})
 
     def checkpoint(self, S):
         if S.steps - self.last_ckpt >= self.cfg.checkpoint_every:
@@ -1019,9 +1023,7 @@ class Run:
         wall time, the last return (and evaluation), the run directory, and the commands
         that evaluate and film the saved agent, as the user can paste them."""
         cfg, out, wall = self.cfg, self.out, self.wall0 + time.time() - self.t0
-        rows = read_progress(os.path.join(out, "progress.csv"))
-        last = lambda c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
-        ret, evaluation = last("return_mean"), last("eval_return")
+        ret, evaluation = self.last["return_mean"], self.last["eval_return"]
         head = (f"stopped at step {S.steps:,} of {cfg.total_steps:,}" if Interrupt.stopped_early else
                 f"finished: {S.steps:,} of the {cfg.total_steps:,} steps asked (--total-steps is rounded down to "
                 f"whole batches of n = {cfg.n:,})" if S.steps < cfg.total_steps else f"finished: {S.steps:,} steps")
