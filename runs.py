@@ -319,17 +319,23 @@ def tracking_camera(env):
 def check_renders(env, env_id, command):
     """Stop, saying what to set, unless env.render() gives an image; MuJoCo without a
     display has no OpenGL context unless MUJOCO_GL names a headless one."""
+    import gc
     env.reset(seed=0)
-    try:
+    hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
+    try:          # a renderer that failed half-made fails again in its __del__: its own error is said below
         frame = env.render()
     except Exception as e:
         frame = f"{type(e).__name__}: {e}"
+    finally:
+        gc.collect()
+        sys.unraisablehook = hook
     if not isinstance(frame, np.ndarray):
         gl, frame = os.environ.get("MUJOCO_GL"), f"render() gave {frame!r}" if not isinstance(frame, str) else frame
+        other = {"egl": "osmesa", "osmesa": "egl"}.get(gl, "egl or osmesa")
         advice = ("install what it names" if "not installed" in frame else
                   "its render() must return an RGB image in render_mode 'rgb_array'"
                   if "mujoco" not in type(env.unwrapped).__module__ and "GL" not in frame else
-                  f"MUJOCO_GL={gl} does not work here, try egl or osmesa; when neither works, no OpenGL renderer "
+                  f"MUJOCO_GL={gl} does not work here, try {other}; when neither works, no OpenGL renderer "
                   "is installed (e.g. libegl1 or libosmesa6)" if gl else
                   f"without a display set MUJOCO_GL=egl (or osmesa): MUJOCO_GL=egl {command}")
         raise SystemExit(f"error: could not render {env_id} ({frame}); {advice}")

@@ -3987,3 +3987,27 @@ def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path,
     with pytest.raises(SystemExit, match="render\\(\\) gave frames of 3 sizes"):
         cli.main(["--evaluate", out, "--episodes", "1", "--video", str(tmp_path / "g.gif")])
     assert not os.path.exists(tmp_path / "g.gif")
+
+
+def test_a_renderer_that_fails_half_made_says_its_error_alone(capfd):
+    """A renderer whose constructor fails leaves an object whose __del__ fails too
+    (Gymnasium's OffScreenViewer without OSMesa): only the message is shown."""
+    class HalfMade:
+        def __init__(self):
+            raise RuntimeError("no OpenGL context")
+
+        def __del__(self):
+            self.context.free()                               # never set: AttributeError, "Exception ignored"
+
+    class Unrendered(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(2), {}
+
+        def render(self):
+            return HalfMade()
+    with pytest.raises(SystemExit, match="could not render Unrendered .*RuntimeError: no OpenGL context"):
+        runs.check_renders(Unrendered(), "Unrendered", "python geppo.py ...")
+    assert "Exception ignored" not in capfd.readouterr().err
