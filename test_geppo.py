@@ -3989,7 +3989,7 @@ def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path,
     assert not os.path.exists(tmp_path / "g.gif")
 
 
-def test_a_renderer_that_fails_half_made_says_its_error_alone(capfd):
+def test_a_renderer_that_fails_half_made_says_its_error_alone(monkeypatch):
     """A renderer whose constructor fails leaves an object whose __del__ fails too
     (Gymnasium's OffScreenViewer without OSMesa): only the message is shown."""
     class HalfMade:
@@ -4008,6 +4008,10 @@ def test_a_renderer_that_fails_half_made_says_its_error_alone(capfd):
 
         def render(self):
             return HalfMade()
+    ignored = []                                              # what Python would print as "Exception ignored in"
+    monkeypatch.setattr(sys, "unraisablehook", ignored.append)
     with pytest.raises(SystemExit, match="could not render Unrendered .*RuntimeError: no OpenGL context"):
         runs.check_renders(Unrendered(), "Unrendered", "python geppo.py ...")
-    assert "Exception ignored" not in capfd.readouterr().err
+    import gc
+    gc.collect()
+    assert ignored == [] and sys.unraisablehook == ignored.append
