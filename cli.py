@@ -1,6 +1,6 @@
 """The command line of geppo.py: its flags (Table 2's defaults, each with the
 paper's symbol and meaning), the settings checks, and the commands that start,
-resume, evaluate and summarise a run. `python geppo.py ...` hands over to main.
+resume, evaluate and summarise a run. `python geppo.py ...` hands over to run (main, with exit statuses).
 
     python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults
     python geppo.py --env Hopper-v4 --algo ppo         # the PPO baseline (ppo-adapt: with the adaptive lr)
@@ -34,7 +34,7 @@ CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flag
 
 def read_config(parser, run_dir):
     """config.json of a run, checked as a new run's flags are: a file edited by
-    hand or by another program stops here, with the key named, not deep in train."""
+    hand or by another program stops here, with the key named, not deep in a run."""
     path = os.path.join(run_dir, "config.json")
     try:
         with open(path) as f:
@@ -101,11 +101,14 @@ def whole(text):
     return int(x)
 
 
-def parse_args(argv=None):
+def parse_args(argv=None, error=None):
     """The flags: every default of Table 2 (Appendix D), each named after the paper's
-    symbol where it has one, with its meaning."""
+    symbol where it has one, with its meaning. error(message): how a refused flag is
+    reported (default: argparse's usage and exit status 2)."""
     parser = argparse.ArgumentParser(prog="geppo.py", description=__doc__, formatter_class=HelpFormatter,
                                      allow_abbrev=False)     # sweep.py must see the flags it sets, spelt out
+    if error:
+        parser.error = error
     a = parser.add_argument
     a("--env", default="HalfCheetah-v4", help="what gym.make takes: an id (Hopper-v5), or module:EnvId to import the "
       "module that registers EnvId; the env needs a 1-D Box action space, observations in a 1-D Box or a Dict of Boxes")
@@ -242,36 +245,45 @@ def configure(parser, args):
     return args
 
 
+GEPPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
+
+
 def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparameters):
-    """geppo.train: a new run from Python, with the command line's settings by name
-    (lr_actor=1e-4, hidden_pi=[400, 300], ...) and its defaults and checks: a setting
-    that the command line refuses raises a ValueError with the same message. Returns
-    the run directory; config.json's command is the command line that makes the same run."""
-    parser, args = parse_args([])
-    given = {k: list(v) if isinstance(v, tuple) else v
-             for k, v in {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}.items()}
-    names = [k for k in vars(args) if k not in ("resume", "evaluate", "report", "video")]
+    """geppo.train: a new run from Python. The settings are the command line's flags by
+    name (lr_actor=1e-4, hidden_pi=[400, 300], env_kwargs={...}), read as the command
+    line reads them, with its defaults and checks: a setting the command line refuses,
+    or an env it cannot make, raises a ValueError with the same message. Returns the run
+    directory; config.json's command is the command line that makes the same run."""
+    given = {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}
+    names = [k for k in vars(parse_args([])[1]) if k not in ("resume", "evaluate", "report", "video")]
     unknown = sorted(set(given) - set(names))
     if unknown:
         raise TypeError(f"train() has no setting {unknown[0]!r}; the settings are {', '.join(names)}")
-
-    def error(message):
-        raise ValueError(message)
-    parser.error = error
-    vars(args).update(given)
-    cfg = configure(parser, args)
-    argv = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")]
+    argv = [GEPPO]
     for k, v in given.items():
         if v is not None:
             argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
                                                    [json.dumps(v) if isinstance(v, dict) else str(v)])]
-    out, lock = new_run_dir(parser, cfg, argv)
+
+    def error(message):
+        raise ValueError(message)
     try:
-        with Run(cfg, out, lock) as run:
-            geppo.learn(cfg, run)
+        parser, args = parse_args(argv[1:], error)
+        cfg = configure(parser, args)
+        out, lock = new_run_dir(parser, cfg, argv)
+    except SystemExit as e:          # make_env's refusals speak to the command line
+        raise ValueError(str(e.code).removeprefix("error: ")) from None
+    learn_in(cfg, out, lock)
+    return out
+
+
+def learn_in(cfg, out, lock, resume=False):
+    """geppo.learn on the run directory out, whose lock this process holds (released here)."""
+    try:
+        with Run(cfg, out, lock, resume) as run:
+            return geppo.learn(cfg, run)
     finally:
         os.close(lock)
-    return out
 
 
 def evaluate_run(parser, args):
@@ -395,20 +407,16 @@ def main(argv=None):
                 problem = check_settings({**vars(cfg), "total_steps": args.total_steps})
                 if problem:
                     parser.error(as_flag(problem))
-                cfg.total_steps = args.total_steps          # a new total: train writes it once the checkpoint loads
-            with Run(cfg, args.resume, lock, resume=True) as run:
-                return geppo.learn(cfg, run)
-        finally:
+                cfg.total_steps = args.total_steps          # a new total: Run.open_log writes it once the log is known good
+        except BaseException:
             os.close(lock)
+            raise
+        return learn_in(cfg, args.resume, lock, resume=True)
     if args.out == "":        # as for --resume: an unset $DIR in a script
         parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
     cfg = configure(parser, args)
-    out, lock = new_run_dir(parser, cfg, sys.argv)
-    try:
-        with Run(cfg, out, lock) as run:
-            return geppo.learn(cfg, run)
-    finally:
-        os.close(lock)
+    out, lock = new_run_dir(parser, cfg, sys.argv if argv is None else [GEPPO, *argv])
+    return learn_in(cfg, out, lock)
 
 
 def run(argv=None):

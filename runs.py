@@ -1,8 +1,11 @@
-"""The run's files for geppo.py: the checkpoint, the env's saved position, the
+"""The run's plumbing for geppo.py: the checkpoint, the env's saved position, the
 progress.csv log, config.json, the report, and the lock that gives a run
-directory one owner. What a run reads back is checked here, so that a damaged
-or foreign file stops with a message that names it, never a traceback from
-deep inside NumPy. None of this is the algorithm: geppo.py is.
+directory one owner; the env as the loop steps it, checked (CheckedEnv); the
+run as the loop sees it (Run: restore, save, log, checkpoint, print, going,
+finish; Interrupt for Ctrl-C); and a new run's directory (new_run_dir). What a
+run reads back is checked here, so that a damaged or foreign file stops with a
+message that names it, never a traceback from deep inside NumPy. None of this
+is the algorithm: geppo.py is.
 """
 import csv
 import difflib
@@ -742,6 +745,9 @@ def check_memory(parser, cfg, obs_dim, act_dim):
 # ----------------------------------------------------------------------------
 # The env as the training loop steps it, checked
 # ----------------------------------------------------------------------------
+FLOATS = (float, int, np.float64, np.float32)     # rewards checked in the fast path
+
+
 class CheckedEnv:
     """An env that the training loop steps like any other, with what it returns
     checked: an observation of the space's shape (a single entry would broadcast
@@ -755,6 +761,8 @@ class CheckedEnv:
 
     def __init__(self, env, env_id, ckpt_path=None, out=None, evaluation=False):
         self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
+        self.shape = env.observation_space.shape
+        self.ones = np.ones(self.shape)
         self.steps, self.seconds, self.evaluation = 0, 0.0, evaluation     # evaluation: no step numbers
         self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
 
@@ -772,9 +780,14 @@ class CheckedEnv:
         o, rew, term, trunc, info = self.call(self.env.step, self.steps + 1, action)
         self.seconds += time.perf_counter() - t
         self.steps += 1
-        if np.ndim(rew) or not isinstance(np.asarray(rew).item(), (int, float)):
+        try:
+            number = type(rew) in FLOATS or np.ndim(rew) == 0 and isinstance(np.asarray(rew).item(), (int, float))
+            finite = number and math.isfinite(rew)
+        except (TypeError, ValueError, OverflowError):        # ragged, or an int past the float range
+            number = finite = False
+        if not number:
             raise self.failure(TypeError(f"a reward of type {type(rew).__name__} and shape {np.shape(rew)}"))
-        if not math.isfinite(rew):
+        if not finite:
             self.nonfinite("reward", self.steps, rew)
         return self.checked(o, "observation", "observation", self.steps), rew, term, trunc, info
 
@@ -793,14 +806,18 @@ class CheckedEnv:
         return env_failure(self.env_id, e, step, self.ckpt_path, self.out)
 
     def checked(self, o, what, finite_what, step):
-        if np.shape(o) != self.env.observation_space.shape:
-            raise self.failure(ValueError(f"an {what} of shape {np.shape(o)}, where its observation_space has "
-                                          f"{self.env.observation_space.shape}"), step)
         try:
-            o = np.array(o, dtype=np.float64)      # exact for float32 and integer observations
-        except (TypeError, ValueError) as e:
+            x = np.asarray(o)
+            if x.shape != self.shape:
+                raise ValueError(f"an {what} of shape {x.shape}, where its observation_space has {self.shape}")
+            if x.dtype.kind not in "biuf":       # complex, strings, objects: no silent cast
+                raise TypeError(f"an {what} of dtype {x.dtype}, where its observation_space has real numbers")
+            o = np.array(x, dtype=np.float64)    # a copy; exact for float32 and integer observations
+        except (TypeError, ValueError, OverflowError) as e:    # a ragged list among them
             raise self.failure(e, step) from e
-        if not np.isfinite(o).all():
+        # the sum is finite only if every entry is (a NaN or inf carries through), and is quick;
+        # one that overflowed from finite entries is told apart by the entries themselves
+        if not math.isfinite(o.dot(self.ones)) and not np.isfinite(o).all():
             self.nonfinite(finite_what, step, o)
         return o
 
@@ -809,7 +826,7 @@ class CheckedEnv:
             raise FloatingPointError(f"{self.env_id} returned a non-finite {what} in an evaluation episode: {x}; "
                                      "its return would be meaningless (check the env)" +
                                      (f"; the last good checkpoint is {self.ckpt_path}" if self.ckpt_path else ""))
-        saved = os.path.exists(self.ckpt_path)
+        saved = bool(self.ckpt_path) and os.path.exists(self.ckpt_path)
         raise FloatingPointError(
             f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; GePPO cannot learn "
             "from it (check the env) " + (f"and the last good checkpoint is {self.ckpt_path}" if saved else
@@ -836,7 +853,11 @@ class Interrupt:
     def handler(cls, signum, frame):
         cls.requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        print("\ninterrupt: finishing this update, then saving a checkpoint (Ctrl-C again to abort)", flush=True)
+        try:              # os.write: a print could land inside the console line's own, and raise
+            os.write(sys.stdout.fileno(), b"\ninterrupt: finishing this update, then saving a checkpoint "
+                                          b"(Ctrl-C again to abort)\n")
+        except (OSError, ValueError, AttributeError):
+            pass
 
 
 def flat_state(S):
@@ -906,8 +927,11 @@ class Run:
         self.settings = run_settings(cfg)
 
     def __enter__(self):
+        import threading
         Interrupt.requested, Interrupt.run_dir = False, self.out
-        self.handlers = {sig: signal.signal(sig, Interrupt.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        main = threading.current_thread() is threading.main_thread()     # signals reach the main thread alone
+        self.handlers = {sig: signal.signal(sig, Interrupt.handler) for sig in (signal.SIGINT, signal.SIGTERM)
+                         if main}
         return self
 
     def __exit__(self, *exc):
@@ -916,6 +940,11 @@ class Run:
             self.logf.close()
         for sig, handler in self.handlers.items():
             signal.signal(sig, handler)
+        for env in (self.env, self.eval_env):
+            try:
+                env is None or env.close()
+            except Exception:             # an env that fails to close must not hide why the run ended
+                pass
 
     def restore(self, S):
         """On a resume, S as the checkpoint left it, and the resume recorded in cfg."""
@@ -942,7 +971,8 @@ class Run:
             # (bootstrapping from the true next observation stored with it).
             S.o, _ = self.env.reset(seed=int(S.rng.integers(2**31)))
             S.ep.update(ret=0.0, G=0.0)
-            S.buf["done"][-1] = True
+            if S.buf["done"].size:        # PPO (M = 1) keeps no batch: there is nothing to cut
+                S.buf["done"][-1] = True
         if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
             print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
             cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),

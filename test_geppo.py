@@ -19,6 +19,9 @@ import sys
 import time
 from pathlib import Path
 
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")      # as geppo.py sets them, before numpy loads BLAS: runs made in this
+                                          # process and in child processes then compute alike
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -1248,6 +1251,10 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
         geppo.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
     with pytest.raises(TypeError, match="no setting 'learning_rate'"):
         geppo.train(env="Hopper-v4", learning_rate=1e-3)
+    with pytest.raises(ValueError, match="unknown environment 'NoSuchEnv-v0'"):
+        geppo.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
+    with pytest.raises(ValueError, match="not JSON of finite numbers"):
+        geppo.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
 
 
@@ -3969,8 +3976,10 @@ def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
     import zipfile
     (wheel,) = (tmp_path / "dist").glob("*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    modules = {f for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")}
-    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "runs.py"} <= modules
+    tracked = subprocess.run(["git", "-C", HERE, "ls-files", "*.py"], capture_output=True, text=True)
+    files = tracked.stdout.split() if tracked.returncode == 0 and tracked.stdout.strip() else os.listdir(HERE)
+    modules = {f for f in files if f.endswith(".py") and "/" not in f and not f.startswith("test_")}  # a user's own
+    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "runs.py", "cli.py", "agent.py"} <= modules  # aside
     assert {n for n in names if ".dist-info/" not in n} == modules
     (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
     requires = [line.split(":", 1)[1].replace(" ", "") for line in zipfile.ZipFile(wheel).read(meta).decode().splitlines()
@@ -4015,3 +4024,32 @@ def test_a_renderer_that_fails_half_made_says_its_error_alone(monkeypatch):
     import gc
     gc.collect()
     assert ignored == [] and sys.unraisablehook == ignored.append
+
+
+def test_ppo_resumes_an_env_whose_position_cannot_be_saved(tmp_path, count_env):
+    """M = 1 keeps no batch across updates: the inexact resume has no stored step to cut."""
+    out = run(tmp_path, "ppo", "--env", count_env, "--algo", "ppo", "--n", "256", "--total-steps", "512")
+    cli.main(["--resume", out, "--total-steps", "768"])
+    assert int(load(out)["steps"]) == 768 and json.load(open(os.path.join(out, "config.json")))["inexact_resumes"]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"ragged": True}, "ValueError: setting an array element with a sequence"),
+    ({"complex": True}, "an observation of dtype complex128, where its observation_space has real numbers"),
+    ({"huge_reward": True}, "TypeError: a reward of type int and shape ()"),
+])
+def test_an_env_returning_what_cannot_be_a_number_is_named(tmp_path, kwargs, message, monkeypatch):
+    class Odd(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(2), {}
+
+        def step(self, action):
+            o = [1.0, [2, 3]] if kwargs.get("ragged") else np.array([1j, 0]) if kwargs.get("complex") else np.zeros(2)
+            return o, 10**400 if kwargs.get("huge_reward") else 0.0, False, False, {}
+    env = runs.CheckedEnv(Odd(), "Odd-v0")
+    env.reset(seed=0)
+    with pytest.raises(SystemExit, match=re.escape(message)):
+        env.step(np.zeros(1))
