@@ -1260,12 +1260,14 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
 
 def test_a_checkpoint_of_the_earlier_key_names_resumes_exactly(tmp_path):
     """Checkpoints written before 'k' became 'batches', 'buf_r' 'buf_rew' and 'ep' the
-    pair ep_ret, ep_G resume as they did: the same log and state as the whole run."""
+    pair ep_ret, ep_G, and before they carried their settings, resume as they did:
+    the same log and state as the whole run."""
     whole = run(tmp_path, "whole", "--total-steps", "1536")
     part = run(tmp_path, "part", "--total-steps", "1024")
     c = dict(np.load(os.path.join(part, "checkpoint.npz")))
     c["k"], c["buf_r"] = c.pop("batches"), c.pop("buf_rew")
     c["ep"] = np.array([c.pop("ep_ret"), c.pop("ep_G")])
+    del c["settings"]                                          # a key those checkpoints lack
     np.savez(os.path.join(part, "checkpoint.npz")[:-4], **c)
     cli.main(["--resume", part, "--total-steps", "1536"])
     assert read_log(part) == read_log(whole)
