@@ -4055,3 +4055,33 @@ def test_an_env_returning_what_cannot_be_a_number_is_named(tmp_path, kwargs, mes
     env.reset(seed=0)
     with pytest.raises(SystemExit, match=re.escape(message)):
         env.step(np.zeros(1))
+
+
+def test_a_sweeps_lock_is_held_while_its_run_is_alive_even_when_the_sweep_is_gone(tmp_path):
+    """Each run's sweep.lock passes to its geppo.py child: a sweep killed with kill -9
+    leaves the lock held for as long as the run goes on, so a second sweep cannot start
+    beside it, and free once the run has ended."""
+    import fcntl
+    root = tmp_path / "root"
+    sweep_proc = subprocess.Popen([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "Hopper-v4", "--algos",
+                                   "geppo", "--seeds", "0", "--root", str(root), "--jobs", "1", "--", "--n", "256",
+                                   "--minibatches", "8", "--epochs", "2", "--total-steps", "2560"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    d = root / "Hopper-v4__geppo__0"
+    deadline = time.time() + 120
+    while not (d / "config.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert (d / "sweep.lock").exists(), "the sweep did not start its run"
+    sweep_proc.kill()
+    sweep_proc.wait()
+
+    def free():
+        with open(d / "sweep.lock") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except OSError:
+                return False
+    assert not free()                                          # the sweep is gone, its run is not
+    while not free() and time.time() < deadline + 120:
+        time.sleep(0.1)
+    assert free() and int(load(str(d))["steps"]) == 2560          # freed when the run had finished
