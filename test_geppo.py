@@ -1314,7 +1314,8 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     out = run(tmp_path, algo, "--algo", algo, "--total-steps", "1536", "--eval-every", "512", "--episodes", "2")
     cfg = json.load(open(os.path.join(out, "config.json")))
     assert cfg["algo"] == algo and cfg["versions"]["numpy"] == np.__version__
-    assert cfg["blas"] == runs.blas_kernels() and cfg["code"] == runs.code_version()
+    # the code's record (tested on a repository of its own above), not compared with now: a file may change meanwhile
+    assert cfg["blas"] == runs.blas_kernels() and set(cfg["code"]) == {"commit", "modified"}
     assert cfg["command"].startswith("python ") and os.path.isabs(out) == os.path.isabs(cfg["out"])
     assert cfg["M"] == (4 if algo == "geppo" else 1) and np.isclose(cfg["eps"], 0.1 if algo == "geppo" else 0.2)
     assert cfg["nu"] == ([0.4, 0.3, 0.2, 0.1] if algo == "geppo" else [1.0])       # as Table 2 prints it
@@ -1350,7 +1351,8 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     cli.main(["--resume", part, "--total-steps", "2048"])
     cfg = json.load(open(os.path.join(part, "config.json")))
     assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": runs.package_versions(),
-                                                                "blas": runs.blas_kernels(), "code": runs.code_version()}]
+                                                                "blas": runs.blas_kernels(), "code": cfg["resumes"][0]["code"]}]
+    assert set(cfg["resumes"][0]["code"]) == {"commit", "modified"}
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
     for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep_ret", "ep_G"):
