@@ -1,6 +1,7 @@
 """The command line of geppo.py: its flags (Table 2's defaults, each with the
 paper's symbol and meaning), the settings checks, and the commands that start,
-resume, evaluate and summarise a run. `python geppo.py ...` hands over to run (main, with exit statuses).
+resume, evaluate and summarise a run. `python geppo.py ...` hands over to
+run (main, with the exit statuses). --help shows what follows this paragraph.
 
     python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults
     python geppo.py --env Hopper-v4 --algo ppo         # the PPO baseline (ppo-adapt: with the adaptive lr)
@@ -105,7 +106,9 @@ def parse_args(argv=None, error=None):
     """The flags: every default of Table 2 (Appendix D), each named after the paper's
     symbol where it has one, with its meaning. error(message): how a refused flag is
     reported (default: argparse's usage and exit status 2)."""
-    parser = argparse.ArgumentParser(prog="geppo.py", description=__doc__, formatter_class=HelpFormatter,
+    about = ("GePPO: Generalized Proximal Policy Optimization with Sample Reuse\n(Queeney, Paschalidis and "
+             "Cassandras, NeurIPS 2021), in plain NumPy.\n\n" + __doc__.split("\n\n", 1)[1])   # the examples
+    parser = argparse.ArgumentParser(prog="geppo.py", description=about, formatter_class=HelpFormatter,
                                      allow_abbrev=False)     # sweep.py must see the flags it sets, spelt out
     if error:
         parser.error = error
