@@ -14,6 +14,7 @@ comment says which is followed and why. What makes it a program lives elsewhere:
 the run's checkpoint, log, checks and interrupt in runs.py (`Run`, `CheckedEnv`),
 the command line in cli.py, the trained agent in agent.py.
 """
+import math
 import os
 from types import SimpleNamespace
 
@@ -21,8 +22,6 @@ from types import SimpleNamespace
 # busy (measured: 10x slower beside two other runs); set before numpy loads BLAS.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
-
-import math
 
 import numpy as np
 
