@@ -4087,3 +4087,15 @@ def test_a_sweeps_lock_is_held_while_its_run_is_alive_even_when_the_sweep_is_gon
     while not free() and time.time() < deadline + 120:
         time.sleep(0.1)
     assert free() and int(load(str(d))["steps"]) == 2560          # freed when the run had finished
+
+
+def test_outputs_that_cannot_be_written_are_refused_with_a_message(tmp_path, capsys):
+    """--video into a directory, plot.py --md where no file can be made: a usage error
+    naming the path, before or instead of a traceback."""
+    out = run(tmp_path, "o", "--total-steps", "768")
+    with pytest.raises(SystemExit):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", str(tmp_path)])
+    assert "is a directory; give a file name ending in .gif" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path), "--table", "--no-plots", "--partial", "--md", "/proc/no/such.md"])
+    assert "cannot write /proc/no/such.md" in capsys.readouterr().err
