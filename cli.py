@@ -28,7 +28,7 @@ import weights
 from agent import EVAL_CAP, evaluate, load_policy
 from geppo import ALGOS
 from runs import (CheckedEnv, Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, try_lock, make_env,
-                  check_renders, env_failure, report, upgrade_config, time_limit)
+                  check_renders, env_failure, report, upgrade_config, time_limit, geppo_command)
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 
@@ -306,13 +306,14 @@ def evaluate_run(parser, args):
             import imageio.v3 as iio
         except ImportError:
             parser.error("--video needs imageio: pip install imageio")
-    fd = None if os.path.exists(os.path.join(args.evaluate, "checkpoint.npz")) else try_lock(args.evaluate)
-    if fd is not None:
+    ckpt_path = os.path.join(args.evaluate, "checkpoint.npz")
+    if not os.path.exists(ckpt_path):       # a live run in its warm-up holds the lock: it is no dead run
+        fd = try_lock(args.evaluate)
+        if fd is None:
+            parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its "
+                         "warm-up batch, and its first checkpoint comes at the end of it: wait, then try again")
         os.close(fd)
-    elif not os.path.exists(os.path.join(args.evaluate, "checkpoint.npz")):
-        parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its warm-up "
-                     "batch, and its first checkpoint comes at the end of it: wait, then try again")
-    ckpt = load_checkpoint(os.path.join(args.evaluate, "checkpoint.npz"), like={"steps": 0}, env_id=cfg.env)
+    ckpt = load_checkpoint(ckpt_path, like={"steps": 0}, env_id=cfg.env)
     try:
         act = load_policy(args.evaluate, ckpt)
     except ValueError as e:
@@ -323,7 +324,7 @@ def evaluate_run(parser, args):
                      f"gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
     frames, every, progress = None, 1, None
     if args.video:
-        check_renders(env, cfg.env, f"python geppo.py --evaluate {args.evaluate} --video {args.video}")
+        check_renders(env, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
         limit = time_limit(env)
@@ -410,7 +411,7 @@ def main(argv=None):
                 problem = check_settings({**vars(cfg), "total_steps": args.total_steps})
                 if problem:
                     parser.error(as_flag(problem))
-                cfg.total_steps = args.total_steps          # a new total: Run.open_log writes it once the log is known good
+                cfg.total_steps = args.total_steps          # a new total: Run.open_log writes it, the log known good
         except BaseException:
             os.close(lock)
             raise

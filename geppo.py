@@ -40,8 +40,9 @@ def age_weights(nu, batches, n):
     first: w = M nu_i for a sample of age i (the newest batch is i = 0), so that
     w has mean 1. Why M nu_i: the objective is the expectation over i ~ nu of each
     prior policy's own expectation (Theorem 1), and each age holds 1/M of the buffer,
-    so a plain mean over the buffer of w x takes exactly E_{i~nu} E_{pi_{k-i}}[x]. While fewer than M batches exist, nu is cut to the ages present
-    and renormalised, and M is their number (the authors' warm-up rule)."""
+    so a plain mean over the buffer of w x takes exactly E_{i~nu} E_{pi_{k-i}}[x].
+    While fewer than M batches exist, nu is cut to the ages present and
+    renormalised, and M is their number (the authors' warm-up rule)."""
     w_age = batches * nu[:batches] / nu[:batches].sum()
     return np.repeat(w_age[::-1], n)
 

@@ -232,7 +232,8 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
                  "e.g. PYTHONPATH=. python geppo.py ...)") if ":" in env_id and isinstance(e, ImportError) else ""
         raise SystemExit(f"error: could not create '{named}': {type(e).__name__}: {e}{where}")
-    camera = tracking_camera(env) if render_mode == "rgb_array" and not {"camera_name", "camera_id"} & set(kwargs) else {}
+    chosen = {"camera_name", "camera_id"} & set(kwargs)
+    camera = tracking_camera(env) if render_mode == "rgb_array" and not chosen else {}
     if camera:          # Gymnasium's default view is a free camera that stays where the agent started
         try:
             tracked = gym.make(env_id, **kwargs, **camera)
@@ -553,8 +554,8 @@ def geppo_command(*args):
     """The command line that runs geppo.py with args, for the user to paste: this Python
     (python_command) and geppo.py (relative below the working directory)."""
     import shlex
-    return shlex.join([python_command(), below_cwd(os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")),
-                       *args])
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
+    return shlex.join([python_command(), below_cwd(script), *args])
 
 
 def report(run_dir):
@@ -614,8 +615,8 @@ def run_name(env_id, algo, seed):
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
-NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every", "episodes",
-                "resume_exact", "resume_note", "resumes", "inexact_resumes")
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every",
+                "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
 # what a resume may change in config.json (--total-steps), and what only records the run's history
@@ -739,7 +740,6 @@ def check_memory(parser, cfg, obs_dim, act_dim):
     if need > have:
         parser.error(f"a buffer of M n = {cfg.M} x {cfg.n:,} samples needs about {need / 2**30:,.1f} GiB and this "
                      f"machine has {have / 2**30:,.1f} GiB: lower --n or --B")
-
 
 
 # ----------------------------------------------------------------------------
@@ -934,10 +934,14 @@ class Run:
                          if main}
         return self
 
-    def __exit__(self, *exc):
+    def close_log(self):
+        """progress.csv on disk and closed (a run that fails closes it too)."""
         if self.logf and not self.logf.closed:
             os.fsync(self.logf.fileno())
             self.logf.close()
+
+    def __exit__(self, *exc):
+        self.close_log()
         for sig, handler in self.handlers.items():
             signal.signal(sig, handler)
         for env in (self.env, self.eval_env):
@@ -959,7 +963,8 @@ class Run:
             if changed:
                 k = changed[0]
                 raise SystemExit(f"error: {os.path.join(self.out, 'config.json')} says {k} = "
-                                 f"{json.dumps(now.get(k, 'absent'))}, but the run was made with {json.dumps(made.get(k, 'absent'))} "
+                                 f"{json.dumps(now.get(k, 'absent'))}, but the run was made with "
+                                 f"{json.dumps(made.get(k, 'absent'))} "
                                  "(the checkpoint records it): a resume goes on with the run's own settings, and "
                                  "may change --total-steps only; restore config.json, or start a new run")
         restore_state(S, st)
@@ -973,7 +978,7 @@ class Run:
             S.ep.update(ret=0.0, G=0.0)
             if S.buf["done"].size:        # PPO (M = 1) keeps no batch: there is nothing to cut
                 S.buf["done"][-1] = True
-        if S.steps + cfg.n <= cfg.total_steps:       # it goes on: from which step, under which code and packages
+        if self.room(S.steps):                       # it goes on: from which step, under which code and packages
             print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
             cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
                                                             "blas": blas_kernels(), "code": code_version()}]
@@ -982,7 +987,7 @@ class Run:
 
     def save(self, S):
         """checkpoint.npz of S, never one that a resume could not continue from."""
-        if self.logf and not self.logf.closed:    # the log on disk first: a power cut never leaves a checkpoint ahead of it
+        if self.logf and not self.logf.closed:    # the log on disk first: no checkpoint ahead of it
             os.fsync(self.logf.fileno())
         st = {**flat_state(S), "wall": self.wall0 + time.time() - self.t0, "gym_id": self.cfg.env,
               "settings": self.settings}
@@ -1004,12 +1009,16 @@ class Run:
         self.last = {c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
                      for c in ("return_mean", "eval_return")}
         if self.resume:
-            write_config(self.out, vars(cfg), self.dir_fd)    # once the log is known good: a new --total-steps, the resume's record
+            write_config(self.out, vars(cfg), self.dir_fd)    # the log is good: a new --total-steps, the resume
+
+    def room(self, steps):
+        """Whether another batch of n fits the step budget after steps."""
+        return steps + self.cfg.n <= self.cfg.total_steps
 
     def going(self, S):
         """Whether another batch of n fits the step budget and no Ctrl-C came; starts its clock."""
         self.t_iter, self.env.seconds = time.time(), 0.0
-        return S.steps + self.cfg.n <= self.cfg.total_steps and not Interrupt.requested
+        return self.room(S.steps) and not Interrupt.requested
 
     def lap(self):
         """The rollout is done: the rest of the iteration is the update's time."""
@@ -1040,17 +1049,17 @@ class Run:
 
     def print(self, row, finished):
         now = time.time()
-        if now - self.last_print > 5 or row["steps"] + self.cfg.n > self.cfg.total_steps or row["eval_return"] != "":
+        if now - self.last_print > 5 or not self.room(row["steps"]) or row["eval_return"] != "":
             self.last_print = print_progress(row, finished, self.cfg, now)
 
     def finish(self, S):
         """The last checkpoint, and what the console should know of how the run ended."""
-        os.fsync(self.logf.fileno())
-        self.logf.close()
+        self.close_log()
         self.save(S)
-        Interrupt.stopped_early = S.steps + self.cfg.n <= self.cfg.total_steps   # False: the signal came in the last update
+        Interrupt.stopped_early = self.room(S.steps)     # False when the signal came in the last update
         if self.resume and S.update == self.start_update and not Interrupt.stopped_early:
-            print(f"{self.out} has finished: {S.steps:,} of {self.cfg.total_steps:,} steps; raise --total-steps to go on")
+            print(f"{self.out} has finished: {S.steps:,} of {self.cfg.total_steps:,} steps; "
+                  "raise --total-steps to go on")
             return
         print("\n".join(self.summary(S)), flush=True)
 
@@ -1070,7 +1079,8 @@ class Run:
                                             else "egl"))
         return [f"{head} in {minutes(wall)}{session}",
                 "  last return    " + (f"{ret[0]:.1f} at step {ret[1]:,}" if ret else "none: no episode has ended yet")
-                + (f"; last evaluation {evaluation[0]:.1f} at step {evaluation[1]:,} (mean action)" if evaluation else ""),
+                + (f"; last evaluation {evaluation[0]:.1f} at step {evaluation[1]:,} (mean action)"
+                   if evaluation else ""),
                 f"  run directory  {out}",
                 f"  evaluate it    {geppo_command('--evaluate', out, '--episodes', '10')}",
                 f"  watch it       {f'MUJOCO_GL={gl} ' if gl else ''}"
