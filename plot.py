@@ -41,7 +41,7 @@ import sys
 import numpy as np
 
 from geppo import ALGOS
-from runs import upgrade_config, file_name, NOT_SETTINGS
+from runs import upgrade_config, file_name, rounded, NOT_SETTINGS
 
 BIN = 10_000
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
@@ -209,18 +209,6 @@ def load_run(d):
             "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
             "minutes": minutes, "curve": curve, "tv": tv}
-
-
-def rounded(x):
-    """A setting with its floats to 12 significant digits: runs of one setting made by
-    versions whose solver left another round-off in nu (as sweep.py compares them)."""
-    if isinstance(x, float):
-        return float(f"{x:.12g}")
-    if isinstance(x, list):
-        return [rounded(v) for v in x]
-    if isinstance(x, dict):
-        return {k: rounded(v) for k, v in x.items()}
-    return x
 
 
 def parse_seeds(tokens):

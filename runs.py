@@ -619,6 +619,19 @@ NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "co
                 "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
+def rounded(x):
+    """A setting with its floats to 12 significant digits, the one rule by which runs are
+    of one setting (plot.py groups them, sweep.py refuses another): an eps that Lemma 4
+    set from an earlier version's nu differs from today's in its last digits."""
+    if isinstance(x, float):
+        return float(f"{x:.12g}")
+    if isinstance(x, list):
+        return [rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: rounded(v) for k, v in x.items()}
+    return x
+
+
 # what a resume may change in config.json (--total-steps), and what only records the run's history
 RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code", "resumes", "inexact_resumes",
                      "resume_note", "resume", "evaluate", "report", "video")

@@ -29,7 +29,6 @@ resubmit the same array to continue.) With Ray, wrap subprocess.run of each
 import argparse
 import glob
 import json
-import math
 import os
 import signal
 import subprocess
@@ -40,7 +39,7 @@ import numpy as np
 
 from geppo import ALGOS
 from cli import CLI_ONLY, parse_args, configure
-from runs import try_lock, run_name, upgrade_config, make_env, died_before_checkpoint, NOT_SETTINGS
+from runs import rounded, try_lock, run_name, upgrade_config, make_env, died_before_checkpoint, NOT_SETTINGS
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -126,9 +125,9 @@ def run_settings(p, env, algo, extra, made):
 
 def other_setting(out, settings):
     """The first flag's setting (run_settings) that the run in out was not started with,
-    as (flag, its value there, the value now), or None; floats are compared to their
-    round-off (an eps that Lemma 4 set from an earlier version's nu). Runs with a
-    checkpoint or a logged update count: one with neither starts afresh anyway."""
+    as (flag, its value there, the value now), or None; floats are compared as plot.py
+    groups them (runs.rounded). Runs with a checkpoint or a logged update count: one
+    with neither starts afresh anyway."""
     status = run_status(out)[0]
     if status == "new":
         return None
@@ -136,10 +135,8 @@ def other_setting(out, settings):
         cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
     except (OSError, ValueError, AttributeError, TypeError):
         return None               # unreadable or missing: run_status and geppo.py --resume name the damage
-    same = lambda a, b: math.isclose(a, b, rel_tol=1e-9) if all(
-        isinstance(x, float) for x in (a, b)) else a == b
     for k, v in settings.items():
-        if k in cfg and not same(cfg[k], v):
+        if k in cfg and rounded(cfg[k]) != rounded(v):
             return "--" + k.replace("_", "-"), cfg[k], v
     return None
 

@@ -3131,6 +3131,12 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", root, "--",
                     "--n", "256", "--minibatches", "4", "--epochs", "1", "--total-steps", "1024")
     assert lines[0].endswith(f"--resume {done} --total-steps 1024") and " new: " in lines[1]
+    assert plot.rounded is sweep.rounded                     # one rule: the runs plot.py groups, sweep.py resumes
+    json.dump({**json.load(open(cfg_path)), "eps": 0.2 * (1 - 1e-9)}, open(cfg_path, "w"))     # not round-off
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--root", root, "--dry-run", "--",
+                    "--n", "256", "--minibatches", "4", "--epochs", "1"])
+    assert f"{done} was started with --eps 0.1999999998" in capsys.readouterr().err
 
 
 def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
