@@ -65,19 +65,20 @@ def ratio(logp, logp_beh):
 
 
 def policy_loss(mu, log_std, s, a, logp_beh, r_k, adv, w, eps, grad_mu, grad_log_std):
-    """L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ) over a minibatch, its
+    """GePPO's clipped objective (the paper's main text; the appendix has no number for
+    it): L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ) over a minibatch, its
     gradient written into grad_mu and grad_log_std (mu: the mean network's layers).
     r = pi_theta / pi_beh,
     r_k = pi_k / pi_beh, w = M nu_age.
 
     A is first standardised as eq. (43) asks: centred so that r_k A has mean
     zero over the samples of the prior policies, i ~ nu (the weights w take
-    that expectation over the buffer): mu = mean(r_k w A) / mean(r_k w). The
-    scale is the authors' code's, sigma = std(r_k w A) of the raw A, which
-    does not give the centred r_k w A unit spread; we follow the code, whose
-    numbers the paper reports.
-    The clip is centred on r_k and additive; with M = 1, r_k = 1 and this is
-    PPO's clipped objective exactly. Why r_k and not 1: a sample of an older policy
+    that expectation over the buffer): m_A = mean(r_k w A) / mean(r_k w). The
+    scale is the authors' code's, sigma = std(r_k w A) of the raw A (one pass here,
+    two there: the same to round-off), which does not give the centred r_k w A
+    unit spread; we follow the code, whose numbers the paper reports.
+    The clip is centred on r_k and additive; with M = 1, r_k = 1 (to round-off) and
+    this is PPO's clipped objective. Why r_k and not 1: a sample of an older policy
     pi_{k-i} has r = 1 at pi_{k-i}, not at the current pi_k, and the trust region is
     around pi_k; |r - r_k| <= eps bounds how far this update moves pi from pi_k,
     measured on that sample (Lemma 3's TV step, eq. (27)).
@@ -107,12 +108,12 @@ def bound_terms(r, r_k, adv, w, age, nu, eps):
 
     r = pi / pi_{k-i} (the updated policy), r_k = pi_k / pi_{k-i}, adv the V-trace
     advantage, w = M nu_i per sample, age = i per sample (the ages present: 0..batches-1).
-      tv_prior_i  Lemma 2, eq. (25): 1/2 E_{d^{pi_{k-i}}}[|pi / pi_{k-i} - 1|], TV to the policy of age i
+      tv_prior_i  Lemma 2, eq. (25) for pi_{k-i}: 1/2 E_{d^{pi_{k-i}}}[|pi / pi_{k-i} - 1|], TV to pi_{k-i}
       tv_penalty  Theorem 1, eq. (23): E_{i~nu}[TV(pi, pi_{k-i})], the penalty term (without its constant)
       surrogate_before/after  eq. (23)'s first term E_{i~nu} E[(pi / pi_{k-i}) A] at pi = pi_k and after,
                   without its factor 1/(1 - gamma) (a constant that only scales it: 200 at gamma 0.995)
       ess         eq. (36), in samples: (sum w)^2 / sum w^2 = n / sum nu_i^2 on a full buffer
-      clip_frac_i the fraction of age-i samples at the clip boundary, |r - r_k| >= eps
+      clip_frac_i the fraction of age-i samples at or beyond the clip, |r - r_k| >= eps
       approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted
     """
     batches = int(age.max()) + 1
@@ -139,8 +140,9 @@ def networks(cfg, obs_dim, act_dim, low, high, rng):
     """Separate policy-mean and value MLPs (Appendix D). Policy theta and value phi
     share one flat vector (and one gradient vector), so one Adam call steps both: the
     two losses do not depend on each other's parameters, so this equals the authors'
-    critic step followed by an actor step. mu: the layers of the mean mu(s) (views
-    into theta), log_std: log sigma, critic: the layers of V(s)."""
+    critic step followed by an actor step (up to Adam's epsilon, docs/departures.md).
+    mu: the layers of the mean mu(s) (views into theta), log_std: log sigma, critic:
+    the layers of V(s)."""
     sizes_pi, sizes_v = [obs_dim, *cfg.hidden_pi, act_dim], [obs_dim, *cfg.hidden_v, 1]
     theta = nets.policy_init(sizes_pi, nets.initial_std(low, high, cfg.std_mult), rng)
     params = np.concatenate([theta, nets.value_init(sizes_v, rng)]).astype(cfg.dtype)
@@ -239,8 +241,8 @@ def update(cfg, S, net, buf, check_finite):
     D = {x: v[-size:] for x, v in buf.items()}          # the data of the batches present
 
     # 2. Policy weights by age, w = M nu_i. While the buffer fills (batches < M)
-    #    eps stays the full nu's, the smaller clip: Lemma 4 with nu cut to the
-    #    ages present would allow 0.2, 0.14 and 0.11 in the first updates.
+    #    eps stays the full nu's, the smaller clip, as in the authors' code: Lemma 4
+    #    with nu cut to the ages present would allow 0.2, 0.14 and 0.11 at first.
     w = age_weights(nu, S.batches, n).astype(dt)
 
     # 3. V-trace, eqs. (41)-(42), with c = min(c_bar, pi_k / pi_{k-i}) per sample;

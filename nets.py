@@ -114,7 +114,8 @@ def policy_init(sizes, std0, rng):
 
 def initial_std(low, high, mult):
     """mult * (high - low) / 2 per action dimension; mult alone where the action
-    space is unbounded (the paper's rule needs a finite range)."""
+    space is unbounded (the paper's rule needs a finite range; the authors' code
+    starts every dimension at std 1 if any is unbounded, no MuJoCo task's case)."""
     half = (np.asarray(high, np.float64) - np.asarray(low, np.float64)) / 2.0
     return mult * np.where(np.isfinite(half), half, 1.0)
 
@@ -272,7 +273,9 @@ def stats_update(st, x):
 
 
 def normalize(st, x, clip=10.0):
-    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser)."""
+    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser).
+    The authors divide by max(std, 1e-8) of the t - 1 variance: the same but for a
+    dimension that is constant or has seen only a few samples."""
     return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
 
 

@@ -55,7 +55,8 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         s.t. sum nu_i^2 <= 1/B, sum nu_i = 1, nu >= 0    (needs M_max >= B).
     The un-pruned optimum is checked against the constraints. Then, as the
     authors do, weights below `prune` are set to 0 and the rest renormalised
-    (a weight at `prune`, to the solver's tolerance TOL, is kept),
+    (a weight at `prune`, to the solver's tolerance TOL, is kept; the authors'
+    `weights > 0.01` drops it, a case no default meets),
     so a pruned nu may miss its program's constraint by about the pruned mass:
     eq. (39) for "tv", and for "ess" eq. (40)'s sum nu_i (i+1) = B and with it
     eq. (37)'s TV target (B = 6, M_max = 20: E[i+1] = 5.93; none at B = 2). Index i
@@ -132,9 +133,10 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
 
 def clip_epsilon(eps_ppo, nu):
     """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], PPO's worst-case penalty per update.
-    Why smaller: a sample of age i was drawn i updates ago, so the policy has already
-    moved up to i clips away from it; the penalty of Theorem 1 counts that distance, and
-    dividing eps by the mean age + 1 keeps the total at PPO's eps_PPO."""
+    Why smaller: a sample of age i was drawn i updates ago, so by the end of this update
+    the policy is up to i + 1 steps of eps_GePPO / 2 in TV from the policy that drew it
+    (eq. (29)); dividing eps by the mean age + 1 keeps Theorem 1's penalty at PPO's
+    eps_PPO / 2 (eqs. (28) and (30))."""
     if not 0 < eps_ppo < math.inf:
         raise ValueError(f"eps_ppo must be positive and finite (PPO's clip, paper: 0.2), got {eps_ppo!r}")
     return eps_ppo / _mean_age(_check_nu(nu))
@@ -148,7 +150,7 @@ def effective_sample_size(nu):
 
 def tv_change_factor(nu, B):
     """Eq. (37) relative to PPO: total-variation change per N = B n samples is
-    B / E_{i~nu}[i+1] times PPO's eps_PPO / 2."""
+    B / E_{i~nu}[i+1] times PPO's eps_PPO / 2 (for a nu whose ESS is at least N)."""
     return _check_B(B) / _mean_age(_check_nu(nu))
 
 
