@@ -2589,13 +2589,14 @@ def test_readme_results_are_the_shipped_logs():
     blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
     kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
     envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
-    five = envs + " --seeds 0-4"                   # the main experiment's first five seeds (more are added)
+    five, ten = envs + " --seeds 0-4", envs + " --seeds 0-9"        # the main experiment's five and ten seeds
     assert kinds("README.md") == {("results/runs", five, "average"), ("results/runs_wide", envs, "average"),
-                                  ("results/runs", five, "headline")}
+                                  ("results/runs", five, "headline"), ("results/runs", ten, "headline")}
     assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 14
     assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend", "headline",
                                                                   "reach", "robust"}
-    assert ("results/runs", envs, "average") in kinds("docs/results.md")        # every seed shipped so far
+    assert {("results/runs", ten, kind)
+            for kind in ("average", "headline", "robust", "reach")} <= kinds("docs/results.md")
     cwd = os.getcwd()
     os.chdir(HERE)                                 # the blocks name their roots relative to the repository
     try:
@@ -2609,12 +2610,13 @@ def test_readme_results_are_the_shipped_logs():
 
 
 def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
-    """results/results.md and results/results_wide.md are, byte for byte, what the
-    `python plot.py ... --table ... --md FILE` commands of README.md and docs/ make of the
-    shipped logs now."""
+    """results/results.md, results/results_ten_seeds.md and results/results_wide.md are, byte
+    for byte, what the `python plot.py ... --table ... --md FILE` commands of README.md and
+    docs/ make of the shipped logs now."""
     commands = [c for page in doc_files()
                 for c in re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
-    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_wide.md"]
+    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
+                                                "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
     for line, md in commands:
         argv = shlex.split(line)
@@ -2812,9 +2814,9 @@ def test_bootstrap_interval_by_enumeration():
 def test_bootstrap_interval_is_too_narrow_at_few_seeds_as_the_readme_says():
     """The README's warning, measured: with equal algorithms (normal per-seed returns, sd
     10 % of the mean) the 95 % percentile interval leaves 0 out in about a third of the
-    comparisons at two seeds a side, a fifth at three and a tenth at five, not 5 %."""
+    comparisons at two seeds a side, a fifth at three, a tenth at five and 7 % to 8 % at ten, not 5 %."""
     rng = np.random.default_rng(0)
-    for k, (low, high) in {2: (0.27, 0.37), 3: (0.16, 0.25), 5: (0.08, 0.14)}.items():
+    for k, (low, high) in {2: (0.27, 0.37), 3: (0.16, 0.25), 5: (0.08, 0.14), 10: (0.045, 0.1)}.items():
         g, b = rng.normal(1000, 100, (2, 1000, k))
         left_out = np.mean([not lo <= 0 <= hi for lo, hi in
                             (plot.bootstrap_improvement(x, y, seed=i) for i, (x, y) in enumerate(zip(g, b)))])
