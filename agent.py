@@ -1,50 +1,19 @@
-"""The trained agent: the policy as a function of the observation, load_policy
-(a saved run's agent, in your own code) and evaluate (the mean-action return).
-NumPy only; Gymnasium is needed only to make an env to evaluate on.
+"""The trained agent: the policy as a function of the observation (policy_act)
+and load_policy (a saved run's agent, in your own code). NumPy only; Gymnasium
+is needed only for a checkpoint of an early version, which lacks the action
+bounds (envs.evaluate gives an agent's mean-action return on an env).
 
     act = agent.load_policy("runs/RUN_DIR")       # or geppo.load_policy, the same function
     obs, reward, terminated, truncated, _ = env.step(act(obs))
 """
 import json
-import math
 import os
 
 import numpy as np
 
 import nets
-from runs import load_checkpoint, upgrade_config, env_failure, time_limit
-
-EVAL_CAP = 1000     # steps of an evaluation episode on an env without a time limit (MuJoCo's own is 1000)
-
-
-def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None, progress=None):
-    """Mean and std of the undiscounted return of act(o) (policy_act's mean action),
-    each episode reset with its own seed so evaluations never touch the training stream,
-    and how many episodes were cut at EVAL_CAP steps (only on an env without a time limit).
-    With a list `frames`, every frame_every-th image of env.render() is appended to it,
-    and progress(len(frames)) called after each (a video's console line).
-    failure(e): the error to raise when the env raises e (default: env_failure's)."""
-    returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
-    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e))
-    for j in range(episodes):
-        o, _ = env.reset(seed=seed + j)
-        total, done, t = 0.0, False, 0
-        while not done and t < cap:
-            if frames is not None and t % frame_every == 0:
-                frames.append(env.render())
-                if progress:
-                    progress(len(frames))
-            try:
-                o, r, term, trunc, _ = env.step(act(o))
-                total, t = total + float(r), t + 1
-            except (MemoryError, FloatingPointError):      # FloatingPointError: a CheckedEnv's, said already
-                raise
-            except Exception as e:
-                raise failure(e) from e
-            done = term or trunc
-        returns.append(total)
-        capped += not done
-    return float(np.mean(returns)), float(np.std(returns)), capped
+from envs import make_env
+from runs import load_checkpoint, upgrade_config
 
 
 def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
@@ -137,7 +106,6 @@ def load_policy(run_dir, ckpt=None):
     if "act_low" in st:
         low, high = st["act_low"], st["act_high"]
     else:
-        from runs import make_env             # an older checkpoint: the bounds from the env
         env = make_env(cfg["env"], cfg.get("env_kwargs"))
         low, high = env.action_space.low, env.action_space.high
         env.close()

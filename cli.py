@@ -1,4 +1,4 @@
-"""The command line of geppo.py: its flags (Table 2's defaults, each with the
+"""The command line of geppo.py, at the top of the imports: its flags (Table 2's defaults, each with the
 paper's symbol and meaning), the settings checks, and the commands that start,
 resume, evaluate and summarise a run. `python geppo.py ...` hands over to
 run (main, with the exit statuses). --help shows what follows this paragraph.
@@ -10,7 +10,7 @@ run (main, with the exit statuses). --help shows what follows this paragraph.
     python geppo.py --report runs/RUN_DIR              # weights, TV against its target, ESS, lr
     python geppo.py --env mymodule:MyEnv-v0 --env-kwargs '{"size": 3}'   # your own env (any 1-D Box action space)
 
-From Python, geppo.train(env="Hopper-v4", total_steps=200_000, seed=0, lr_actor=1e-4)
+From Python, cli.train(env="Hopper-v4", total_steps=200_000, seed=0, lr_actor=1e-4)
 takes the same settings, by the flags' names with underscores, and returns the run
 directory.
 """
@@ -25,10 +25,11 @@ import numpy as np
 
 import geppo
 import weights
-from agent import EVAL_CAP, evaluate, load_policy
+from agent import load_policy
+from envs import EVAL_CAP, CheckedEnv, check_renders, env_failure, evaluate, make_env, time_limit
 from geppo import ALGOS
-from runs import (CheckedEnv, Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, try_lock, make_env,
-                  check_renders, env_failure, report, upgrade_config, time_limit, geppo_command)
+from runs import (Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, try_lock, report, upgrade_config,
+                  geppo_command)
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 
@@ -252,7 +253,7 @@ GEPPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
 
 
 def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparameters):
-    """geppo.train: a new run from Python. The settings are the command line's flags by
+    """A new run from Python. The settings are the command line's flags by
     name (lr_actor=1e-4, hidden_pi=[400, 300], env_kwargs={...}), read as the command
     line reads them, with its defaults and checks: a setting the command line refuses,
     or an env it cannot make, raises a ValueError with the same message. Returns the run

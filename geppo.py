@@ -2,7 +2,7 @@
 (Queeney, Paschalidis and Cassandras, NeurIPS 2021), in plain NumPy.
 
     python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults (cli.py: every flag)
-    run_dir = geppo.train(env="Hopper-v4", total_steps=200_000, seed=0)   # the same from Python
+    run_dir = cli.train(env="Hopper-v4", total_steps=200_000, seed=0)     # the same from Python
     act = geppo.load_policy(run_dir)                   # the trained agent, NumPy only: action = act(obs)
 
 This file is the paper's algorithm alone, in the paper's order: the objective and
@@ -10,8 +10,9 @@ its bounds, then `learn`, the algorithm as one loop (collect, weights, V-trace,
 epochs of minibatch steps, TV step and adaptive learning rate, normalisers), with
 its rollout and update beside it. Equation numbers are those of the paper's
 appendix. Where the authors' code, the paper and common practice differ, the
-comment says which is followed and why. What makes it a program lives elsewhere:
-the run's checkpoint, log, checks and interrupt in runs.py (`Run`, `CheckedEnv`),
+comment says which is followed and why. What makes it a program lives elsewhere,
+and imports this file, never the other way: the env as the loop steps it in
+envs.py (`CheckedEnv`), the run's checkpoint, log and interrupt in runs.py (`Run`),
 the command line in cli.py, the trained agent in agent.py.
 """
 import math
@@ -27,7 +28,6 @@ import numpy as np
 
 import nets
 import vtrace
-from agent import load_policy, policy_act     # noqa: F401 (geppo.load_policy, as the README shows it)
 
 ALGOS = ("geppo", "ppo", "ppo-adapt")
 
@@ -188,7 +188,8 @@ def learn(cfg, run):
         nets.stats_update(S.ret, buf["ret"][-n:])
         S.steps = n
         run.save(S)                                # so a run always has a checkpoint to resume from
-    run.open_log(S, policy_act(net.mu, net.log_std, S.obs, low, high))    # evaluations read S.obs as it is then
+    act = lambda o: np.clip(nets.policy_mean(net.mu, nets.normalize(S.obs, o)), low, high)   # S.obs as it is then
+    run.open_log(S, act)                           # act: the mean action, which the evaluations take
     while run.going(S):                            # stop: the step budget, or a Ctrl-C
         # 1. Collect n new samples with pi_k; the oldest batch leaves the buffer
         for x in buf.values():
@@ -296,14 +297,12 @@ def update(cfg, S, net, buf, check_finite):
             **bound_terms(r, r_k, adv, w, np.repeat(np.arange(S.batches)[::-1], n), nu, eps)}
 
 
-def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparameters):
-    """A new run from Python: the command line's settings by name, with its defaults and
-    checks (cli.train); returns the run directory, e.g.
-    geppo.train(env="Hopper-v4", total_steps=200_000, out="runs/hopper", lr_actor=1e-4)."""
-    import cli
-    return cli.train(env, total_steps, out, seed, **hyperparameters)
+def load_policy(run_dir):
+    """The agent saved in run_dir as act(obs) -> action, NumPy only (agent.load_policy)."""
+    import agent
+    return agent.load_policy(run_dir)
 
 
-if __name__ == "__main__":
-    import cli
-    cli.run()
+if __name__ == "__main__":      # python geppo.py ...: the program is the command line, cli.py, which imports this file
+    import runpy
+    runpy.run_module("cli", run_name="__main__")

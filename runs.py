@@ -1,6 +1,5 @@
-"""The run's plumbing for geppo.py: the checkpoint, the env's saved position, the
-progress.csv log, config.json, the report, and the lock that gives a run
-directory one owner; the env as the loop steps it, checked (CheckedEnv); the
+"""The run's plumbing for geppo.py: the checkpoint, the progress.csv log,
+config.json, the report, and the lock that gives a run directory one owner; the
 run as the loop sees it (Run: restore, save, log, checkpoint, print, going,
 finish; Interrupt for Ctrl-C); and a new run's directory (new_run_dir). What a
 run reads back is checked here, so that a damaged or foreign file stops with a
@@ -8,10 +7,8 @@ message that names it, never a traceback from deep inside NumPy. None of this
 is the algorithm: geppo.py is.
 """
 import csv
-import difflib
 import io
 import json
-import math
 import os
 import signal
 import sys
@@ -24,6 +21,8 @@ except ImportError:
     fcntl = None
 
 import numpy as np
+
+from envs import CheckedEnv, dict_layout, env_failure, env_state_saveable, evaluate, make_env, set_rng_state
 
 
 def write_atomic(path, write, dir_fd=None):
@@ -125,15 +124,6 @@ def load_checkpoint(path, like=None, env_id=None):
     return st
 
 
-def set_rng_state(bit_generator, text, key):
-    """A random stream's state from its JSON in a checkpoint, or an error naming the key."""
-    try:
-        bit_generator.state = json.loads(str(text))
-    except (ValueError, TypeError, KeyError) as e:
-        raise SystemExit(f"error: the checkpoint's '{key}' is not a random state ({type(e).__name__}: {e}); "
-                         "it was damaged: start a new run, or restore a copy")
-
-
 def check_counters(st, path, n, M):
     """The checkpoint's counters must be ones a run can have reached."""
     ok = {"batches": 0 <= st["batches"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
@@ -168,17 +158,6 @@ def check_finite(where, ckpt_path, **quantities):
                                       "no checkpoint was written"))
 
 
-def env_failure(env_id, e, step=None, ckpt_path=None, out=None):
-    """The error for an exception raised by the env (or by an observation or reward of
-    the wrong shape or type), in place of a traceback from inside the env or NumPy:
-    where it happened, and how to go on from the last checkpoint."""
-    where = " in an evaluation episode" if step is None else f" at environment step {step:,}"
-    go_on = (f"the last good checkpoint is {ckpt_path}: fix the env, then continue with python geppo.py --resume {out}"
-             if ckpt_path and os.path.exists(ckpt_path) else "fix the env, then run the command again")
-    return SystemExit(f"error: {env_id} failed{where}: {type(e).__name__}: {e} (env.step must return an observation "
-                      f"of its observation_space's shape and a number as reward); {go_on}")
-
-
 def died_before_checkpoint(out):
     """True when out holds what a run that stopped before its first checkpoint leaves:
     a config.json geppo.py wrote for this directory and never resumed, perhaps a
@@ -196,230 +175,6 @@ def died_before_checkpoint(out):
                 and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
     except (OSError, ValueError):
         return False
-
-
-def make_env(env_id, env_kwargs=None, render_mode=None):
-    """gym.make(env_id, **env_kwargs) with errors that say what to do, and the spaces
-    GePPO here handles: a 1-D Box action space; observations in a 1-D Box, or a Dict
-    of Boxes, flattened by Gymnasium's FlattenObservation (so dm_control tasks work
-    through shimmy). env_id is anything gym.make takes, 'module:EnvId' too: gym.make
-    imports the module, which registers EnvId, so a resumed run finds it again.
-    render_mode "rgb_array" (a video) films through the model's tracking camera where it
-    has one (tracking_camera) and env_kwargs choose no other, so the agent stays in view."""
-    import gymnasium as gym
-    spaces = gym.spaces
-    kwargs = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
-    named = env_id + (f" with {json.dumps(kwargs)}" if kwargs else "")
-    try:
-        env = gym.make(env_id, **kwargs)
-    except (gym.error.UnregisteredEnv, gym.error.DeprecatedEnv) as e:      # the id; its module, if any, was imported
-        module, _, name = env_id.rpartition(":")
-        prefix = f"{module}:" if module else ""          # the module is needed again in a new process
-        home = lambda spec: getattr(spec.entry_point, "__module__", None) or str(spec.entry_point).split(":")[0]
-        ids = [k for k, spec in gym.registry.items()     # a module's own ids: those whose entry point it holds
-               if not module or home(spec).split(".")[0] == module.split(".")[0]]
-        close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)
-        # an id another package registers (shimmy's dm_control/...) needs that package imported in a new process
-        imports = lambda c: prefix or ("" if (top := home(gym.registry[c]).split(".")[0]) in ("gymnasium", "__main__")
-                                       else f"{top}:")
-        hint = (f" Did you mean {', '.join(imports(c) + c for c in close)}?" if close else
-                f" The module {module} was imported, but registers no env of that name: give the id it passes to "
-                "gym.register" if module else f" ({e})")
-        if not module and isinstance(e, gym.error.NamespaceNotFound):
-            hint = namespace_hint(name) or hint
-        raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
-    except Exception as e:  # a missing simulator, a bad install, a keyword the env does not take: say which env and why
-        where = (" (python imports the module from the directory of geppo.py or from PYTHONPATH, "
-                 "e.g. PYTHONPATH=. python geppo.py ...)") if ":" in env_id and isinstance(e, ImportError) else ""
-        raise SystemExit(f"error: could not create '{named}': {type(e).__name__}: {e}{where}")
-    chosen = {"camera_name", "camera_id"} & set(kwargs)
-    camera = tracking_camera(env) if render_mode == "rgb_array" and not chosen else {}
-    if camera:          # Gymnasium's default view is a free camera that stays where the agent started
-        try:
-            tracked = gym.make(env_id, **kwargs, **camera)
-        except Exception:
-            tracked = None          # an env that takes no camera at make time: its own view
-        if tracked is not None:
-            env.close()
-            env = tracked
-    act, obs = env.action_space, env.observation_space
-    if not (isinstance(act, spaces.Box) and len(act.shape) == 1 and act.shape[0] > 0):
-        env.close()
-        raise SystemExit(f"error: '{env_id}' has the action space {act}; GePPO here needs continuous (Box) actions "
-                         "in one vector, a 1-D Box of at least one action (its policy is a Gaussian over that vector)")
-    width = np.asarray(act.high, np.float64) - np.asarray(act.low, np.float64)
-    if not np.all(width >= 1e-6):     # the initial std is half the width: log-probabilities would overflow
-        env.close()
-        raise SystemExit(f"error: '{env_id}' has action bounds of width {width.min():g} (low {act.low}, high "
-                         f"{act.high}); GePPO's Gaussian starts with a std of half the width, and bounds narrower "
-                         "than 1e-6 overflow its log-probabilities: rescale the env's actions, e.g. with "
-                         "gymnasium.wrappers.RescaleAction(env, -1, 1)")
-    image = lambda s: s.dtype == np.uint8 and len(s.shape) >= 2
-    if isinstance(obs, spaces.Dict) and all(isinstance(s, spaces.Box) and not image(s) for s in obs.values()):
-        return gym.wrappers.FlattenObservation(env)
-    if not (isinstance(obs, spaces.Box) and len(obs.shape) == 1):
-        env.close()
-        raise SystemExit(f"error: '{env_id}' has the observation space {obs}; GePPO here needs observations in one "
-                         "vector, a 1-D Box, or a Dict of Boxes, which it flattens: its networks are MLPs, with no "
-                         "convolutions for images, so wrap the env to give a vector first")
-    return env
-
-
-# namespaces of ids that a module of another name registers when imported, and what installs it
-NAMESPACE_MODULES = {"dm_control": ("shimmy", "shimmy[dm-control]")}
-
-
-def namespace_hint(env_id):
-    """For namespace/Name-vN whose namespace gym.make does not know, as nothing imported
-    the module that registers it: that module (NAMESPACE_MODULES', or one named as the
-    namespace), imported here to see, and the id that imports it first, module:env_id,
-    as make_env's hint; what to install when the known module is missing; else None."""
-    import importlib
-    import importlib.util
-    import gymnasium as gym
-    namespace = env_id.split("/")[0]
-    known = NAMESPACE_MODULES.get(namespace)
-    for module in dict.fromkeys(([known[0]] if known else []) + [namespace]):
-        if not module.isidentifier() or importlib.util.find_spec(module) is None:
-            continue
-        try:
-            importlib.import_module(module)
-        except Exception:                  # a module that does not import: not the one
-            continue
-        ids = [k for k in gym.registry if k.startswith(namespace + "/")]
-        close = [env_id] if env_id in ids else difflib.get_close_matches(env_id, ids, n=3, cutoff=0.5)
-        if close:
-            return (f" The module {module} registers the namespace {namespace} when imported, which gym.make does "
-                    f"not do by itself: " + ("give" if close == [env_id] else "did you mean") + " "
-                    + ", ".join(f"{module}:{c}" for c in close) + ("" if close == [env_id] else "?"))
-    if known:
-        return (f" The namespace {namespace} is registered by the module {known[0]} when imported: "
-                f"pip install '{known[1]}', then give {known[0]}:{env_id}")
-    return None
-
-
-def tracking_camera(env):
-    """The gym.make keyword that films env through its MuJoCo model's camera that follows
-    the agent: {"camera_name": "track"} for Gymnasium's locomotion tasks (their models name
-    it so, mode trackcom), else the first camera in a tracking mode; {} for an env with no
-    MuJoCo model or no such camera (its default view is kept)."""
-    model = getattr(env.unwrapped, "model", None)
-    try:
-        import mujoco
-    except ImportError:
-        return {}
-    if not isinstance(model, mujoco.MjModel):
-        return {}
-    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0:
-        return {"camera_name": "track"}
-    tracking = {int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK), int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)}
-    ids = [i for i in range(model.ncam) if int(model.cam_mode[i]) in tracking]
-    if not ids:
-        return {}
-    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, ids[0])
-    return {"camera_name": name} if name else {"camera_id": ids[0]}
-
-
-def check_renders(env, env_id, command):
-    """Stop, saying what to set, unless env.render() gives an image; MuJoCo without a
-    display has no OpenGL context unless MUJOCO_GL names a headless one."""
-    import gc
-    env.reset(seed=0)
-    hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
-    try:          # a renderer that failed half-made fails again in its __del__: its own error is said below
-        frame = env.render()
-    except Exception as e:
-        frame = f"{type(e).__name__}: {e}"
-    finally:
-        gc.collect()
-        sys.unraisablehook = hook
-    if not isinstance(frame, np.ndarray):
-        gl, frame = os.environ.get("MUJOCO_GL"), f"render() gave {frame!r}" if not isinstance(frame, str) else frame
-        other = {"egl": "osmesa", "osmesa": "egl"}.get(gl, "egl or osmesa")
-        advice = ("install what it names" if "not installed" in frame else
-                  "its render() must return an RGB image in render_mode 'rgb_array'"
-                  if "mujoco" not in type(env.unwrapped).__module__ and "GL" not in frame else
-                  f"MUJOCO_GL={gl} does not work here, try {other}; when neither works, no OpenGL renderer "
-                  "is installed (e.g. libegl1 or libosmesa6)" if gl else
-                  f"without a display set MUJOCO_GL=egl (or osmesa): MUJOCO_GL=egl {command}")
-        raise SystemExit(f"error: could not render {env_id} ({frame}); {advice}")
-
-
-def dict_layout(env):
-    """For an env that make_env flattened, what policy_act needs to flatten its Dict
-    observations without Gymnasium: the keys in order and each entry's dtype; else {}."""
-    import gymnasium as gym
-    if not isinstance(env, gym.wrappers.FlattenObservation):
-        return {}
-    entries = env.env.observation_space.spaces
-    return {"dict_keys": np.array(list(entries)), "dict_dtypes": np.array([str(s.dtype) for s in entries.values()]),
-            "dict_sizes": np.array([int(np.prod(s.shape)) for s in entries.values()])}
-
-
-def env_state_saveable(env):
-    """Whether get_env_state saves all of the env's position, so that a resume is
-    exact: Gymnasium's own MuJoCo envs (the simulator's state) and classic-control envs
-    (their `state`), under gym.make's own wrappers only. Any other env (Box2D's worlds,
-    a custom env) or wrapper may keep its position where these do not look, so it is
-    not saved and a resume starts a fresh episode."""
-    import gymnasium as gym
-    known = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker,
-             gym.wrappers.FlattenObservation)        # TimeLimit's counter is saved; the others hold no position
-    while isinstance(env, gym.Wrapper):
-        if type(env) not in known:                   # a wrapper of its own may keep state (a random stream, ...)
-            return False
-        env = env.env
-    return type(env).__module__.startswith(("gymnasium.envs.mujoco.", "gymnasium.envs.classic_control."))
-
-
-def time_limit(env):
-    """The TimeLimit wrapper of a gym.make env (checked or not), or None."""
-    import gymnasium as gym
-    env = env.env if isinstance(env, CheckedEnv) else env
-    while isinstance(env, gym.Wrapper) and not isinstance(env, gym.wrappers.TimeLimit):
-        env = env.env
-    return env if isinstance(env, gym.wrappers.TimeLimit) else None
-
-
-def get_env_state(env):
-    """What an env needs to continue exactly where it is: the simulator state
-    (MuJoCo's integration state, or a classic-control `state`), the time-limit
-    counter and the env's random stream.
-
-    MuJoCo's integration state is all the next mj_step reads, but the envs'
-    rewards also read body positions left by the last step (Ant's and
-    Reacher's xpos, Humanoid's xipos), so those are saved too. Nothing ({}) for an
-    env whose position cannot be saved (env_state_saveable)."""
-    if not env_state_saveable(env):
-        return {}
-    import mujoco
-    u, limit = env.unwrapped, time_limit(env)
-    if hasattr(u, "data"):
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        sim = np.empty(mujoco.mj_stateSize(u.model, spec))
-        mujoco.mj_getState(u.model, u.data, sim, spec)
-        sim = np.concatenate([sim, u.data.xpos.ravel(), u.data.xipos.ravel()])
-    else:
-        sim = np.array(u.state, dtype=np.float64)
-    return {"sim": sim, "elapsed": limit._elapsed_steps if limit else 0,
-            "np_random": json.dumps(u.np_random.bit_generator.state)}
-
-
-def set_env_state(env, st):
-    """get_env_state's mirror."""
-    import mujoco
-    u, limit = env.unwrapped, time_limit(env)
-    if hasattr(u, "data"):
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        size, nx = mujoco.mj_stateSize(u.model, spec), u.data.xpos.size
-        mujoco.mj_setState(u.model, u.data, st["sim"][:size], spec)
-        u.data.xpos.flat[:] = st["sim"][size:size + nx]
-        u.data.xipos.flat[:] = st["sim"][size + nx:]
-    else:
-        u.state = st["sim"].copy()
-    if limit:
-        limit._elapsed_steps = int(st["elapsed"])
-    set_rng_state(u.np_random.bit_generator, st["np_random"], "env_np_random")
 
 
 COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
@@ -756,103 +511,6 @@ def check_memory(parser, cfg, obs_dim, act_dim):
 
 
 # ----------------------------------------------------------------------------
-# The env as the training loop steps it, checked
-# ----------------------------------------------------------------------------
-FLOATS = (float, int, np.float64, np.float32)     # rewards checked in the fast path
-
-
-class CheckedEnv:
-    """An env that the training loop steps like any other, with what it returns
-    checked: an observation of the space's shape (a single entry would broadcast
-    into the buffer unseen), a number as reward, finite values (before they reach
-    the normalisers, the update or a checkpoint). The observation is returned as a
-    float64 copy, so that an env returning one array it keeps changing cannot
-    rewrite what the buffer holds. The env's own errors become messages that name
-    the env, the step and the checkpoint to go on from. It counts the run's
-    environment steps (`steps`; a resume sets it) and sums the seconds spent inside
-    the env (`seconds`, the log's t_env). Everything else is the env's own."""
-
-    def __init__(self, env, env_id, ckpt_path=None, out=None, evaluation=False):
-        self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
-        self.shape = env.observation_space.shape
-        self.ones = np.ones(self.shape)
-        self.steps, self.seconds, self.evaluation = 0, 0.0, evaluation     # evaluation: no step numbers
-        self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
-
-    def __getattr__(self, name):
-        return getattr(self.env, name)
-
-    def reset(self, **kwargs):
-        step = max(self.steps, 1)
-        o, info = self.call(self.env.reset, step, **kwargs)
-        after = "observation of the reset after it" if self.steps else "observation of the first reset, before"
-        return self.checked(o, "observation of a reset", after, step), info
-
-    def step(self, action):
-        t = time.perf_counter()
-        o, rew, term, trunc, info = self.call(self.env.step, self.steps + 1, action)
-        self.seconds += time.perf_counter() - t
-        self.steps += 1
-        try:
-            number = type(rew) in FLOATS or np.ndim(rew) == 0 and isinstance(np.asarray(rew).item(), (int, float))
-            finite = number and math.isfinite(rew)
-        except (TypeError, ValueError, OverflowError):        # ragged, or an int past the float range
-            number = finite = False
-        if not number:
-            raise self.failure(TypeError(f"a reward of type {type(rew).__name__} and shape {np.shape(rew)}"))
-        if not finite:
-            self.nonfinite("reward", self.steps, rew)
-        return self.checked(o, "observation", "observation", self.steps), rew, term, trunc, info
-
-    def call(self, f, step, *args, **kwargs):
-        try:
-            return f(*args, **kwargs)
-        except MemoryError:
-            raise
-        except Exception as e:           # the env's own error, or the wrong number of values returned
-            raise self.failure(e, step) from e
-        except SystemExit as e:          # sys.exit in the env would end the run without a word
-            raise self.failure(RuntimeError(f"the env called sys.exit({e.code!r})"), step) from e
-
-    def failure(self, e, step=None):
-        step = None if self.evaluation else self.steps if step is None else step
-        return env_failure(self.env_id, e, step, self.ckpt_path, self.out)
-
-    def checked(self, o, what, finite_what, step):
-        try:
-            x = np.asarray(o)
-            if x.shape != self.shape:
-                raise ValueError(f"an {what} of shape {x.shape}, where its observation_space has {self.shape}")
-            if x.dtype.kind not in "biuf":       # complex, strings, objects: no silent cast
-                raise TypeError(f"an {what} of dtype {x.dtype}, where its observation_space has real numbers")
-            o = np.array(x, dtype=np.float64)    # a copy; exact for float32 and integer observations
-        except (TypeError, ValueError, OverflowError) as e:    # a ragged list among them
-            raise self.failure(e, step) from e
-        # the sum is finite only if every entry is (a NaN or inf carries through), and is quick;
-        # one that overflowed from finite entries is told apart by the entries themselves
-        if not math.isfinite(o.dot(self.ones)) and not np.isfinite(o).all():
-            self.nonfinite(finite_what, step, o)
-        return o
-
-    def nonfinite(self, what, step, x):
-        if self.evaluation:
-            raise FloatingPointError(f"{self.env_id} returned a non-finite {what} in an evaluation episode: {x}; "
-                                     "its return would be meaningless (check the env)" +
-                                     (f"; the last good checkpoint is {self.ckpt_path}" if self.ckpt_path else ""))
-        saved = bool(self.ckpt_path) and os.path.exists(self.ckpt_path)
-        raise FloatingPointError(
-            f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; GePPO cannot learn "
-            "from it (check the env) " + (f"and the last good checkpoint is {self.ckpt_path}" if saved else
-                                          "and no checkpoint was written"))
-
-    def get_state(self):
-        return get_env_state(self.env) if self.saveable else {}
-
-    def set_state(self, st):
-        set_env_state(self.env, st)
-
-
-# ----------------------------------------------------------------------------
 # The run: checkpoint, log, evaluations, checks and the interrupt, for the loop
 # ----------------------------------------------------------------------------
 class Interrupt:
@@ -1043,7 +701,6 @@ class Run:
     def log(self, row):
         """One row of progress.csv: row, the evaluation when a multiple of eval_every was
         crossed, and the timings."""
-        from agent import evaluate
         cfg, steps, n = self.cfg, row["steps"], self.cfg.n
         t_update = time.time() - self.t_iter - self.t_rollout
         due = cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every

@@ -29,6 +29,7 @@ import scipy.optimize
 
 import agent
 import cli
+import envs
 import geppo
 import nets
 import plot
@@ -1116,7 +1117,7 @@ def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_t
               "--episodes", "2", "--dtype", "float64")
     cfg, log = json.load(open(os.path.join(out, "config.json"))), read_log(out)
     by_step = {int(c["in"]["state"]["steps"]): c["in"]["state"] for c in saved}
-    env = runs.make_env(cfg["env"], {})
+    env = envs.make_env(cfg["env"], {})
     low, high, dims = env.action_space.low, env.action_space.high, [env.observation_space.shape[0], 64, 64, 3]
     evaluated = [row for row in log if row["eval_return"]]
     assert [int(row["steps"]) for row in evaluated] == [512, 1024, 1536]
@@ -1125,7 +1126,7 @@ def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_t
         st = by_step[int(row["steps"])]
         *p, log_std = nets.views(st["theta"], nets.policy_shapes(dims))
         act = agent.policy_act(p, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high)
-        returns.append(agent.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
+        returns.append(envs.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
         assert float(row["eval_return"]) == pytest.approx(returns[-1], rel=1e-5)
     assert len(set(returns)) == 3
 
@@ -1236,7 +1237,7 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
     whose command makes it again."""
     monkeypatch.chdir(tmp_path)
     cmd = run(tmp_path, "cmd", "--total-steps", "768", "--lr-actor", "1e-4", "--hidden-pi", "32", "16")
-    out = geppo.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
+    out = cli.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
                       epochs=2, lr_actor=1e-4, hidden_pi=(32, 16))
     assert out == str(tmp_path / "py") and read_log(out) == read_log(cmd) and len(read_log(out)) == 2
     a, b = load(cmd), load(out)
@@ -1248,13 +1249,13 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
     remade = vars(cli.configure(p, args))
     assert len(c.keys() & remade.keys()) > 25 and all(remade[k] == c[k] for k in c.keys() & remade.keys() - {"out"})
     with pytest.raises(ValueError, match="--gamma must lie in"):
-        geppo.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
+        cli.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
     with pytest.raises(TypeError, match="no setting 'learning_rate'"):
-        geppo.train(env="Hopper-v4", learning_rate=1e-3)
+        cli.train(env="Hopper-v4", learning_rate=1e-3)
     with pytest.raises(ValueError, match="unknown environment 'NoSuchEnv-v0'"):
-        geppo.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
+        cli.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
     with pytest.raises(ValueError, match="not JSON of finite numbers"):
-        geppo.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
+        cli.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
 
 
@@ -1690,7 +1691,7 @@ class Poisoned(gym.Wrapper):
 def test_a_non_finite_env_output_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monkeypatch, at, what):
     """An env that returns NaN or inf once: the run stops naming the env, the step and
     the quantity, before it reaches the normalisers; any checkpoint left is finite."""
-    real, envs = runs.make_env, []
+    real, envs = envs.make_env, []
     monkeypatch.setattr(runs, "make_env", lambda *a, **kw: envs.append(Poisoned(real(*a, **kw), at, what)) or envs[-1])
     out = str(tmp_path / "p")
     with pytest.raises(FloatingPointError) as e:
@@ -2108,11 +2109,11 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
         capsys.readouterr().out
     assert load(out)["steps"] == 1536
     with pytest.raises(SystemExit, match="in an evaluation episode: RuntimeError: the simulation diverged"):
-        agent.evaluate(runs.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
-    inner = runs.make_env(count_env, {"fail_at": 5}).unwrapped
+        envs.evaluate(envs.make_env(count_env, {"fail_at": 5}), lambda o: np.zeros(2), 1, 0)
+    inner = envs.make_env(count_env, {"fail_at": 5}).unwrapped
     inner.spec = None                                     # an env made without gym.make: named by its own class
     with pytest.raises(SystemExit, match="^error: CountEnv failed in an evaluation episode"):
-        agent.evaluate(gym.wrappers.TimeLimit(inner, 10), lambda o: np.zeros(2), 1, 0)
+        envs.evaluate(gym.wrappers.TimeLimit(inner, 10), lambda o: np.zeros(2), 1, 0)
     with pytest.raises(SystemExit) as e:                 # an evaluation in training: the run's checkpoint to go on from
         cli.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
                             "--total-steps", "1536", "--checkpoint-every", "256", "--out", str(tmp_path / "ev")])
@@ -2144,7 +2145,7 @@ def test_a_namespaced_id_whose_module_is_not_imported_names_the_id_that_imports_
     if importlib.util.find_spec("shimmy") is None:
         with pytest.raises(SystemExit, match=re.escape(f"registered by the module shimmy when imported: pip install "
                                                        f"'shimmy[dm-control]', then give shimmy:{env_id}")):
-            runs.make_env(env_id)
+            envs.make_env(env_id)
     for module, namespaced in (("shimmy", env_id), ("myspace", "myspace/Thing-v0")):
         (tmp_path / f"{module}.py").write_text(ENV_MODULE.replace("ENV_ID", namespaced))
         importlib.invalidate_caches()
@@ -2157,19 +2158,19 @@ def test_a_namespaced_id_whose_module_is_not_imported_names_the_id_that_imports_
             with pytest.raises(SystemExit, match=re.escape(f"The module {module} registers the namespace "
                                                            f"{namespaced.split('/')[0]} when imported, which gym.make "
                                                            f"does not do by itself: give {module}:{namespaced}")):
-                runs.make_env(namespaced)
+                envs.make_env(namespaced)
             typo = namespaced.replace("-v0", "x-v0")
             fresh()
             with pytest.raises(SystemExit, match=re.escape(f"did you mean {module}:{namespaced}?")):
-                runs.make_env(typo)
+                envs.make_env(typo)
             with pytest.raises(SystemExit, match=re.escape(f"Did you mean {module}:{namespaced}?")):
-                runs.make_env(typo)                        # the module imported now: the id still names it
+                envs.make_env(typo)                        # the module imported now: the id still names it
             fresh()
-            assert runs.make_env(f"{module}:{namespaced}").observation_space.shape == (3,)     # the id it gave
+            assert envs.make_env(f"{module}:{namespaced}").observation_space.shape == (3,)     # the id it gave
         finally:
             fresh()
     with pytest.raises(SystemExit, match=re.escape("(Namespace nowhere not found.")):           # Gymnasium's own
-        runs.make_env("nowhere/Thing-v0")
+        envs.make_env("nowhere/Thing-v0")
 
 
 def test_own_env_by_module_env_id_with_env_kwargs(tmp_path, count_env, capsys):
@@ -2389,35 +2390,35 @@ def test_a_video_films_through_the_models_tracking_camera():
     each of Gymnasium's locomotion tasks), unless the env has none or env_kwargs choose
     one. Training makes the env as before. No OpenGL context is needed to see it."""
     import mujoco
-    env = runs.make_env("HalfCheetah-v4", render_mode="rgb_array")
+    env = envs.make_env("HalfCheetah-v4", render_mode="rgb_array")
     u = env.unwrapped
     assert u.camera_name == "track" and u.mujoco_renderer.camera_id == \
         mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0
-    assert runs.tracking_camera(env) == {"camera_name": "track"}
+    assert envs.tracking_camera(env) == {"camera_name": "track"}
     for env_id in ("Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5", "Humanoid-v5"):
-        assert runs.make_env(env_id, render_mode="rgb_array").unwrapped.camera_name == "track", env_id
-    assert runs.make_env("HalfCheetah-v4").unwrapped.camera_name is None                # training: no camera asked
-    assert runs.make_env("HalfCheetah-v4", {"camera_id": -1}, render_mode="rgb_array").unwrapped.camera_id == -1
-    pendulum = runs.make_env("InvertedPendulum-v4", render_mode="rgb_array")             # its model has no camera
-    assert runs.tracking_camera(pendulum) == {} and pendulum.unwrapped.camera_name is None
-    assert runs.tracking_camera(runs.make_env("Pendulum-v1")) == {}                     # no MuJoCo model at all
+        assert envs.make_env(env_id, render_mode="rgb_array").unwrapped.camera_name == "track", env_id
+    assert envs.make_env("HalfCheetah-v4").unwrapped.camera_name is None                # training: no camera asked
+    assert envs.make_env("HalfCheetah-v4", {"camera_id": -1}, render_mode="rgb_array").unwrapped.camera_id == -1
+    pendulum = envs.make_env("InvertedPendulum-v4", render_mode="rgb_array")             # its model has no camera
+    assert envs.tracking_camera(pendulum) == {} and pendulum.unwrapped.camera_name is None
+    assert envs.tracking_camera(envs.make_env("Pendulum-v1")) == {}                     # no MuJoCo model at all
 
 
 def test_a_renderer_that_needs_a_package_says_install_it():
     """Classic control draws with pygame: without it, the advice is to install it, not MUJOCO_GL."""
     if importlib.util.find_spec("pygame"):
         pytest.skip("pygame is installed here, so Pendulum renders")
-    env = runs.make_env("Pendulum-v1", render_mode="rgb_array")
+    env = envs.make_env("Pendulum-v1", render_mode="rgb_array")
     with pytest.raises(SystemExit, match="could not render Pendulum-v1 .*pygame.*; install what it names$"):
-        runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
+        envs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
 
 
 @pytest.mark.filterwarnings("ignore:.*without specifying any render mode")
 def test_a_render_that_gives_no_image_is_named():
-    env = runs.make_env("Pendulum-v1")                  # no render_mode: render() gives None
+    env = envs.make_env("Pendulum-v1")                  # no render_mode: render() gives None
     with pytest.raises(SystemExit, match=r"could not render Pendulum-v1 \(render\(\) gave None\); its render\(\) must "
                                          r"return an RGB image in render_mode 'rgb_array'"):
-        runs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
+        envs.check_renders(env, "Pendulum-v1", "python geppo.py ...")
 
 
 def test_video_of_a_mujoco_agent(tmp_path):
@@ -3604,8 +3605,8 @@ def test_a_stateful_wrapper_makes_a_resume_inexact(tmp_path, hostile, capsys):
     """Saveability is judged on the whole wrapper chain: a classic-control env inside a
     wrapper with its own random stream cannot be resumed bit for bit, and says so."""
     import gymnasium as gym
-    assert runs.env_state_saveable(gym.make("Pendulum-v1"))
-    assert not runs.env_state_saveable(runs.make_env(hostile[1]))
+    assert envs.env_state_saveable(gym.make("Pendulum-v1"))
+    assert not envs.env_state_saveable(envs.make_env(hostile[1]))
     out = str(tmp_path / "noisy")
     cli.main(["--env", hostile[1], *HOSTILE_RUN, "--total-steps", "768", "--out", out])
     cfg = json.load(open(os.path.join(out, "config.json")))
@@ -4032,7 +4033,7 @@ def test_a_renderer_that_fails_half_made_says_its_error_alone(monkeypatch):
     ignored = []                                              # what Python would print as "Exception ignored in"
     monkeypatch.setattr(sys, "unraisablehook", ignored.append)
     with pytest.raises(SystemExit, match="could not render Unrendered .*RuntimeError: no OpenGL context"):
-        runs.check_renders(Unrendered(), "Unrendered", "python geppo.py ...")
+        envs.check_renders(Unrendered(), "Unrendered", "python geppo.py ...")
     import gc
     gc.collect()
     assert ignored == [] and sys.unraisablehook == ignored.append
@@ -4061,7 +4062,7 @@ def test_an_env_returning_what_cannot_be_a_number_is_named(tmp_path, kwargs, mes
         def step(self, action):
             o = [1.0, [2, 3]] if kwargs.get("ragged") else np.array([1j, 0]) if kwargs.get("complex") else np.zeros(2)
             return o, 10**400 if kwargs.get("huge_reward") else 0.0, False, False, {}
-    env = runs.CheckedEnv(Odd(), "Odd-v0")
+    env = envs.CheckedEnv(Odd(), "Odd-v0")
     env.reset(seed=0)
     with pytest.raises(SystemExit, match=re.escape(message)):
         env.step(np.zeros(1))
