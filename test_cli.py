@@ -1,0 +1,292 @@
+"""cli.py: the flags and their checks, the per-env defaults, cli.train from
+Python, --evaluate and --video, and the messages for what a run cannot do."""
+import json
+import math
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import cli
+import nets
+import plot
+import runs
+import weights
+
+from conftest import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
+
+
+def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
+    """cli.train takes the flags by name, with their defaults and checks, and makes the
+    run the command line makes: the same progress.csv and checkpoint, a config.json
+    whose command makes it again."""
+    monkeypatch.chdir(tmp_path)
+    cmd = run(tmp_path, "cmd", "--total-steps", "768", "--lr-actor", "1e-4", "--hidden-pi", "32", "16")
+    out = cli.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
+                      epochs=2, lr_actor=1e-4, hidden_pi=(32, 16))
+    assert out == str(tmp_path / "py") and read_log(out) == read_log(cmd) and len(read_log(out)) == 2
+    a, b = load(cmd), load(out)
+    assert all(np.array_equal(a[k], b[k]) for k in a if k != "wall")
+    c = json.load(open(os.path.join(out, "config.json")))
+    again = shlex.split(c["command"])
+    assert again[:2] == ["python", os.path.relpath(os.path.join(HERE, "geppo.py"))]
+    p, args = cli.parse_args(again[2:])
+    remade = vars(cli.configure(p, args))
+    assert len(c.keys() & remade.keys()) > 25 and all(remade[k] == c[k] for k in c.keys() & remade.keys() - {"out"})
+    with pytest.raises(ValueError, match="--gamma must lie in"):
+        cli.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
+    with pytest.raises(TypeError, match="no setting 'learning_rate'"):
+        cli.train(env="Hopper-v4", learning_rate=1e-3)
+    with pytest.raises(ValueError, match="unknown environment 'NoSuchEnv-v0'"):
+        cli.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
+    with pytest.raises(ValueError, match="not JSON of finite numbers"):
+        cli.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
+    assert not os.path.exists(tmp_path / "bad")
+
+
+def test_table2_defaults_for_ant_and_humanoid_unless_set():
+    p, args = cli.parse_args(["--env", "Ant-v4"])
+    cfg = cli.configure(p, args)
+    assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.adaptive_lr) == (1e-4, 0.5, 1024, 4, True)
+    p, args = cli.parse_args(["--env", "Humanoid-v5"])
+    cfg = cli.configure(p, args)
+    assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.adaptive_lr) == (3e-5, 0.5, 1024, 4, True)
+    p, args = cli.parse_args(["--env", "Humanoid-v4", "--lr-actor", "3e-4", "--algo", "ppo"])
+    cfg = cli.configure(p, args)
+    assert (cfg.lr_actor, cfg.std_mult, cfg.n, cfg.M, cfg.eps, cfg.adaptive_lr) == (3e-4, 0.5, 2048, 1, 0.2, False)
+    p, args = cli.parse_args(["--algo", "ppo-adapt", "--B", "3"])
+    assert cli.configure(p, args).n == 3072            # PPO's N = B n, as the authors size it
+
+
+def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
+    """--evaluate against a by-hand rollout of the saved agent: the mean action of
+    the saved theta on observations normalised with the saved statistics, clipped
+    to the action space, episodes reset with seeds 10^9 + j."""
+    import gymnasium as gym
+    out = run(tmp_path, "ev", "--total-steps", "768")
+    cli.main(["--evaluate", out, "--episodes", "2"])
+    printed = capsys.readouterr().out
+    c, env = load(out), gym.make("Hopper-v4")
+    W1, b1, W2, b2, W3, b3 = nets.views(c["theta"][:-3].astype(np.float64), nets.layer_shapes([11, 64, 64, 3]))
+    returns = []
+    for j in range(2):
+        o, _ = env.reset(seed=10**9 + j)
+        total, done = 0.0, False
+        while not done:
+            s = np.clip((o - c["obs_mean"]) / np.sqrt(c["obs_var"] + 1e-8), -10, 10)
+            mu = np.tanh(np.tanh(s @ W1 + b1) @ W2 + b2) @ W3 + b3
+            o, r, term, trunc, _ = env.step(np.clip(mu, -1, 1))
+            total, done = total + r, term or trunc
+        returns.append(total)
+    assert f"return {np.mean(returns):.1f} +- {np.std(returns):.1f} over 2 episodes (mean action)" in printed
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "HalfCheeta-v4"], "HalfCheetah-v4"),
+    (["--env", "CartPole-v1"], "continuous (Box)"),
+    (["--n", "0"], "--n must be positive"),
+    (["--gamma", "1.5"], "--gamma must lie in (0, 1]"),
+    (["--lam", "0"], "--lam must lie in (0, 1]"),
+    (["--eps", "-0.1"], "--eps must be positive"),
+    (["--lr-actor", "0"], "--lr-actor must be positive"),
+    (["--n", "16"], "fewer samples than --minibatches"),
+    (["--B", "3", "--M-max", "4"], "Theorem 5 needs M_max >= 2B-1 = 5 for B=3; raise M_max"),
+    (["--B", "51"], "--B must be at most 50 with --weights optimal-ess"),
+    (["--se", "3"], "unrecognized arguments: --se"),         # no abbreviations: sweep.py must see the flags it sets
+    (["--evaluate", ""], "--evaluate got an empty directory name"), (["--resume", ""], "--resume got an empty"),
+    (["--total-steps", "1000"], "--total-steps 1000 must cover the warm-up batch and one update: at least 2 * n"),
+    (["--hidden", "64", "0"], "--hidden-pi sizes must be positive"),
+    (["--hidden-v", "0"], "--hidden-v sizes must be positive"),
+    (["--hidden", "64", "--hidden-pi", "400", "300"], "--hidden sets both networks"),
+    (["--algo", "ppo", "--weights", "uniform-2b-1"], "--weights chooses GePPO's weights"),
+    *[([flag, bad], f"{flag} must be positive and finite, got {bad}")
+      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar", "--std-mult") for bad in ("nan", "inf")],
+    (["--alpha", "nan"], "--alpha must be >= 0 and finite"), (["--alpha", "inf"], "--alpha must be >= 0 and finite"),
+    (["--max-grad-norm", "nan"], "--max-grad-norm must be positive (inf: no clip), got nan"),
+    (["--beta", "nan"], "--beta must be in [0, 1]"), (["--prune", "nan"], "--prune must be in [0, 1)"),
+    (["--gamma", "nan"], "--gamma must lie in (0, 1]"), (["--seed", "-5"], "--seed must be an integer >= 0"),
+    (["--M-max", "1000"], "--M-max must be at most 100"),
+    (["--n", "1000000000", "--total-steps", "2000000000"], "GiB and this machine has"),
+    (["--env", "Pendulum-v1", "--env-kwargs", '{"g": "x"}'], "Pendulum-v1 fails on its first step: TypeError"),
+])
+def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv + ["--out", str(tmp_path / "bad")])
+    text = str(e.value.code) + capsys.readouterr().err
+    assert message in text
+    assert not os.path.exists(tmp_path / "bad")              # nothing written for a run that cannot start
+
+
+def test_misused_run_directories_are_clear_errors(tmp_path, capsys, monkeypatch):
+    out = run(tmp_path, "m", "--total-steps", "768")
+    cases = [(SMOKE + ["--out", out], "holds a run already"),                    # never overwrite a run
+             (["--resume", out, "--eval-every", "100"], "takes --total-steps, not --eval-every"),
+             (["--resume", out, "--total-steps", "256"], "below the 768 steps"),
+             (["--evaluate", out, "--episodes", "0"], "--episodes must be positive"),
+             (SMOKE + ["--out", ""], "--out got an empty directory name"),
+             (["--resume", out, "--epochs", "10"], "takes --total-steps, not --epochs"),      # 10: the default
+             (["--evaluate", out, "--seed", "0"], "takes --episodes --video, not --seed"),     # 0: the default
+             (["--resume", out, "--total-steps", "900"], "--total-steps 900 leaves no room for another batch of "
+                                                          "n = 256 after the 768 steps this run has taken; give at "
+                                                          "least 1,024")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+        assert message in capsys.readouterr().err, argv
+    open(os.path.join(out, "config.json"), "w").write("{not json")
+    with pytest.raises(SystemExit):
+        cli.main(["--report", out])
+    assert "config.json is unreadable" in capsys.readouterr().err
+    monkeypatch.setattr(weights, "optimal_weights", lambda *a: (_ for _ in ()).throw(RuntimeError("SLSQP failed")))
+    with pytest.raises(SystemExit):
+        cli.main(["--out", str(tmp_path / "w")])
+    assert "SLSQP failed" in capsys.readouterr().err and not os.path.exists(tmp_path / "w")
+
+
+def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatch):
+    """--evaluate --video writes the mean-action episodes as a GIF, at most 30 frames
+    per simulated second, shows its progress while it renders, and says how many frames
+    the GIF holds: the writer merges a frame identical to the one before into it (an
+    agent out of the picture leaves only the floor), so it counts them in the file.
+    A renderer that fails says what to set."""
+    iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20, "fps": 125}', "--total-steps", "768")
+    gif = str(tmp_path / "agent.gif")
+    monkeypatch.setattr(cli, "PROGRESS_SECONDS", 0)        # a progress line at every frame
+    capsys.readouterr()
+    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    printed = capsys.readouterr().out
+    assert f"wrote {gif}: 8 frames, 25 a second, 0.3 s\n" in printed     # every 5th of 2 x 20 steps at 125 fps
+    for count in (1, 8):                                    # CountEnv has no TimeLimit: at most EVAL_CAP steps each
+        assert f"rendering: {count} of at most 400 frames" in printed
+    assert iio.imread(gif, index=None).shape == (8, 16, 16, 3)
+    assert iio.immeta(gif)["duration"] == 40
+    cfg_path = os.path.join(out, "config.json")
+    cfg = json.load(open(cfg_path))
+    cfg["env_kwargs"]["still"] = True                       # every frame the same picture
+    json.dump(cfg, open(cfg_path, "w"))
+    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    held = iio.improps(gif, index=...).shape[0]
+    assert held == 1 and f"wrote {gif}: {held} frames, 25 a second, 0.3 s (of the 8 rendered, 7 were identical to " \
+        "the one before, which is shown for longer instead)" in capsys.readouterr().out
+    cfg["env_kwargs"]["render_error"] = "no OpenGL context"
+    json.dump(cfg, open(cfg_path, "w"))
+    cases = [(None, ["--evaluate", out, "--video", gif], "without a display set MUJOCO_GL=egl"),
+             ("osmesa", ["--evaluate", out, "--video", gif], "MUJOCO_GL=osmesa does not work here, try egl"),
+             (None, ["--evaluate", out, "--video", str(tmp_path / "no" / "a.gif")], f"no directory {tmp_path / 'no'}"),
+             (None, ["--evaluate", out, "--video", str(tmp_path / "agent.mp4")], "ending in .gif"),
+             (None, SMOKE + ["--video", gif], "give it with --evaluate")]
+    for gl, argv, message in cases:
+        monkeypatch.delenv("MUJOCO_GL", raising=False)
+        if gl:
+            monkeypatch.setenv("MUJOCO_GL", gl)
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert message in str(e.value.code) + capsys.readouterr().err, argv
+
+
+def test_video_of_a_mujoco_agent(tmp_path):
+    """The same with MuJoCo's renderer (MUJOCO_GL=egl unless set), in a new process, as
+    MuJoCo picks its OpenGL backend when first imported; skipped, saying why, where
+    MuJoCo itself cannot render."""
+    iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    env = {"MUJOCO_GL": "egl", **os.environ}
+    probe = ("import gymnasium as gym\ntry:\n    e = gym.make('Hopper-v4', render_mode='rgb_array')\n"
+             "    e.reset(seed=0)\n    e.render()\nexcept Exception as x:\n    print(type(x).__name__, x)\n    raise SystemExit(1)")
+    probe = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    if probe.returncode:
+        pytest.skip(f"MuJoCo cannot render here with MUJOCO_GL={env['MUJOCO_GL']}: {probe.stdout.strip()}")
+    out = run(tmp_path, "hop", "--total-steps", "768", "--env-kwargs", '{"width": 64, "height": 64}')   # small, quick
+    gif = str(tmp_path / "hopper.gif")
+    proc = subprocess.run([sys.executable, "geppo.py", "--evaluate", out, "--episodes", "1", "--video", gif],
+                          cwd=HERE, capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    frames = iio.imread(gif, index=None)
+    assert frames.ndim == 4 and frames.shape[1:] == (64, 64, 3) and len(frames) >= 2
+    assert f"wrote {gif}: {len(frames)} frames, 25 a second" in proc.stdout              # Hopper renders 125 a second
+    assert "filmed by the model's camera 'track', which follows the agent" in proc.stdout
+
+
+def test_settings_that_cannot_be_written_or_trained_are_refused(tmp_path, hostile, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"g": 1e400}', "--out", str(tmp_path / "inf")])
+    assert "not JSON of finite numbers" in capsys.readouterr().err and not os.path.exists(tmp_path / "inf")
+    with pytest.raises(ValueError, match="Out of range float values are not JSON compliant"):
+        runs.write_config(str(tmp_path), {"g": math.inf})
+    for kwargs, message in (({"actions": 0}, "a 1-D Box of at least one action"),
+                            ({"width": 0.0}, "action bounds of width 0"), ({"width": 1e-30}, "width 1e-30")):
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            cli.main(["--env", hostile[0], "--env-kwargs", json.dumps(kwargs), "--out", str(tmp_path / "bad")])
+    assert not os.path.exists(tmp_path / "bad")
+    assert cli.parse_args(["--total-steps", "1e6"])[1].total_steps == 10**6
+
+
+def test_wrong_advice_is_gone(tmp_path, monkeypatch, hostile):
+    """An unreadable checkpoint is not called corrupt (deleting it would lose a whole
+    run); a run in its warm-up is not called dead; a relative --out given again from
+    another directory is the same directory."""
+    out = run(tmp_path, "w", "--total-steps", "768")
+    real = np.load
+    monkeypatch.setattr(np, "load", lambda *a, **k: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--resume", out, "--total-steps", "1024"])
+    assert "cannot read the checkpoint" in str(e.value.code) and "delete" not in str(e.value.code)
+    monkeypatch.setattr(np, "load", real)
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
+    fd = runs.try_lock(str(warm))                              # a live run, before its first checkpoint
+    try:
+        with pytest.raises(SystemExit):
+            cli.main(["--evaluate", str(warm)])
+    finally:
+        os.close(fd)
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    monkeypatch.chdir(sub)
+    with pytest.raises(SystemExit):                            # dies in its warm-up, config.json alone
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"exit_at": 100}', *HOSTILE_RUN, "--out", "rel"])
+    assert os.listdir(sub / "rel") == ["config.json"]
+    monkeypatch.chdir(tmp_path)
+    cli.main(["--env", hostile[0], *HOSTILE_RUN, "--total-steps", "512", "--out", os.path.join("sub", "rel")])
+    assert runs.died_before_checkpoint(str(sub / "rel")) is False and os.path.exists(sub / "rel" / "checkpoint.npz")
+
+
+def test_wrong_advice_warm_up_message(tmp_path, capsys):
+    out = run(tmp_path, "w", "--total-steps", "768")
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
+    fd = runs.try_lock(str(warm))
+    try:
+        with pytest.raises(SystemExit):
+            cli.main(["--evaluate", str(warm)])
+    finally:
+        os.close(fd)
+    assert "has no checkpoint yet: a geppo.py process is running that run" in capsys.readouterr().err
+
+
+def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path, count_env):
+    pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    out = run(tmp_path, "grow", "--env", count_env, "--env-kwargs", '{"length": 20, "growing": true}',
+              "--total-steps", "768")
+    with pytest.raises(SystemExit, match="render\\(\\) gave frames of 3 sizes"):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", str(tmp_path / "g.gif")])
+    assert not os.path.exists(tmp_path / "g.gif")
+
+
+def test_outputs_that_cannot_be_written_are_refused_with_a_message(tmp_path, capsys):
+    """--video into a directory, plot.py --md where no file can be made: a usage error
+    naming the path, before or instead of a traceback."""
+    out = run(tmp_path, "o", "--total-steps", "768")
+    with pytest.raises(SystemExit):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", str(tmp_path)])
+    assert "is a directory; give a file name ending in .gif" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path), "--table", "--no-plots", "--partial", "--md", "/proc/no/such.md"])
+    assert "cannot write /proc/no/such.md" in capsys.readouterr().err

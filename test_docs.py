@@ -1,0 +1,247 @@
+"""README.md and docs/*.md: the paper map names existing code and tests, every
+path and anchor they name is tracked, and every results block is what plot.py
+makes of the shipped logs."""
+import ast
+import glob
+import os
+import re
+import shlex
+import subprocess
+
+import pytest
+
+import agent
+import envs
+import cli
+import geppo
+import nets
+import plot
+import runs
+import vtrace
+import weights
+
+from conftest import HERE, make_fake_sweep
+
+
+OUTPUT_DIRS = ("runs", ".venv", ".venv-lock")     # made by the README's commands, ignored by git: never repository paths
+
+
+def doc_files():
+    """README.md and every Markdown page under docs/, as paths relative to the repository."""
+    docs = os.path.join(HERE, "docs")
+    return ["README.md"] + sorted(f"docs/{f}" for f in os.listdir(docs) if f.endswith(".md"))
+
+
+def read_doc(name):
+    return open(os.path.join(HERE, name)).read()
+
+
+def test_readme_paper_map_names_existing_code_and_tests():
+    text = read_doc("README.md")
+    table = re.split(r"\n#{1,3} ", text.split("## The paper map")[1])[0]      # up to the next heading
+    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
+    modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights, "cli": cli, "agent": agent,
+               "runs": runs, "envs": envs}
+    tests = {node.name for f in glob.glob(os.path.join(HERE, "test_*.py"))       # every test file's tests
+             for node in ast.parse(open(f).read()).body if isinstance(node, ast.FunctionDef)}
+    for row in rows:
+        paper, _, code, tests = [cell.strip() for cell in row.strip("|").split("|")]
+        for name in re.findall(r"`(\w+)\.(\w+)`", code):
+            assert hasattr(modules[name[0]], name[1]), f"{paper}: {name} does not exist"
+        for name in re.findall(r"`(test_\w+)`", tests):
+            assert name in tests, f"{paper}: {name} is no test of a test_*.py file"
+        assert re.findall(r"`(test_\w+)`", tests), f"{paper}: no test named"
+    listed = " ".join(row.split("|")[1] for row in rows)
+    for needed in ["eq. (23)", "eq. (25)", "eq. (27)", "eq. (31)", "eq. (36)", "eq. (37)", "(38)", "eq. (40)",
+                   "eq. (41)", "eq. (42)", "eq. (43)", "Theorem 2", "Theorem 3", "Theorem 4", "Theorem 5", "Lemma 4"]:
+        assert needed in listed, f"the paper map does not list {needed}"
+
+
+LINK = r"!?\[[^\]]*\]\(([^)\s]+)"        # [text](target) and ![alt](target)
+
+
+def page_links(text, page):
+    """(target, path, anchor) of every Markdown link and image on `page` whose target has no
+    scheme (http:, https:, mailto:): the path resolved against the page's directory, relative to
+    the repository (docs/results.md's ../results/runs is results/runs; a pure anchor, #section,
+    is the page itself), and the anchor after the #, '' when there is none."""
+    for target in re.findall(LINK, text):
+        if not re.match(r"[a-z][a-z0-9+.-]*:", target, re.I):
+            path, _, anchor = target.partition("#")
+            yield target, os.path.normpath(os.path.join(os.path.dirname(page), path)) if path else page, anchor
+
+
+def readme_repository_paths(text, where="README.md"):
+    """The repository paths the page `where` (README.md or docs/NAME.md) promises, as (path, where)
+    pairs, each relative to the repository:
+    - the path of every Markdown link and image (see page_links) but pure anchors (#section);
+      an anchor after a path (results/results.md#hopper) is cut off;
+    - every backticked name in the first column of the code table (README.md's "## The code");
+    - every argument of a command that looks like a path: in the ```sh blocks (a # comment cut
+      off) and in inline code spans that start with `python `, a word (quotes and [ ] stripped)
+      that contains a / or ends in a file extension (plot.py, requirements.txt, results/runs),
+      is not an option (-x, --x) and is not under runs/ or .venv/, which the commands themselves
+      make (runs/RUN_DIR, runs/sweep: the user's output, ignored by git). Commands run from the
+      repository's top directory, so these are relative to it, whatever the page."""
+    found = [(path, f"{where}: link ({target})") for target, path, _ in page_links(text, where)
+             if not target.startswith("#")]
+    if "\n## The code" in text:
+        files = text.split("\n## The code")[1].split("\n## ")[0]
+        for row in files.splitlines():
+            if row.startswith("| `"):
+                found += [(name, f"{where}: code table") for name in re.findall(r"`([^`]+)`", row.split("|")[1])]
+    commands = [line.split(" #")[0] for block in re.findall(r"```sh\n(.*?)```", text, re.S) for line in block.splitlines()]
+    commands += re.findall(r"`(python [^`]+)`", text)
+    for command in commands:
+        for word in command.split():
+            word = word.strip("'\"[]")
+            first = word.split("/")[0]
+            if (not word.startswith("-") and re.fullmatch(r"[\w.-]+(/[\w.-]*)*", word)
+                    and ("/" in word or re.search(r"\.[A-Za-z]\w*$", word)) and first not in OUTPUT_DIRS):
+                found.append((word, f"{where}: command ({' '.join(command.split())})"))
+    return found
+
+
+def heading_anchors(text):
+    """The anchors of a Markdown page's headings, as GitHub makes them: lower case, punctuation
+    but - and _ dropped, spaces as -, a repeated heading's anchor numbered -1, -2, ...;
+    lines inside ``` fences are not headings."""
+    anchors, seen, fenced = set(), {}, False
+    for line in text.splitlines():
+        fenced ^= line.startswith("```")
+        m = not fenced and re.match(r"#{1,6} +(.*?)\s*$", line)
+        if m:
+            slug = re.sub(r"[^\w\- ]", "", m.group(1).lower()).replace(" ", "-")
+            anchors.add(f"{slug}-{seen[slug]}" if slug in seen else slug)
+            seen[slug] = seen.get(slug, 0) + 1
+    return anchors
+
+
+def test_readme_heading_anchors_are_githubs():
+    text = "# Results\n## `progress.csv` columns\n```sh\n# not a heading\n```\n## Results\n### Wide policy: final return\n"
+    assert heading_anchors(text) == {"results", "progresscsv-columns", "results-1", "wide-policy-final-return"}
+
+
+def test_readme_names_only_tracked_paths():
+    """Every repository path README.md or a page of docs/ links to or names in a command (see
+    readme_repository_paths) is tracked by git: a file in `git ls-files`, or a directory holding
+    one, so that no link or command can point at nothing in a clone. Every page of docs/ is
+    linked from README.md, and every anchor (#section) of a link is a heading of the page it
+    points to."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=HERE, capture_output=True, text=True)
+    except FileNotFoundError:
+        pytest.skip("git is not installed")
+    if out.returncode != 0:
+        pytest.skip(f"not a git checkout: {out.stderr.strip()}")
+    tracked = set(out.stdout.split("\0")) - {""}
+    tracked_dirs = {f.rsplit("/", i)[0] for f in tracked for i in range(1, f.count("/") + 1)}   # a/b/c.txt: a/b, a
+    pages = doc_files()
+    paths = {page: readme_repository_paths(read_doc(page), page) for page in pages}
+    found = lambda page: {p for p, _ in paths[page]}
+    assert {"plot.py", "requirements.txt", "results/figures/HalfCheetah-v4_return.png", ".ci/run",
+            "docs/results.md"} <= found("README.md"), "readme_repository_paths no longer finds the README's paths"
+    assert {"results/results.md", "results/results_wide.md", "results/runs", "results/figures/Hopper-v4_return.png",
+            "plot.py"} <= found("docs/results.md"), "readme_repository_paths no longer finds docs/results.md's paths"
+    assert {"docs/results.md", "docs/runs.md", "docs/departures.md", "docs/performance.md"} <= set(pages)
+    unlinked = set(pages[1:]) - found("README.md")
+    assert not unlinked, f"README.md does not link to {sorted(unlinked)}"
+    missing = sorted({f"{p} ({where})" for page in pages for p, where in paths[page]
+                      if os.path.normpath(p) not in tracked and os.path.normpath(p) not in tracked_dirs})
+    assert not missing, "README.md and docs/ name paths that git does not track:\n" + "\n".join(missing)
+    links, broken = set(), []
+    for page in pages:
+        for target, path, anchor in page_links(read_doc(page), page):
+            if anchor:
+                links.add((path, anchor))
+                if anchor not in heading_anchors(read_doc(path)):
+                    broken.append(f"{page}: {target}")
+    assert {("README.md", "the-paper-map"), ("docs/results.md", "the-tasks"),
+            ("docs/runs.md", "progresscsv-columns")} <= links, "no longer finds the anchors of the links"
+    assert not broken, "links whose anchor is no heading of their page:\n" + "\n".join(broken)
+
+
+def test_readme_results_are_the_shipped_logs():
+    """Every results table in README.md and docs/ is what plot.py makes of the shipped logs now
+    (python plot.py --readme README.md, and --readme docs/results.md, refill them): no number
+    there is typed by hand. The README shows the average return of both experiments (the
+    64-64 and the wide policy); docs/results.md has every table, the README's among them."""
+    blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
+    kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
+    envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
+    five, ten = envs + " --seeds 0-4", envs + " --seeds 0-9"        # the main experiment's five and ten seeds
+    assert kinds("README.md") == {("results/runs", five, "average"), ("results/runs_wide", envs, "average"),
+                                  ("results/runs", five, "headline"), ("results/runs", ten, "headline")}
+    assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 14
+    assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend", "headline",
+                                                                  "reach", "robust"}
+    assert {("results/runs", ten, kind)
+            for kind in ("average", "headline", "robust", "reach")} <= kinds("docs/results.md")
+    cwd = os.getcwd()
+    os.chdir(HERE)                                 # the blocks name their roots relative to the repository
+    try:
+        for page in blocks:
+            if blocks[page]:
+                text = read_doc(page)
+                assert plot.readme_blocks(text) == text, \
+                    f"{page}'s results differ from the logs: run python plot.py --readme {page}"
+    finally:
+        os.chdir(cwd)
+
+
+def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
+    """results/results.md, results/results_ten_seeds.md and results/results_wide.md are, byte
+    for byte, what the `python plot.py ... --table ... --md FILE` commands of README.md and
+    docs/ make of the shipped logs now."""
+    commands = [c for page in doc_files()
+                for c in re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
+    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
+                                                "results/results_wide.md"]
+    monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
+    for line, md in commands:
+        argv = shlex.split(line)
+        argv[argv.index("--md") + 1] = str(tmp_path / "made.md")
+        plot.main(argv)
+        assert (tmp_path / "made.md").read_text() == open(md).read(), f"{md} differs: run {line}"
+    capsys.readouterr()
+
+
+def test_plot_readme_refills_blocks_and_leaves_the_file_whole_on_an_error(tmp_path, monkeypatch):
+    """plot.py --readme refills a block from its runs; a block naming a root that is not
+    there stops with the error and leaves the file as it was."""
+    root = tmp_path / "runs"
+    make_fake_sweep(str(root))
+    readme = tmp_path / "R.md"
+    readme.write_text(f"text\n<!-- plot.py {root} : final -->\nstale\n<!-- end -->\nmore\n")
+    plot.main(["--readme", str(readme)])
+    text = readme.read_text()
+    assert "stale" not in text and "| env | GePPO |" in text and text.endswith("<!-- end -->\nmore\n")
+    assert plot.readme_blocks(text) == text
+    bad = text.replace(str(root), str(tmp_path / "gone"))
+    readme.write_text(bad)
+    with pytest.raises(SystemExit, match="is not a directory"):
+        plot.main(["--readme", str(readme)])
+    assert readme.read_text() == bad
+
+
+def test_remade_runs_have_the_numbers_the_readme_reported_before():
+    """The runs made again after their logs were lost have, per seed, the average
+    return that results/results.md reported at commit 9169646 (runs are deterministic)."""
+    old = subprocess.run(["git", "show", "9169646:results/results.md"], cwd=HERE, capture_output=True, text=True)
+    if old.returncode:
+        pytest.skip(f"no git history here ({old.stderr.strip()})")
+    before, env = {}, None
+    for line in old.stdout.splitlines():
+        env = line[3:] if line.startswith("## ") else env
+        m = re.match(r"\| (GePPO|PPO|PPO-Adapt) \|.*\| ((?:\d+: -?[\d.]+(?:, )?)+) \|", line)
+        if m:
+            algo = {"GePPO": "geppo", "PPO": "ppo", "PPO-Adapt": "ppo-adapt"}[m.group(1)]
+            for seed, value in re.findall(r"(\d+): (-?[\d.]+)", m.group(2)):
+                before[env, algo, int(seed)] = value
+    s = plot.summarise(os.path.join(HERE, "results", "runs"), seeds=range(5))    # seeds 5-9 came later
+    now = {(env, algo, r["seed"]): f"{a:.1f}" for (env, algo), g in s["groups"].items()
+           for r, a in zip(g["runs"], g["average"])}
+    common = sorted(set(before) & set(now))
+    # every shipped run in a v4 id is a remade one: 4 tasks x 3 algorithms x 5 seeds
+    assert {k for k in now if k[0].endswith("-v4")} == set(common) and len(common) == 60 and len(before) > 80
+    assert {k: now[k] for k in common} == {k: before[k] for k in common}

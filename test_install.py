@@ -1,0 +1,208 @@
+"""The install and the layout: the wheel holds every module and requirements.txt,
+the imports run one way, and a venv made from requirements-lock.txt reproduces a
+shipped run row for row."""
+import ast
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import runs
+
+from conftest import HERE, read_log
+
+
+LOCK_FILE = os.path.join(HERE, "requirements-lock.txt")
+
+
+REPRO_UPDATES = 4                              # the rows compared: a few updates, seconds of training
+
+
+CHEAP_ENVS = ("Hopper-v4", "HalfCheetah-v4")   # the cheapest simulators of the shipped runs
+
+
+THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def locked_versions(path=LOCK_FILE):
+    """{name: version} of the lock file's `name==version` lines."""
+    pins = {}
+    for line in open(path):
+        line = line.split("#")[0].strip()
+        if line:
+            name, sep, ver = line.partition("==")
+            assert sep and ver, f"{path}: {line!r} is not name==version"
+            pins[name.strip()] = ver.strip()
+    return pins
+
+
+def installed_version(name):
+    from importlib.metadata import version, PackageNotFoundError
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def shipped_runs_with_a_kernel(root=HERE):
+    """(run directory, config, its first REPRO_UPDATES rows) of every shipped run under
+    results/runs* whose config.json records the BLAS kernels it ran on (runs since
+    6e3feef do), made by committed code, and not resumed within those rows (a resume
+    may have run under other packages)."""
+    for path in sorted(Path(root, "results").glob("runs*/*/config.json")):
+        cfg = json.load(open(path))
+        if not cfg.get("blas") or (cfg.get("code") or {}).get("modified") != []:
+            continue
+        rows = read_log(str(path.parent), drop_time=False)[:REPRO_UPDATES]
+        if len(rows) == REPRO_UPDATES and all(r["steps"] >= int(rows[-1]["steps"]) for r in cfg.get("resumes", [])):
+            yield path.parent, cfg, rows
+
+
+def without_flag(argv, flag):
+    """argv less `flag VALUE` and `flag=VALUE`."""
+    out, skip = [], False
+    for word in argv:
+        if skip:
+            skip = False
+        elif word == flag:
+            skip = True
+        elif not word.startswith(flag + "="):
+            out.append(word)
+    return out
+
+
+def test_without_flag_drops_both_spellings():
+    assert without_flag(["--env", "Hopper-v4", "--out", "a", "--seed", "5", "--out=b"], "--out") == [
+        "--env", "Hopper-v4", "--seed", "5"]
+
+
+def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
+    """Under the packages of requirements-lock.txt and the OpenBLAS kernel a shipped run
+    records, its command (with another --out, and --total-steps for REPRO_UPDATES
+    updates) gives its first rows of progress.csv again, every column but the timings:
+    a seed is a run, and the current code still makes the shipped logs. Elsewhere the
+    test is skipped, saying what differs: other versions or another kernel give another
+    trajectory from the same seed (another sample of the same algorithm)."""
+    differ = [f"{name} {installed_version(name) or 'not'} installed, {ver} locked"
+              for name, ver in locked_versions().items() if installed_version(name) != ver]
+    if differ:
+        pytest.skip("the installed packages are not requirements-lock.txt's (pip install -r requirements-lock.txt "
+                    "to run this test): " + "; ".join(differ))
+    candidates = list(shipped_runs_with_a_kernel())
+    if not candidates:
+        pytest.skip("no shipped run under results/runs* records its BLAS kernel yet (config.json's 'blas')")
+    versions, kernels = runs.package_versions(), runs.blas_kernels()
+
+    def differences(cfg):
+        return ([f"{name}: {versions.get(name)} here, {ver} in the run" for name, ver in cfg["versions"].items()
+                 if versions.get(name) != ver] +
+                [f"{lib}'s OpenBLAS kernel: {kernels.get(lib)} here, {kernel} in the run"
+                 for lib, kernel in cfg["blas"].items() if kernels.get(lib) != kernel])
+
+    cost = lambda c: (c[1]["env"] not in CHEAP_ENVS, float(c[2][-1]["time"]))    # its own seconds for those rows
+    matching = [c for c in candidates if not differences(c[1])]
+    if not matching:
+        d, cfg, _ = min(candidates, key=cost)
+        pytest.skip(f"no shipped run was made under this machine's versions and BLAS kernels: {d.parent.name}/{d.name} "
+                    f"differs in {'; '.join(differences(cfg))}" +
+                    (f" (and {len(candidates) - 1} other runs that record a kernel differ too)"
+                     if len(candidates) > 1 else ""))
+    d, cfg, shipped = min(matching, key=cost)
+    argv = shlex.split(cfg["command"])                       # python geppo.py --env ... --out ...
+    argv = argv[next(i for i, w in enumerate(argv) if os.path.basename(w) == "geppo.py") + 1:]
+    out = tmp_path / "again"
+    cmd = [sys.executable, "geppo.py", *without_flag(without_flag(argv, "--out"), "--total-steps"),
+           "--out", str(out), "--total-steps", shipped[-1]["steps"]]
+    proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=900,
+                          env={**os.environ, **dict.fromkeys(THREADS, "1")})     # one thread, as sweep.py runs them
+    assert proc.returncode == 0, f"{shlex.join(cmd)} failed:\n{proc.stderr[-3000:]}"
+    made = json.load(open(out / "config.json"))
+    assert (made["versions"], made["blas"]) == (cfg["versions"], cfg["blas"]), "the run's process saw other ones"
+    again = read_log(str(out))
+    shipped = [{k: v for k, v in r.items() if k not in runs.TIME_COLUMNS} for r in shipped]
+    settings = lambda c: {k: v for k, v in c.items() if k not in runs.NOT_SETTINGS and k != "total_steps"}
+    changed = sorted(k for k in settings(cfg).keys() | settings(made).keys() if cfg.get(k) != made.get(k))
+    where = f"{d.parent.name}/{d.name} (made at {cfg['code']['commit'][:7]})" + (
+        f"; settings now other than the run's: {changed}" if changed else "")
+    assert [list(r) for r in again] == [list(r) for r in shipped], f"{where}: other columns"
+    for i, (a, s) in enumerate(zip(again, shipped)):
+        diff = {k: (s[k], a[k]) for k in s if a[k] != s[k]}
+        assert not diff, f"{where}: row {i + 1} (steps {s['steps']}) differs, {{column: (shipped, now)}}: {diff}"
+    assert len(again) == len(shipped) == REPRO_UPDATES
+
+
+def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
+    """pip wheel . (setuptools, no network) makes a wheel that holds every module of the
+    repository, each .py here but the tests, and nothing else besides its metadata; it
+    requires what requirements.txt does, with the same lower bounds."""
+    from importlib.util import find_spec
+    if find_spec("setuptools") is None:
+        pytest.skip("setuptools is not installed: pip install 'setuptools>=70.1' to build the wheel without a network")
+    if find_spec("setuptools.command.bdist_wheel") is None and find_spec("wheel") is None:
+        pytest.skip("this setuptools makes no wheel without the wheel package: pip install 'setuptools>=70.1' "
+                    "(or wheel) to build it without a network")
+    src = tmp_path / "src"                      # a copy: a build leaves build/ and *.egg-info/ beside the sources
+    src.mkdir()
+    for f in os.listdir(HERE):
+        if os.path.isfile(os.path.join(HERE, f)) and not f.startswith("."):
+            shutil.copy(os.path.join(HERE, f), src)
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
+                           "-w", str(tmp_path / "dist"), str(src)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    import zipfile
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tracked = subprocess.run(["git", "-C", HERE, "ls-files", "*.py"], capture_output=True, text=True)
+    files = tracked.stdout.split() if tracked.returncode == 0 and tracked.stdout.strip() else os.listdir(HERE)
+    modules = {f for f in files if f.endswith(".py") and "/" not in f     # a user's own scripts aside
+               and not f.startswith("test_") and f != "conftest.py"}
+    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "envs.py", "runs.py", "cli.py", "agent.py"} <= modules
+    assert {n for n in names if ".dist-info/" not in n} == modules
+    (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
+    requires = [line.split(":", 1)[1].replace(" ", "") for line in zipfile.ZipFile(wheel).read(meta).decode().splitlines()
+                if line.startswith("Requires-Dist:")]
+    wanted = [line.split("#")[0].strip().replace(" ", "") for line in open(os.path.join(HERE, "requirements.txt"))]
+    assert sorted(r for r in requires if "extra==" not in r) == sorted(w for w in wanted if w)
+    assert 'matplotlib;extra=="plot"' in requires
+
+
+def local_imports(path, top_level_only=False):
+    """The repository's modules that the file at path imports: anywhere in it (a function's
+    import too), or with top_level_only those that load with it."""
+    tree = ast.parse(open(path).read())
+    local = {f[:-3] for f in os.listdir(HERE) if f.endswith(".py")}
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    found = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            found |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found.add(node.module.split(".")[0])
+    return found & local
+
+
+def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
+    """No module imports one that imports it, at any depth and by any import (one inside a
+    function too), and geppo.py loads only the networks and V-trace."""
+    modules = [f[:-3] for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")
+               and f != "conftest.py"]
+    graph = {m: local_imports(os.path.join(HERE, m + ".py")) - {m} for m in modules}
+
+    def reach(m, seen):
+        for d in graph.get(m, ()):
+            if d not in seen:
+                seen.add(d)
+                reach(d, seen)
+        return seen
+    circles = sorted(m for m in graph if m in reach(m, set()))
+    assert circles == [], f"modules on an import circle: {circles} ({ {m: sorted(graph[m]) for m in circles} })"
+    assert local_imports(os.path.join(HERE, "geppo.py"), top_level_only=True) == {"nets", "vtrace"}
+    assert graph["geppo"] <= {"nets", "vtrace", "agent"}     # agent: geppo.load_policy, when called
+    for low in ("nets", "vtrace", "weights"):
+        assert graph[low] == set(), f"{low}.py is at the bottom and imports {graph[low]}"
+    assert not any("geppo" in graph[m] for m in ("envs", "runs", "agent"))

@@ -1,0 +1,581 @@
+"""plot.py: curves, the results tables, the bootstrap intervals, the seed filter,
+samples to reach PPO's final return, the robust statistics, and the figures
+(which never need matplotlib for a table)."""
+import csv
+import itertools
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import plot
+
+from conftest import HERE, run, NAN, fake_run, make_fake_sweep
+
+
+def test_binned_curve_by_hand():
+    # bins of 10,000: (0, 10000] (10000, 20000] (20000, 30000] (30000, 40000]
+    steps = [2048, 4096, 6144, 8192, 10000, 12288, 14336, 32768, 34816]
+    values = [NAN, 10, 20, NAN, 30, 40, NAN, 50, NAN]
+    # bin 0: mean(10, 20, 30) (10000 belongs to bin 0); bin 1: 40; bin 2 empty: 40 again; bin 3: 50
+    np.testing.assert_allclose(plot.binned_curve(steps, values), [20, 40, 40, 50])
+    np.testing.assert_allclose(plot.binned_curve(steps, values, total=20000), [20, 40])
+    np.testing.assert_allclose(plot.binned_curve(steps, values, total=60000), [20, 40, 40, 50, NAN, NAN])
+    np.testing.assert_allclose(plot.binned_curve(steps, values, bin_size=5000), [10, 25, 40, 40, 40, 40, 50])
+    # no value yet: NaN until the first one, then forward-filled
+    np.testing.assert_allclose(plot.binned_curve([5000, 15000, 25000, 45000], [NAN, NAN, 7, NAN]), [NAN, NAN, 7, 7, 7])
+    assert len(plot.binned_curve([], [])) == 0
+
+
+def test_smooth_is_a_trailing_mean():
+    np.testing.assert_allclose(plot.smooth(np.array([1.0, 2, 3, 4]), 2), [1, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(plot.smooth(np.array([1.0, 2, 3, 4]), 10), [1, 1.5, 2, 2.5])
+    np.testing.assert_allclose(plot.smooth(np.array([NAN, 2, 4]), 2), [NAN, 2, 3])
+
+
+def test_summarise_and_table_by_hand(tmp_path):
+    make_fake_sweep(str(tmp_path))
+    s = plot.summarise(str(tmp_path))
+    g = s["groups"]["Hopper-v4", "geppo"]
+    assert [r["seed"] for r in g["runs"]] == [0, 1]                  # the partial seed 2 is left out
+    np.testing.assert_allclose(g["average"], [100, 200])           # the NaN row's bin forward-fills 100
+    np.testing.assert_allclose(g["final"], [160, 260])            # the last bin: a quarter of 60,000 steps is under two
+    assert g["minutes"] == pytest.approx(4.0)                       # median of 2 and 6
+    assert plot.mean_se(g["average"]) == pytest.approx((150, 50))   # std ddof=1 = 70.71, / sqrt(2)
+    assert s["improvement"]["Hopper-v4"] == pytest.approx({"ppo": 50.0, "ppo-adapt": 175.0})
+    assert s["improvement"]["HalfCheetah-v4"] == pytest.approx({"ppo": 100.0, "ppo-adapt": 0.0})
+    assert [(r["seed"], r["steps"]) for r in s["partial"]] == [(2, 30000)]
+
+    text = plot.table(s)
+    assert "| GePPO | 2 | 60,000 | 150.0 +- 50.0 | 210.0 +- 50.0 | 0: 100.0, 1: 200.0 | 4.00 |" in text
+    assert "| PPO-Adapt | 1 | 60,000 | 20.0 (n=1) | 20.0 (n=1) | 0: 20.0 |" in text
+    assert "GePPO over PPO: +50.0 %" in text and "GePPO over PPO-Adapt: +175.0 %" in text
+    assert "Mean improvement of GePPO over PPO: +75.0 % over 2 envs" in text
+    assert "Mean improvement of GePPO over PPO-Adapt: +87.5 % over 2 envs" in text
+    assert "Hopper-v4 geppo seed 2: 30,000 of 60,000 steps" in text and "left out" in text
+
+    s = plot.summarise(str(tmp_path), partial=True)                # seed 2 now counts: 1000 over its 3 bins
+    np.testing.assert_allclose(s["groups"]["Hopper-v4", "geppo"]["average"], [100, 200, 1000])
+    assert "30,000 - 60,000 (1 partial)" in plot.table(s)
+
+
+def test_tv_edges_and_peak_end_by_hand(tmp_path):
+    """The TV table's early -> late means and the return's peak and end, against numbers by hand."""
+    runs = [{"curve": np.array([1.0, 5, 3, 2]), "tv": np.array([0.01, 0.03, NAN, 0.2])},
+            {"curve": np.array([3.0, 7, 5, 4]), "tv": np.array([0.03, 0.05, 0.1, 0.1])}]
+    # first 2 bins: seed means 0.02 and 0.04; last 2: 0.2 (the NaN bin left out) and 0.1
+    assert plot.tv_edges(runs, edge=20_000) == "0.0300 -> 0.1500"
+    assert plot.peak_end(runs, window=10_000) == "peak 6.0 at 0.02M; end 3.0"     # mean [2, 6, 4, 3]
+    # a trailing mean over 2 bins: [1, 3, 4, 2.5] and [3, 5, 6, 4.5], mean [2, 4, 5, 3.5]
+    assert plot.peak_end(runs, window=20_000) == "peak 5.0 at 0.03M; end 3.5"
+    make_fake_sweep(str(tmp_path))
+    text = plot.table(plot.summarise(str(tmp_path)))
+    # fake runs: tv 0.01 ... 0.06 over 6 bins of 60,000 steps, so each end is a bin (a quarter of the run, in
+    # whole bins) and the heading says so; GePPO's eps 0.1
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 |" in text
+    assert "## TV step per update (first and last 10,000 steps)" in text
+    # GePPO: the mean [90, 150, 150, 150, 150, 210], unsmoothed (one bin); flat: the first bin
+    assert "| Hopper-v4 | peak 210.0 at 0.06M; end 210.0 | peak 100.0 at 0.01M; end 100.0 |" in text
+
+
+def exact_bootstrap(g, b):
+    """Every equally likely bootstrap resample, enumerated: len(g)**len(g) ordered draws of GePPO's
+    seeds times len(b)**len(b) of the baseline's, and the improvement of each, sorted."""
+    return np.sort([round(100 * (np.mean(gs) - np.mean(bs)) / abs(np.mean(bs)), 9)
+                    for gs in itertools.product(g, repeat=len(g)) for bs in itertools.product(b, repeat=len(b))])
+
+
+def test_bootstrap_interval_by_enumeration():
+    # every seed alike: every resample is the point itself
+    assert plot.bootstrap_improvement([150.0] * 3, [100.0] * 4) == pytest.approx((50, 50))
+    # 2 and 2 seeds: the lowest improvement, both GePPO draws its worst seed and both PPO draws its best,
+    # has probability 1/4 x 1/4 = 6.25 % > 2.5 %, so it is the interval's lower end; the highest the upper
+    assert plot.bootstrap_improvement([100, 200], [50, 150]) == pytest.approx((100 * (100 / 150 - 1), 100 * (200 / 50 - 1)))
+    # 3 and 2 seeds: the 2.5 % and 97.5 % quantiles of the enumerated distribution
+    g, b = [100, 200, 400], [100, 300]
+    v = exact_bootstrap(g, b)
+    expect = []
+    for q in (0.025, 0.975):
+        x = v[np.searchsorted(np.arange(1, len(v) + 1) / len(v), q)]    # the first value whose CDF reaches q
+        below, upto = np.mean(v < x), np.mean(v <= x)
+        # far enough from q, against the 0.16 % sampling error of a CDF near 2.5 % with 10,000 resamples,
+        # that the resampled percentile lands on x
+        assert below < q - 0.01 and upto > q + 0.01
+        expect.append(x)
+    assert plot.bootstrap_improvement(g, b) == pytest.approx(expect)
+    # a negative baseline: (GePPO - base) / |base|, as the point estimate
+    assert plot.bootstrap_improvement([100, 200], [-100, -300]) == pytest.approx((100 * (1 + 100 / 300), 100 * (1 + 200 / 100)))
+    assert plot.bootstrap_improvement([1.0], [1.0, 2.0]) is None and plot.bootstrap_improvement([1.0, 2.0], [3.0]) is None
+    # the same resampling written out: a fresh Generator(0), GePPO's draws first, then the baseline's
+    # (five seeds each, as in results/: 5**5 x 5**5 resamples, so the percentiles fall between distinct values)
+    g = np.array([2571.4, 2965.4, 2746.0, 2511.9, 3118.8])
+    b = np.array([2735.9, 2401.3, 2545.9, 2525.1, 2428.0])
+    rng = np.random.default_rng(0)
+    gi, bi = rng.integers(0, 5, (10_000, 5)), rng.integers(0, 5, (10_000, 5))
+    imp = [100 * (g[gi[r]].mean() - b[bi[r]].mean()) / abs(b[bi[r]].mean()) for r in range(10_000)]
+    assert plot.bootstrap_improvement(g, b) == pytest.approx(tuple(np.percentile(imp, [2.5, 97.5])), rel=1e-12)
+    assert plot.bootstrap_improvement(g, b) == plot.bootstrap_improvement(g, b)      # reproducible call to call
+
+
+def test_bootstrap_interval_is_too_narrow_at_few_seeds_as_the_readme_says():
+    """The README's warning, measured: with equal algorithms (normal per-seed returns, sd
+    10 % of the mean) the 95 % percentile interval leaves 0 out in about a third of the
+    comparisons at two seeds a side, a fifth at three, a tenth at five and 7 % to 8 % at ten, not 5 %."""
+    rng = np.random.default_rng(0)
+    for k, (low, high) in {2: (0.27, 0.37), 3: (0.16, 0.25), 5: (0.08, 0.14), 10: (0.045, 0.1)}.items():
+        g, b = rng.normal(1000, 100, (2, 1000, k))
+        left_out = np.mean([not lo <= 0 <= hi for lo, hi in
+                            (plot.bootstrap_improvement(x, y, seed=i) for i, (x, y) in enumerate(zip(g, b)))])
+        assert low < left_out < high, (k, left_out)
+
+
+def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_path, capsys):
+    root = str(tmp_path)
+    make_fake_sweep(root)
+    for seed, ret in enumerate([300, 500]):
+        fake_run(root, "Ant-v5", "geppo", seed, [ret] * 6)
+    for seed, ret in enumerate([100, 300, 200]):                 # PPO +100 %; no PPO-Adapt on Ant
+        fake_run(root, "Ant-v5", "ppo", seed, [ret] * 6, eps=0.2)
+    s = plot.summarise(root)
+    assert s["interval"]["Hopper-v4"]["ppo"] == pytest.approx(plot.bootstrap_improvement([100, 200], [50, 150]))
+    assert s["interval"]["HalfCheetah-v4"]["ppo-adapt"] is None            # one PPO-Adapt seed
+    text = plot.table(s)
+    lines = text.splitlines()
+    assert ("| Hopper-v4 | 2 | 150.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 | +50.0 % [-33.3, +300.0] | "
+            "+175.0 % [+133.3, +300.0] |") in lines
+    assert "| HalfCheetah-v4 | 2 / 2 / 1 | 20.0 +- 10.0 | 10.0 +- 0.0 | 20.0 (n=1) | +100.0 % [+0.0, +200.0] | " \
+           "+0.0 % (one seed: no interval) |" in lines
+    assert "| Ant-v5 | 2 / 3 / 0 | 400.0 +- 100.0 | 200.0 +- 57.7 |  | +100.0 % [+12.5, +300.0] |  |" in lines
+    assert "seeds: GePPO / PPO / PPO-Adapt where they differ." in lines
+    # PPO: (100 + 100 + 50) / 3 and without Ant (100 + 50) / 2; PPO-Adapt has no Ant: (0 + 175) / 2 both
+    assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+87.5 %** (2 envs) |" in lines
+    assert "| **mean over envs without Ant-v5** | | | | | **+75.0 %** (2 envs) | **+87.5 %** (2 envs) |" in lines
+    assert "| Hopper-v4 | 210.0 +- 50.0 | 100.0 +- 50.0 | -200.0 +- 100.0 |" in lines       # final return: the last bin
+    assert "95 % bootstrap interval over seeds [-33.3, +300.0] % (2 and 2 seeds)" in text
+    columns = None                                   # each Markdown table row has its header's columns
+    for line in lines:
+        columns = (columns or line.count("|")) if line.startswith("|") else None
+        assert columns is None or line.count("|") == columns, line
+    # --envs: only those, in that order, one root; the intervals do not depend on the other envs
+    md = tmp_path / "second.md"
+    plot.main([root, "--table", "--no-plots", "--envs", "Hopper-v4", "Ant-v5", "--title", "Second table",
+               "--md", str(md)])
+    text = md.read_text()
+    assert text.startswith("# Second table\n") and "HalfCheetah" not in text and f"wrote {md}" in capsys.readouterr().out
+    assert text.index("| Hopper-v4 | 2 |") < text.index("| Ant-v5 |") and "+50.0 % [-33.3, +300.0]" in text
+    assert "| **mean over envs without Ant-v5** | | | | | **+50.0 %** (1 env) | **+175.0 %** (1 env) |" in text
+    assert not (tmp_path / "results.md").exists()
+    plot.main([root, "--table", "--no-plots", "--md", str(tmp_path / "new" / "dir" / "t.md")])   # its directory made
+    assert (tmp_path / "new" / "dir" / "t.md").read_text().startswith("# Results: ")
+    for argv, message in (([root, "--out", str(md)], f"--out {md} is a file; give a directory"),
+                          ([root, "--table", "--md", str(md / "t.md")], f"--md {md} is a file; give a directory"),
+                          (["--readme", str(tmp_path / "nothing.md")], "nothing.md: no such file")):
+        with pytest.raises(SystemExit):
+            plot.main(argv)
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no runs of Walker2d-v4 under .*envs there: Ant-v5, HalfCheetah-v4"):
+        plot.summarise(root, only=["Hopper-v4", "Walker2d-v4"])
+
+
+def test_plot_window_is_in_steps_and_whole_bins(tmp_path, capsys):
+    assert [plot.window_bins(w) for w in (204_800, 200_000, 29_999, 10_000, 1)] == [20, 20, 2, 1, 1]
+    runs = [plot.load_run(fake_run(str(tmp_path), "Hopper-v4", "geppo", seed, np.arange(30.0) + 10 * seed,
+                                   total=300_000)) for seed in (0, 1)]
+    x, m, h = plot.group_curve(runs, "curve", plot.WINDOW)
+    assert x[0] == 10_000 and x[-1] == 300_000
+    # bin 25 (steps 250,000 to 260,000): the mean of bins 6-25 of seed 0 (15.5) and of seed 1 (25.5);
+    # near the start, the bins there are (bin 3: the mean of 0-3)
+    assert m[25] == pytest.approx(20.5) and m[3] == pytest.approx(6.5)
+    np.testing.assert_allclose(h, 0.5 * np.std([10, 0], ddof=1) / np.sqrt(2))
+    np.testing.assert_allclose(plot.group_curve(runs, "curve", 10_000)[1], np.arange(30.0) + 5)   # unsmoothed
+    assert plot.group_curve(runs[:1], "curve", 10_000)[2] is None
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path), "--no-plots", "--window", "10"])     # bins, as --window once took
+    assert "--window is in environment steps" in capsys.readouterr().err
+
+
+def test_plot_table_cli_needs_no_matplotlib(tmp_path):
+    make_fake_sweep(str(tmp_path))
+    code = ("import sys, plot; plot.main([sys.argv[1], '--table', '--no-plots']); "
+            "assert 'matplotlib' not in sys.modules")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "150.0 +- 50.0" in out.stdout
+    assert "150.0 +- 50.0" in (tmp_path / "results.md").read_text()
+    # without matplotlib the table still works and drawing says what to install
+    code = "import sys; sys.modules['matplotlib'] = None; import plot; plot.main([sys.argv[1], '--table'])"
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
+    assert out.returncode == 1 and "150.0 +- 50.0" in out.stdout and "pip install matplotlib" in out.stderr
+
+
+def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
+    """Each env's two figures, the return and the TV step (eq. (27)) with the targets
+    eps_PPO/2 and eps_GePPO/2 as lines, each curve the group's smoothed one; a policy
+    other than 64-64 named in the title."""
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    titles, drawn = [], {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        titles.append((os.path.basename(path), ax.get_title("left").split("\n")[0]))
+        drawn[path] = [(tuple(line.get_xdata()), tuple(line.get_ydata())) for line in ax.get_lines()]
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    fake_run(str(tmp_path / "default"), "Hopper-v4", "geppo", 0, [5.0, 7.0, 6.0, 9.0, 8.0, 4.0])
+    s = plot.summarise(str(tmp_path / "default"))
+    plot.plot(s, str(tmp_path), window=20000)
+    (g,) = s["groups"].values()
+    for name, what, targets in (("return", "curve", []), ("tv", "tv", [0.1, 0.05])):
+        x, m, _ = plot.group_curve(g["runs"], what, 20000)
+        curve, *lines = drawn[str(tmp_path / f"Hopper-v4_{name}.png")]
+        assert curve == (tuple(x), tuple(m)) and [y[0] for _, y in lines] == targets     # axhline: y twice
+    assert drawn[str(tmp_path / "Hopper-v4_tv.png")][0][1][-1] == pytest.approx((0.05 + 0.06) / 2)
+    fake_run(str(tmp_path / "own"), "mymodule:My/Env-v0", "geppo", 0, [1.0] * 6)     # a file name, not a path
+    plot.plot(plot.summarise(str(tmp_path / "own")), str(tmp_path))
+    assert str(tmp_path / "mymodule_My_Env-v0_tv.png") in drawn
+    titles.clear()
+    for seed in (0, 1):
+        d = fake_run(str(tmp_path / "wide"), "Hopper-v4", "ppo", seed, [1.0] * 6)
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        json.dump(dict(cfg, hidden_pi=[400, 300], hidden_v=[64, 64]), open(os.path.join(d, "config.json"), "w"))
+    plot.plot(plot.summarise(str(tmp_path / "default")), str(tmp_path))
+    plot.plot(plot.summarise(str(tmp_path / "wide")), str(tmp_path))
+    assert titles == [("Hopper-v4_return.png", "Hopper-v4"), ("Hopper-v4_tv.png", "Hopper-v4"),
+                      ("Hopper-v4_return.png", "Hopper-v4, policy 400-300"), ("Hopper-v4_tv.png", "Hopper-v4, policy 400-300")]
+
+
+def test_plot_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
+    fake_run(tmp_path / "a", "Hopper-v4", "geppo", 0, [1.0] * 6)
+    fake_run(tmp_path / "b", "Hopper-v4", "geppo", 0, [2.0] * 6)          # the same seed again
+    with pytest.raises(SystemExit, match="distinct seeds .*a seed repeats"):
+        plot.summarise(str(tmp_path))
+    cfg = os.path.join(tmp_path, "b", "nested", "Hopper-v4__geppo__0", "config.json")
+    json.dump({**json.load(open(cfg)), "seed": 1, "gamma": 0.99}, open(cfg, "w"))       # another setting, not a seed
+    with pytest.raises(SystemExit, match="distinct seeds .*they differ in gamma\\)"):
+        plot.summarise(str(tmp_path))
+    json.dump({k: v for k, v in json.load(open(cfg)).items() if k != "gamma"} | {"env_kwargs": {}}, open(cfg, "w"))
+    assert [r["seed"] for r in plot.summarise(str(tmp_path))["groups"][("Hopper-v4", "geppo")]["runs"]] == [0, 1]   # env_kwargs {} as absent
+    open(cfg, "w").write('{"env": "Hopper-v4"')
+    with pytest.raises(SystemExit, match="Hopper-v4__geppo__0 is not a run geppo.py wrote \\(JSONDecodeError"):
+        plot.summarise(str(tmp_path))
+    open(cfg, "w").write("{}")
+    with pytest.raises(SystemExit, match="not a run geppo.py wrote \\(ValueError: config.json's 'env' is missing\\)"):
+        plot.summarise(str(tmp_path))
+    good = {"env": "Hopper-v4", "algo": "geppo", "seed": 1, "n": 10000, "total_steps": 60000, "eps": 0.1}
+    for key, value in (("n", "256"), ("total_steps", None), ("seed", [1]), ("seed", True), ("eps", "x"),
+                       ("eps_ppo", None), ("env", 5)):
+        json.dump({**good, key: value}, open(cfg, "w"))
+        with pytest.raises(SystemExit, match=f"not a run geppo.py wrote \\(ValueError: config.json's '{key}' is "):
+            plot.summarise(str(tmp_path))
+    json.dump(good, open(cfg, "w"))
+    log = os.path.join(os.path.dirname(cfg), "progress.csv")
+    text = open(log).read()
+    open(log, "w").write(text + "70000,7,0")                   # a last line cut short by a crash: not logged yet
+    assert plot.load_run(os.path.dirname(cfg))["steps"] == 60000
+    for steps in ("nan", "1e30", "", "50000", "60000.5"):      # the last row's steps garbled, or going back
+        open(log, "w").write(text + steps + text.splitlines()[-1][text.splitlines()[-1].index(","):] + "\n")
+        with pytest.raises(SystemExit, match="progress.csv's steps are not increasing whole numbers"):
+            plot.summarise(str(tmp_path))
+    with pytest.raises(SystemExit, match="not a directory"):
+        plot.summarise(str(tmp_path / "missing"))
+
+
+def test_plot_seed_filter_on_the_command_line_and_in_readme_blocks(tmp_path, capsys):
+    """--seeds keeps the runs of those seeds (seeds and inclusive ranges), in summarise, on the
+    command line and in a README block; a block without --seeds keeps every seed."""
+    assert plot.parse_seeds(["0-4"]) == [0, 1, 2, 3, 4] and plot.parse_seeds(["5-9", "0", "2", "2"]) == [0, 2, 5, 6, 7, 8, 9]
+    assert plot.seeds_text([0, 1, 2, 3, 4, 7, 9, 10]) == "0-4 7 9-10" and plot.seeds_text([3]) == "3"
+    for bad in ("4-0", "x", "-1", "1-"):
+        with pytest.raises(SystemExit, match=f"'{bad}' is neither a seed nor a range"):
+            plot.parse_seeds(["0", bad])
+    root = tmp_path / "runs"
+    for seed, g, b in ((0, 100, 50), (1, 200, 150), (5, 900, 100)):
+        fake_run(str(root), "Hopper-v4", "geppo", seed, [g] * 6)
+        fake_run(str(root), "Hopper-v4", "ppo", seed, [b] * 6, eps=0.2)
+    fake_run(str(root), "Swimmer-v4", "geppo", 5, [1.0] * 6)          # seed 5 only
+    s = plot.summarise(str(root), only=["Hopper-v4"], seeds=[0, 1])
+    assert [r["seed"] for r in s["groups"]["Hopper-v4", "geppo"]["runs"]] == [0, 1]
+    # GePPO 150 against PPO 100: +50 %, the interval of the two-seed bootstrap test above
+    row = "| Hopper-v4 | 2 | 150.0 +- 50.0 | 100.0 +- 50.0 | +50.0 % [-33.3, +300.0] |"
+    assert row in plot.table(s).splitlines() and "Seeds 0-1 only (--seeds)." in plot.table(s)
+    assert s["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(50)
+    # every seed: GePPO (100 + 200 + 900) / 3 = 400 against (50 + 150 + 100) / 3 = 100: +300 %
+    assert plot.summarise(str(root), only=["Hopper-v4"])["improvement"]["Hopper-v4"]["ppo"] == pytest.approx(300)
+    assert "(--seeds)" not in plot.table(plot.summarise(str(root)))
+    assert "Seeds 0-4 only (--seeds)." in plot.table(plot.summarise(str(root), seeds=[0, 1, 2, 3, 4]))   # as asked
+    with pytest.raises(SystemExit, match=r"no runs of Swimmer-v4 \(seeds 0-4\) under"):
+        plot.summarise(str(root), only=["Hopper-v4", "Swimmer-v4"], seeds=[0, 1, 2, 3, 4])
+    with pytest.raises(SystemExit, match="no runs of seeds 7-9 under .* \\(seeds there: 0-1 5\\)"):
+        plot.summarise(str(root), seeds=[7, 8, 9])
+    md = tmp_path / "t.md"
+    plot.main([str(root), "--table", "--no-plots", "--envs", "Hopper-v4", "--seeds", "0-1", "--md", str(md)])
+    assert row in md.read_text().splitlines()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 --seeds 0-1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --seeds 0 1 : average -->\n<!-- end -->\n"
+                      f"<!-- plot.py {root} --envs Hopper-v4 : average -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "3 results blocks refilled" in capsys.readouterr().out
+    first, second, third = readme.read_text().split("<!-- end -->")[:3]
+    assert row in first.splitlines() and row in second.splitlines() and "Swimmer" not in second
+    assert "| Hopper-v4 | 3 | 400.0 +- 251.7 | 100.0 +- 28.9 | +300.0 % " in third
+    assert plot.readme_blocks(readme.read_text()) == readme.read_text()
+    readme.write_text(f"<!-- plot.py {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
+    with pytest.raises(SystemExit, match="gives --seeds twice"):
+        plot.main(["--readme", str(readme)])
+
+
+def test_plot_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
+    """A window is never more than a quarter of the run (in whole bins, at least one), and the
+    headings and the text say the window used; full-length runs keep every default."""
+    assert [plot.run_window(50_000, t) for t in (1_000_000, 200_000, 100_000, 60_000, 20_000, 5_000)] == \
+        [50_000, 50_000, 20_000, 10_000, 10_000, 10_000]
+    assert [plot.run_window(plot.WINDOW, t) for t in (1_000_000, 819_200, 200_000)] == [204_800, 204_800, 50_000]
+    texts = {}
+    for total in (20_000, 200_000, 1_000_000):
+        root = str(tmp_path / str(total))
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        texts[total] = plot.table(s)
+        assert s["windows"]["length"] == total
+    short = texts[20_000]
+    # two bins: the last one is the final return: seed 0's curve [0, 1], seed 1's [10, 11]
+    assert "## Final return (last 10,000 steps)" in short and "| Hopper-v4 | 6.0 +- 5.0 |" in short
+    assert "## TV step per update (first and last 10,000 steps)" in short
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in short        # tv 0.01, 0.02: one bin each end
+    assert "final return: mean of the last bin (10,000 steps)" in short and "over the first and the last 10,000" in short
+    assert "a trailing mean over 10,000 steps" in short and "cut to a quarter of the shortest run (20,000 steps)" in short
+    assert "| Hopper-v4 | peak 6.0 at 0.02M; end 6.0 |" in short                # unsmoothed: mean [5, 6]
+    mid = texts[200_000]
+    # 20 bins, a quarter is 5: final return the mean of bins 15-19, (15 + ... + 19) / 5 = 17 and 27
+    assert "## Final return (last 50,000 steps)" in mid and "| Hopper-v4 | 22.0 +- 5.0 |" in mid
+    assert "## TV step per update (first and last 50,000 steps)" in mid and "a trailing mean over 50,000 steps" in mid
+    # tv 0.01 ... 0.20: the first five bins' mean 0.03, the last five's 0.18
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0300 -> 0.1800 |" in mid
+    full = texts[1_000_000]
+    assert "## Final return (last 50,000 steps)" in full and "## TV step per update (first and last 100,000 steps)" in full
+    assert "a trailing mean over 204,800 steps, in whole bins" in full and "cut to a quarter" not in full
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0550 -> 0.9550 |" in full            # ten bins each end
+    # a partial run included with --partial does not shorten the windows: they follow total_steps
+    fake_run(str(tmp_path / "1000000"), "Hopper-v4", "geppo", 2, np.arange(3.0), total=1_000_000)
+    assert plot.summarise(str(tmp_path / "1000000"), partial=True)["windows"]["final"] == 50_000
+    # a README block of the short run: the same section, its body
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in readme.read_text()
+
+
+def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
+    """The mean over envs of GePPO's improvement, in average and final return, with the
+    bootstrap interval of that mean (each env's and algorithm's seeds resampled independently),
+    against an enumeration by hand."""
+    # one env: the same draws as bootstrap_improvement, so the same interval
+    g, b = [2571.4, 2965.4, 2746.0, 2511.9, 3118.8], [2735.9, 2401.3, 2545.9, 2525.1, 2428.0]
+    assert plot.bootstrap_mean_improvement([(g, b)]) == plot.bootstrap_improvement(g, b)
+    # two envs written out: a fresh Generator(0), draws in the order g1, b1, g2, b2
+    g2, b2 = [10.0, 30.0, 20.0], [10.0, 12.0]
+    rng = np.random.default_rng(0)
+    draws = [np.asarray(x)[rng.integers(0, len(x), (10_000, len(x)))].mean(1) for x in (g, b, g2, b2)]
+    mean = (100 * (draws[0] - draws[1]) / draws[1] + 100 * (draws[2] - draws[3]) / draws[3]) / 2
+    assert plot.bootstrap_mean_improvement([(g, b), (g2, b2)]) == pytest.approx(tuple(np.percentile(mean, [2.5, 97.5])),
+                                                                                rel=1e-12)
+    assert plot.bootstrap_mean_improvement([(g, b), ([1.0], b2)]) is None          # one seed: no interval
+    root = str(tmp_path)
+    # Hopper: GePPO [100, 200] against PPO [100, 100]: +50 %, a resample +0, +50 or +100 % with chance 1/4, 1/2, 1/4;
+    # Walker2d: +0 % in every resample; Ant: +200 % in every resample
+    for env, gs, bs in (("Hopper-v4", (100, 200), (100, 100)), ("Walker2d-v4", (100, 100), (100, 100)),
+                        ("Ant-v5", (300, 300), (100, 100))):
+        for seed, (x, y) in enumerate(zip(gs, bs)):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    fake_run(root, "Hopper-v4", "ppo-adapt", 0, [150] * 6, eps=0.2)               # one seed
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Ant-v5"])
+    heading, lines = plot.section(s, "headline")
+    assert heading == "## Mean improvement over envs, with its 95 % interval"
+    # over the three: (50 + 0 + 200) / 3; a resample's mean is 200/3, 250/3 or 100 (each at least 1/4: the ends);
+    # without Ant: (50 + 0) / 2, a resample 0, 25 or 50; PPO-Adapt has Hopper only, at one seed
+    assert lines[:6] == [
+        "| mean over envs | GePPO vs PPO | GePPO vs PPO-Adapt |", "|---|---|---|",
+        "| average return throughout training | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |",
+        "| final return (last 10,000 steps) | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
+        "no interval) (1 env) |",
+        "| final return (last 10,000 steps), without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
+        "one seed: no interval) (1 env) |"]
+    # the average table's mean rows are the same numbers, without the interval; table() leaves the section out
+    # unless asked, and --extra asks
+    assert "| **mean over envs** | | | | | **+83.3 %** (3 envs) | **+0.0 %** (1 env) |" in plot.table(s)
+    assert "## Mean improvement" not in plot.table(s) and heading in plot.table(s, extra=True)
+    plot.main([root, "--table", "--no-plots", "--extra", "--md", str(tmp_path / "t.md")])
+    assert "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0]" in (tmp_path / "t.md").read_text()
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 Walker2d-v4 --seeds 0-1 : headline -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| average return throughout training | +25.0 % [+0.0, +50.0] (2 envs) |" in readme.read_text()
+    assert "without" not in readme.read_text()                 # no Ant tabled: no row without it
+
+
+def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
+    """PPO's final return (mean over seeds of the last 50,000 steps of a 200,000-step run), the
+    first step where GePPO's seed-mean return smoothed over the same 50,000 steps reaches it,
+    and the share of PPO's steps saved; not reached where it never does; the range row."""
+    root, total = str(tmp_path), 200_000
+    j = np.arange(20.0)                        # bins 0-19; bin j ends at step 10,000 (j + 1)
+    # Hopper: PPO's final (92 + 110) / 2 = 101; GePPO's seed mean 10 (j + 1), over 5 bins 10 (j - 1) from bin 4 on
+    # (5 (j + 2) before): 100 at bin 11, 110 at bin 12, step 130,000, so 1 - 130,000 / 200,000 = 35 % saved
+    for seed, (g, b) in enumerate(((10 * (j + 1) - 5, 92), (10 * (j + 1) + 5, 110))):
+        fake_run(root, "Hopper-v4", "geppo", seed, g, total=total)
+        fake_run(root, "Hopper-v4", "ppo", seed, [b] * 20, total=total, eps=0.2)
+    # Walker2d: GePPO 50 throughout against PPO's 100: not reached; Swimmer: 200 against 100, at the first bin
+    for env, g, b in (("Walker2d-v4", 50, 100), ("Swimmer-v4", 200, 100)):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [g] * 20, total=total)
+            fake_run(root, env, "ppo", seed, [b] * 20, total=total, eps=0.2)
+    fake_run(root, "Ant-v5", "geppo", 0, [1.0] * 20, total=total)                 # no PPO: left out
+    s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5"])
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 101, 50_000) == 130_000
+    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 100, 50_000) == 120_000    # reaching is >=
+    heading, lines = plot.section(s, "reach")
+    assert heading == "## Samples to reach PPO's final return (means over 50,000 steps)"
+    assert lines[:6] == ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|",
+                         "| Hopper-v4 | 101.0 +- 9.0 | 130,000 | 35.0 % |",
+                         "| Walker2d-v4 | 100.0 +- 0.0 | not reached | |",
+                         "| Swimmer-v4 | 100.0 +- 0.0 | 10,000 | 95.0 % |",
+                         "| **range over envs** | | | **35.0 % to 95.0 %** (2 of 3 envs reach it) |"]
+    assert "1 - that step / PPO's 200,000 steps." in lines[-1]
+    one = plot.summarise(root, only=["Walker2d-v4", "Swimmer-v4"])
+    assert "| **range over envs** | | | **95.0 %** (1 of 2 envs reaches it) |" in plot.section(one, "reach")[1]
+    assert plot.section(plot.summarise(root, only=["Ant-v5"]), "reach")[1] == ["No env has runs of GePPO and of PPO."]
+    assert heading in plot.table(s, extra=True) and heading not in plot.table(s)
+    # a short run's windows: 60,000 steps, the last bin, GePPO [40, 100, 100, 100, 100, 160] and [140, 200, ...]
+    # unsmoothed, mean 90, 150, ...; PPO's final 100: reached at the second bin, 1 - 20,000 / 60,000 saved
+    make_fake_sweep(str(tmp_path / "short"))
+    heading, lines = plot.section(plot.summarise(str(tmp_path / "short")), "reach")
+    assert heading.endswith("(means over 10,000 steps)") and "| Hopper-v4 | 100.0 +- 50.0 | 20,000 | 66.7 % |" in lines
+
+
+def test_plot_robust_statistics_by_hand(tmp_path):
+    """IQM of min-max normalised scores and the probability of improvement (Agarwal et al.,
+    2021), with stratified bootstrap intervals, against numbers by hand."""
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(1)
+    for n in range(1, 14):                                   # floor(n/4) cut from each end, as trim_mean
+        x = rng.normal(size=(3, n))
+        np.testing.assert_allclose(plot.iqm(x, 1), scipy_stats.trim_mean(x, 0.25, axis=1))
+    assert plot.iqm(np.array([5.0, 0, 1, 2, 3, 4, 100, -50])) == pytest.approx(2.5)     # mean of 1, 2, 3, 4
+    # pairs (1, 2), (1, 2), (2, 2), (2, 2), (3, 2), (3, 2): 0 + 0 + 1/2 + 1/2 + 1 + 1 over 6
+    assert plot.improvement_probability([1.0, 2, 3], [2.0, 2]) == pytest.approx(0.5)
+    root = str(tmp_path / "hand")
+    # Hopper's runs span 0 to 8: GePPO (4, 8) -> (0.5, 1), PPO (0, 4) -> (0, 0.5), PPO-Adapt (2, 6) -> (0.25, 0.75);
+    # Walker2d's 10 to 50: GePPO (30, 50) -> (0.5, 1), PPO (10, 10) -> (0, 0), PPO-Adapt (50, 10) -> (1, 0)
+    for env, runs_of in (("Hopper-v4", {"geppo": (4, 8), "ppo": (0, 4), "ppo-adapt": (2, 6)}),
+                         ("Walker2d-v4", {"geppo": (30, 50), "ppo": (10, 10), "ppo-adapt": (50, 10)})):
+        for algo, values in runs_of.items():
+            for seed, v in enumerate(values):
+                fake_run(root, env, algo, seed, [v] * 6, eps=0.1 if algo == "geppo" else 0.2)
+    s = plot.summarise(root)
+    z = plot.normalised_scores(s["groups"], ["Hopper-v4", "Walker2d-v4"], ["geppo", "ppo", "ppo-adapt"])
+    np.testing.assert_allclose(z["Walker2d-v4", "ppo-adapt"], [1, 0])
+    np.testing.assert_allclose(z["Hopper-v4", "ppo-adapt"], [0.25, 0.75])
+    heading, lines = plot.section(s, "robust")
+    assert heading == "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return"
+    # IQM of 4 scores: the middle 2 of the sorted: GePPO (0.5, 1) -> 0.75; PPO (0, 0) -> 0; PPO-Adapt (0.25, 0.75) -> 0.5
+    # P(GePPO > PPO): Hopper (4, 8) vs (0, 4): (1 + 1/2 + 1 + 1) / 4, Walker2d 1, mean 0.9375;
+    # P(GePPO > PPO-Adapt): Hopper (4, 8) vs (2, 6): 3/4, Walker2d (30, 50) vs (50, 10): 2.5/4, mean 0.6875
+    # IQM intervals by enumeration (each env's two seeds drawn again; a chance of at least 1/16 > 2.5 % at each end):
+    # GePPO draws k of four 1s (the rest 0.5): k <= 1 gives 0.5 (5/16), k >= 3 gives 1; PPO: Hopper's two draws
+    # of (0, 0.5), Walker2d's 0: 0 or, both 0.5 (1/4), 0.25; PPO-Adapt: lowest both 0.25 and both 0,
+    # (0 + 0.25) / 2 = 0.125 (1/16), highest both 0.75 and both 1, 0.875
+    rows = [line.split(" | ")[:3] + [line.split(" | ")[3].split(" [")[0]] for line in lines[2:5]]
+    assert rows == [["| GePPO", "4", "0.75 [0.50, 1.00]", " |"], ["| PPO", "4", "0.00 [0.00, 0.25]", "0.94"],
+                    ["| PPO-Adapt", "4", "0.50 [0.12, 0.88]", "0.69"]]
+    # the intervals are the stratified bootstrap written out: a fresh Generator(0), per algorithm each env's draws
+    # in turn (for P(GePPO > X): GePPO's then X's, env by env)
+    def written_out(strata, statistic):
+        rng = np.random.default_rng(0)
+        drawn = [x[rng.integers(0, len(x), (10_000, len(x)))] for x in strata]
+        return tuple(np.percentile(statistic(drawn), [2.5, 97.5]))
+    g, p = [z["Hopper-v4", "geppo"], z["Walker2d-v4", "geppo"]], [z["Hopper-v4", "ppo"], z["Walker2d-v4", "ppo"]]
+    lo, hi = written_out(g, lambda d: scipy_stats.trim_mean(np.concatenate(d, 1), 0.25, axis=1))
+    assert f"0.75 [{lo:.2f}, {hi:.2f}]" in lines[2]
+    def prob_all(d):            # per resample r: per env the pairs' mean, then the mean over the two envs
+        return np.array([np.mean([np.mean([(x > y) + 0.5 * (x == y) for x in d[i][r] for y in d[i + 1][r]])
+                                  for i in (0, 2)]) for r in range(10_000)])
+    lo, hi = written_out([g[0], p[0], g[1], p[1]], prob_all)
+    assert lines[3].endswith(f"| 0.94 [{lo:.2f}, {hi:.2f}] |")
+    # stratified, not pooled: an algorithm at the bottom of one env and the top of the other resamples to the
+    # same four scores (0, 0, 1, 1) every time, so its IQM and its P(GePPO > X) have no spread
+    root = str(tmp_path / "strata")
+    for env, (x, y) in (("Hopper-v4", (0, 10)), ("Walker2d-v4", (10, 0))):
+        for seed in (0, 1):
+            fake_run(root, env, "geppo", seed, [x] * 6)
+            fake_run(root, env, "ppo", seed, [y] * 6, eps=0.2)
+    lines = plot.section(plot.summarise(root), "robust")[1]
+    assert lines[2:4] == ["| GePPO | 4 | 0.50 [0.50, 0.50] |  |", "| PPO | 4 | 0.50 [0.50, 0.50] | 0.50 [0.50, 0.50] |"]
+    assert "in the 2 envs with runs of each" in lines[-1] and "of GePPO, PPO (0: its lowest run" in lines[-1]
+    # a single seed in a stratum: no interval; an env without every algorithm is left out; equal runs score 1/2
+    fake_run(root, "Swimmer-v4", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "geppo", 0, [3.0] * 6)
+    fake_run(root, "Ant-v5", "ppo", 0, [3.0] * 6, eps=0.2)
+    s = plot.summarise(root)
+    assert plot.normalised_scores(s["groups"], ["Ant-v5"], ["geppo", "ppo"])["Ant-v5", "ppo"].tolist() == [0.5]
+    lines = plot.section(s, "robust")[1]
+    assert lines[2] == "| GePPO | 5 | 0.50 (a single seed: no interval) |  |" and "in the 3 envs" in lines[-1]
+    assert plot.section(s, "robust")[0] in plot.table(s, extra=True)
+
+
+def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypatch):
+    """The figures' default smoothing is cut to a quarter of a short run and the title says
+    so; the x axis counts steps in k and M; the figure, its labels and the TV targets' labels
+    are large enough to read."""
+    assert [plot.steps_label(x) for x in (0, 500, 10_000, 12_500, 250_000, 1_000_000, 1_500_000)] == \
+        ["0", "500", "10k", "12.5k", "250k", "1M", "1.5M"]
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    seen = {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        seen[os.path.basename(os.path.dirname(path)) + "/" + os.path.basename(path)] = dict(
+            title=ax.get_title("left").split("\n")[1], y=tuple(ax.get_lines()[0].get_ydata()),
+            tick=ax.xaxis.get_major_formatter()(250_000), size=tuple(fig.get_size_inches()), dpi=fig.dpi,
+            notes=[(t.get_text(), t.get_fontsize(), t.xy[1]) for t in ax.texts], ylim=ax.get_ylim())
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    for total in (20_000, 1_000_000):
+        root = str(tmp_path / f"r{total}")
+        for seed in (0, 1):
+            fake_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed, total=total)
+        s = plot.summarise(root)
+        plot.plot(s, str(tmp_path / f"r{total}"))
+        plot.plot(s, str(tmp_path / f"w{total}"), window=30_000)          # a window asked for is kept
+    runs = plot.summarise(str(tmp_path / "r20000"))["groups"]["Hopper-v4", "geppo"]["runs"]
+    short, full = seen["r20000/Hopper-v4_return.png"], seen["r1000000/Hopper-v4_return.png"]
+    assert short["title"] == "mean over seeds, $\\pm$1/2 SE, unsmoothed"
+    assert short["y"] == tuple(plot.group_curve(runs, "curve", 10_000)[1]) == (5.0, 6.0)
+    assert full["title"] == "mean over seeds, $\\pm$1/2 SE, trailing mean over 200,000 steps"
+    assert seen["w20000/Hopper-v4_return.png"]["title"].endswith("trailing mean over 30,000 steps")
+    assert full["tick"] == "250k" and full["size"] >= (6.4, 4.4) and full["dpi"] >= 150
+    tv = seen["r1000000/Hopper-v4_tv.png"]
+    assert [(text, y) for text, _, y in tv["notes"]] == [("$\\epsilon_{PPO}/2$ = 0.1", 0.1),
+                                                         ("$\\epsilon_{GePPO}/2$ = 0.05", 0.05)]
+    assert min(size for _, size, _ in tv["notes"]) >= 9
+    lo, hi = seen["r20000/Hopper-v4_tv.png"]["ylim"]
+    assert hi - 0.1 > 0.07 * (hi - lo)                  # room above the top target for its label, inside the axes
+
+
+def test_plot_speaks_of_runs_without_a_finished_episode_and_of_a_bad_md_path(tmp_path, capsys):
+    out = run(tmp_path / "root", "x", "--total-steps", "768")
+    rows = list(csv.DictReader(open(os.path.join(out, "progress.csv"))))
+    with open(os.path.join(out, "progress.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows([{**r, "return_mean": ""} for r in rows])
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "root"), "--table", "--no-plots", "--partial"])
+    assert "logs no finished episode" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([str(tmp_path / "root"), "--table", "--no-plots", "--md", str(tmp_path)])
+    assert "is a directory; give the Markdown file" in capsys.readouterr().err

@@ -1,0 +1,277 @@
+"""sweep.py: the queue, restart decisions, --index, locks, and one real sweep."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import cli
+import plot
+import runs
+import sweep
+
+from conftest import HERE, run, load, wait_for, ENV_MODULE
+
+
+def dry_run(capsys, *argv):
+    assert sweep.main(["--dry-run", *argv]) == 0
+    return [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
+
+
+def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
+    lines = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
+                    "--", "--n", "512")
+    outs = [line.split("--out ")[1].split()[0] for line in lines]
+    assert [os.path.basename(o) for o in outs] == [f"{e}__{a}__{s}" for s in (0, 1) for e in ("Pendulum-v1", "MountainCarContinuous-v0")
+                                                    for a in ("geppo", "ppo")]
+    assert all(line.endswith("--n 512") and " new: " in line for line in lines)
+    assert "--env MountainCarContinuous-v0 --algo ppo --seed 1" in lines[7]
+    picked = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1",
+                     "--root", str(tmp_path), "--index", "5")
+    assert len(picked) == 1 and picked[0].startswith("[5] new:") and "Pendulum-v1__ppo__1" in picked[0]
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--index", "1", "--dry-run"])
+    for extra, message in ((["--seed", "5"], "the sweep sets --env, --algo, --seed"),
+                           (["--se", "5"], "unrecognized arguments: --se 5"),     # an abbreviation of --seed
+                           (["--n", "x"], "argument --n: invalid int value: 'x'")):
+        with pytest.raises(SystemExit):
+            sweep.main(["--envs", "Pendulum-v1", "--root", str(tmp_path), "--dry-run", "--", *extra])
+        assert message in capsys.readouterr().err
+
+
+def test_finished_unfinished_new(tmp_path, capsys):
+    def run_dir(algo, steps=None, config=True):
+        d = tmp_path / f"Pendulum-v1__{algo}__0"
+        d.mkdir()
+        if config:      # what geppo.py writes, in part
+            (d / "config.json").write_text(json.dumps({"env": "Pendulum-v1", "algo": algo, "nu": [1.0], "out": str(d),
+                                                       "command": "geppo.py", "n": 512, "total_steps": 4096,
+                                                       "epochs": 2, "hidden_pi": [64, 64]}))
+        if steps is not None:
+            np.savez(d / "checkpoint.npz", steps=steps)
+        return str(d)
+    done, part, died = run_dir("geppo", 4096), run_dir("ppo", 3584), run_dir("ppo-adapt")
+    assert sweep.run_status(done) == ("done", 4096)
+    assert sweep.run_status(part) == ("resume", 3584)               # 3584 + 512 <= 4096: room for one more batch
+    assert sweep.run_status(died) == ("new", 0)                     # its own config.json, no checkpoint: afresh
+    assert sweep.run_status(str(tmp_path / "nothing")) == ("new", 0)
+    cfg = json.loads(open(os.path.join(died, "config.json")).read())
+    for other in ({**cfg, "out": str(tmp_path / "elsewhere")}, {**cfg, "resumes": [1024]},
+                  {k: v for k, v in cfg.items() if k != "command"}):   # another's, resumed, not geppo.py's
+        (tmp_path / "other").mkdir(exist_ok=True)
+        (tmp_path / "other" / "config.json").write_text(json.dumps(other))
+        assert sweep.run_status(str(tmp_path / "other")) == ("foreign", 0)   # geppo.py would refuse it too
+    shipped = tmp_path / "shipped"                                 # logged updates, no checkpoint: left alone
+    shipped.mkdir()
+    (shipped / "progress.csv").write_text("steps,update\n512,1\n")
+    assert sweep.run_status(str(shipped)) == ("logs", 0)
+    (shipped / "progress.csv").write_text("steps,update\n")          # a header of no run geppo.py would replace
+    assert sweep.run_status(str(shipped)) == ("foreign", 0)
+    assert sweep.run_status(done, total=8192) == ("resume", 4096)
+    argv = ["--envs", "Pendulum-v1", "--algos", "geppo", "ppo", "ppo-adapt", "--seeds", "0", "--root", str(tmp_path)]
+    lines = dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")      # the settings of the runs there
+    assert lines[0].startswith("[0] skip") and "finished at 4,096 steps" in lines[0]
+    assert lines[1].startswith("[1] resume:") and lines[1].endswith(f"--resume {part}")
+    assert lines[2].startswith("[2] new:") and f"--out {died}" in lines[2]
+    lines = dry_run(capsys, *argv, "--", "--n", "512", "--total-steps=8192", "--epochs", "2")
+    assert lines[0].endswith(f"--resume {done} --total-steps 8192")   # only --total-steps goes with --resume
+    assert lines[2].endswith("--total-steps=8192 --epochs 2")
+    with pytest.raises(SystemExit):                       # a new setting would sit beside the old one's runs
+        sweep.main(["--dry-run", *argv, "--", "--n", "512", "--epochs=3"])
+    assert f"{done} was started with --epochs 2, and the flags after -- make it 3" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(["--dry-run", *argv, "--", "--n", "512", "--epochs", "2", "--hidden", "8", "8"])
+    assert "was started with --hidden-pi [64, 64], and the flags after -- make it [8, 8]" in capsys.readouterr().err
+    os.remove(os.path.join(part, "config.json"))          # a checkpoint without its config.json: left alone
+    assert sweep.run_status(part) == ("damaged", 0)
+    assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[1] == f"[1] skip {part}: it holds a checkpoint but no config.json; " \
+                                        "restore config.json, or move the directory away to run it again"
+    with open(os.path.join(died, "config.json"), "w") as f:
+        f.write('{"n": 512}')                                             # a config.json geppo.py did not write
+    assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[2] == f"[2] skip {died}: it holds a config.json " \
+        "that geppo.py did not leave there for a run of this directory that died before its first checkpoint " \
+        "(written by hand, or for another directory, or resumed); move the directory away to run it again"
+    fd = runs.try_lock(done)
+    assert sweep.busy(done) and not sweep.busy(died)                       # a geppo.py holds done's lock
+    os.close(fd)
+    assert not sweep.busy(done)
+
+
+def test_tiny_sweep_end_to_end_then_skips(tmp_path):
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "--algos", "geppo", "ppo",
+           "--seeds", "0", "--jobs", "2", "--root", str(tmp_path), "--",
+           "--total-steps", "4096", "--n", "512", "--minibatches", "8", "--epochs", "2"]
+    died = tmp_path / "InvertedPendulum-v4__ppo__0"              # a run that died before its first checkpoint
+    died.mkdir()
+    (died / "config.json").write_text(json.dumps({"env": "InvertedPendulum-v4", "algo": "ppo", "nu": [1.0],
+                                                  "command": "geppo.py", "out": str(died)}))
+    (died / "progress.csv").write_text("steps,update\n")
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "2 finished" in out.stdout
+    for algo in ("geppo", "ppo"):
+        d = tmp_path / f"InvertedPendulum-v4__{algo}__0"
+        assert sweep.run_status(str(d)) == ("done", 4096)
+        assert "logging to" in (d / "stdout.txt").read_text()
+        assert plot.load_run(str(d))["finished"]
+    assert "of a run that stopped before its first checkpoint; starting afresh" in (died / "stdout.txt").read_text()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.count("] skip ") == 2 and "2 skipped" in out.stdout, out.stdout
+
+
+def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
+    """A child that exits with an error (here its env raises at step 600) is counted as
+    failed, its stdout.txt named, and the sweep exits 1; the other runs go on."""
+    (tmp_path / "failing.py").write_text(ENV_MODULE.replace("ENV_ID", "Fine-v0") + '\ngym.register(id="Fails-v0", '
+                                         'entry_point=__name__ + ":CountEnv", kwargs={"fail_at": 600})\n')
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "failing:Fails-v0", "failing:Fine-v0",
+           "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path / "root"), "--",
+           "--total-steps", "1024", "--n", "512", "--minibatches", "8", "--epochs", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    bad = tmp_path / "root" / "failing_Fails-v0__ppo__0"
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
+    assert "failed at environment step 600: RuntimeError: the simulation diverged" in (bad / "stdout.txt").read_text()
+    assert sweep.run_status(str(tmp_path / "root" / "failing_Fine-v0__ppo__0"))[0] == "done"
+
+
+def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys):
+    """The settings of every (env, algo) are checked as geppo.py checks them, env
+    included, before any run starts, and a root holds one setting: a run of the same
+    (env, algo) under it, queued or not, with other settings stops the sweep."""
+    root = str(tmp_path / "root")
+    base = ["--envs", "Pendulum-v1", "--seeds", "0", "--root", root, "--dry-run"]
+    for argv, message in (
+            (["--envs", "Pendulm-v1", "--root", root], "the runs of Pendulm-v1 geppo: unknown environment 'Pendulm-v1'"),
+            (base + ["--", "--weights", "uniform-2b-1"], "the runs of Pendulum-v1 ppo: --weights chooses GePPO's"),
+            (base + ["--", "--gamma", "1.5"], "the runs of Pendulum-v1 geppo: --gamma"),
+            (base + ["--", "--n", "512", "--total-steps", "600"], "--total-steps 600 must cover the warm-up batch"),
+            (base + ["--jobs", "0"], "--jobs must be at least 1, got 0"),
+            (base + ["--seeds", "-1"], "--seeds must be integers >= 0, got -1"),
+            (["--envs", "Pendulum-v1", "--root", __file__], "is a file; give a directory")):
+        with pytest.raises(SystemExit):
+            sweep.main(argv)
+        assert message in capsys.readouterr().err, argv
+    assert not os.path.exists(root)
+    done = os.path.join(root, "Pendulum-v1__ppo__0")
+    cli.main(["--env", "Pendulum-v1", "--algo", "ppo", "--seed", "0", "--n", "256", "--minibatches", "4",
+                "--epochs", "1", "--total-steps", "512", "--out", done])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):                     # seed 1 with the defaults beside seed 0 with --n 256
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", root, "--dry-run"])
+    assert f"{done} was started with --n 256, and the flags after -- make it 2048" in capsys.readouterr().err
+    os.rename(os.path.join(done, "checkpoint.npz"), tmp_path / "ckpt.npz")      # its log alone counts too
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", root, "--dry-run"])
+    assert f"{done} was started with --n 256" in capsys.readouterr().err
+    os.rename(tmp_path / "ckpt.npz", os.path.join(done, "checkpoint.npz"))
+    cfg_path = os.path.join(done, "config.json")              # an earlier version's round-off, and a key since gone
+    json.dump({**json.load(open(cfg_path)), "eps": 0.2 * (1 - 1e-15), "nu": [0.9999999999999996], "old": 1},
+              open(cfg_path, "w"))
+    lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", root, "--",
+                    "--n", "256", "--minibatches", "4", "--epochs", "1", "--total-steps", "1024")
+    assert lines[0].endswith(f"--resume {done} --total-steps 1024") and " new: " in lines[1]
+    assert plot.rounded is sweep.rounded                     # one rule: the runs plot.py groups, sweep.py resumes
+    json.dump({**json.load(open(cfg_path)), "eps": 0.2 * (1 - 1e-9)}, open(cfg_path, "w"))     # not round-off
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--root", root, "--dry-run", "--",
+                    "--n", "256", "--minibatches", "4", "--epochs", "1"])
+    assert f"{done} was started with --eps 0.1999999998" in capsys.readouterr().err
+
+
+def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
+    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
+           "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512",
+           "--minibatches", "8"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    log = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt"
+    wait_for(proc, lambda: log.exists() and "\nsteps " in log.read_text(), 120, "print a progress line")
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=30)[0]
+    assert proc.returncode == 130 and "stopped at" in out and "1 stopped early" in out, out
+    status, steps = sweep.run_status(str(log.parent))
+    assert status == "resume" and 512 < steps < 1_000_000
+    assert "checkpoint" in log.read_text()
+
+
+@pytest.mark.skipif(sweep.fcntl is None, reason="run directory locks need fcntl (POSIX)")
+def test_a_sweep_leaves_a_directory_that_a_geppo_process_holds(tmp_path, capsys):
+    """A geppo.py started by hand in a sweep's run directory, still in its warm-up
+    (config.json, no checkpoint), holds the directory's lock: the sweep skips it and
+    deletes nothing."""
+    import fcntl
+    d = tmp_path / "InvertedPendulum-v4__geppo__0"
+    d.mkdir()
+    started = json.dumps({"env": "InvertedPendulum-v4", "algo": "geppo", "nu": [1.0], "command": "geppo.py", "out": str(d)})
+    (d / "config.json").write_text(started)          # what a dead run would leave too: only the lock tells them apart
+    (tmp_path / "InvertedPendulum-v4__ppo__0").mkdir()
+    (tmp_path / "InvertedPendulum-v4__ppo__0" / "config.json").write_text("{}")     # a foreign one, left alone too
+    fd = os.open(d, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        code = sweep.main(["--envs", "InvertedPendulum-v4", "--algos", "geppo", "ppo", "--seeds", "0", "--root", str(tmp_path)])
+    finally:
+        os.close(fd)
+    out = capsys.readouterr().out
+    assert "a geppo.py process is writing to it" in out and code == 0
+    assert "0 skipped as already finished, 1 left alone (their skip lines say why), 1 busy in another process" in out
+    assert (tmp_path / "InvertedPendulum-v4__ppo__0" / "config.json").read_text() == "{}"
+    assert (d / "config.json").read_text() == started
+
+
+def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
+    d = tmp_path / "InvertedPendulum-v4__ppo__0"
+    d.mkdir()
+    with open(d / "sweep.lock", "w") as lock:                      # as a child of another sweep holds it
+        sweep.fcntl.flock(lock, sweep.fcntl.LOCK_EX | sweep.fcntl.LOCK_NB)
+        out = subprocess.run([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4",
+                              "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1024",
+                              "--n", "512", "--minibatches", "8"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "another sweep is running it" in out.stdout and "1 busy" in out.stdout, out.stdout
+    assert not (d / "config.json").exists()
+
+
+def test_the_sweeps_settings_check_sees_seeds_of_two_digits(tmp_path, capsys):
+    root = tmp_path / "root"
+    out = run(tmp_path, "seed12", "--total-steps", "768", "--gamma", "0.99")
+    (root).mkdir()
+    shutil.copytree(out, root / "Hopper-v4__geppo__12")
+    os.remove(root / "Hopper-v4__geppo__12" / "checkpoint.npz")
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", "Hopper-v4", "--algos", "geppo", "--seeds", "0", "--root", str(root), "--dry-run"])
+    assert "Hopper-v4__geppo__12 was started with --" in capsys.readouterr().err
+
+
+def test_a_sweeps_lock_is_held_while_its_run_is_alive_even_when_the_sweep_is_gone(tmp_path):
+    """Each run's sweep.lock passes to its geppo.py child: a sweep killed with kill -9
+    leaves the lock held for as long as the run goes on, so a second sweep cannot start
+    beside it, and free once the run has ended."""
+    import fcntl
+    root = tmp_path / "root"
+    sweep_proc = subprocess.Popen([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "Hopper-v4", "--algos",
+                                   "geppo", "--seeds", "0", "--root", str(root), "--jobs", "1", "--", "--n", "256",
+                                   "--minibatches", "8", "--epochs", "2", "--total-steps", "2560"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    d = root / "Hopper-v4__geppo__0"
+    deadline = time.time() + 120
+    while not (d / "config.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert (d / "sweep.lock").exists(), "the sweep did not start its run"
+    sweep_proc.kill()
+    sweep_proc.wait()
+
+    def free():
+        with open(d / "sweep.lock") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except OSError:
+                return False
+    assert not free()                                          # the sweep is gone, its run is not
+    while not free() and time.time() < deadline + 120:
+        time.sleep(0.1)
+    assert free() and int(load(str(d))["steps"]) == 2560          # freed when the run had finished
