@@ -420,7 +420,7 @@ def main(argv=None):
     if args.out == "":        # as for --resume: an unset $DIR in a script
         parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
     cfg = configure(parser, args)
-    out, lock = new_run_dir(parser, cfg, sys.argv if argv is None else [GEPPO, *argv])
+    out, lock = new_run_dir(parser, cfg, [GEPPO, *(sys.argv[1:] if argv is None else argv)])   # `geppo` too
     return learn_in(cfg, out, lock)
 
 

@@ -15,6 +15,36 @@ import time
 
 import numpy as np
 
+SAID = set()        # the warnings that making an env has printed in this process (make_env says each once)
+
+
+def gym_make(env_id, **kwargs):
+    """gym.make, printing each warning it gives at most once a process: the same env is
+    made several times a run (checked first, trained on, evaluated on), and Gymnasium's
+    'out of date' for the v4 ids and MuJoCo's 'settotalmass' for their models, which
+    the README explains, would otherwise come with each."""
+    import warnings
+    import gymnasium as gym
+    try:
+        import mujoco            # MuJoCo's compiler warns through this hook, not Python's warnings
+        mujoco.set_mju_user_warning(lambda text: once("WARNING: " + text))
+    except ImportError:
+        pass
+    with warnings.catch_warnings(record=True) as caught:     # the filters still apply: an ignored one stays so
+        try:
+            return gym.make(env_id, **kwargs)
+        finally:
+            for w in caught:
+                once(warnings.formatwarning(w.message, w.category, w.filename, w.lineno, w.line).rstrip("\n"))
+
+
+def once(text):
+    """text on stderr, unless this process has printed it already."""
+    if text not in SAID:
+        SAID.add(text)
+        print(text, file=sys.stderr, flush=True)
+
+
 def set_rng_state(bit_generator, text, key):
     """A random stream's state from its JSON in a checkpoint, or an error naming the key."""
     try:
@@ -48,7 +78,7 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     kwargs = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
     named = env_id + (f" with {json.dumps(kwargs)}" if kwargs else "")
     try:
-        env = gym.make(env_id, **kwargs)
+        env = gym_make(env_id, **kwargs)
     except (gym.error.UnregisteredEnv, gym.error.DeprecatedEnv) as e:      # the id; its module, if any, was imported
         module, _, name = env_id.rpartition(":")
         prefix = f"{module}:" if module else ""          # the module is needed again in a new process
@@ -73,7 +103,7 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     camera = tracking_camera(env) if render_mode == "rgb_array" and not chosen else {}
     if camera:          # Gymnasium's default view is a free camera that stays where the agent started
         try:
-            tracked = gym.make(env_id, **kwargs, **camera)
+            tracked = gym_make(env_id, **kwargs, **camera)
         except Exception:
             tracked = None          # an env that takes no camera at make time: its own view
         if tracked is not None:

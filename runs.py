@@ -306,9 +306,14 @@ def below_cwd(path):
 
 
 def geppo_command(*args):
-    """The command line that runs geppo.py with args, for the user to paste: this Python
-    (python_command) and geppo.py (relative below the working directory)."""
+    """The command line that runs geppo.py with args, for the user to paste, in the form the
+    user started with: `geppo ...` from the installed command (pyproject.toml's script),
+    else this Python (python_command) and geppo.py (relative below the working directory)."""
     import shlex
+    import shutil
+    started, installed = sys.argv[0] if sys.argv else "", shutil.which("geppo")
+    if os.path.basename(started) == "geppo" and installed and os.path.abspath(installed) == os.path.abspath(started):
+        return shlex.join(["geppo", *args])
     script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
     return shlex.join([python_command(), below_cwd(script), *args])
 

@@ -421,3 +421,18 @@ def test_an_env_returning_what_cannot_be_a_number_is_named(tmp_path, kwargs, mes
     env.reset(seed=0)
     with pytest.raises(SystemExit, match=re.escape(message)):
         env.step(np.zeros(1))
+
+
+def test_each_known_warning_of_making_an_env_is_printed_once_a_run(tmp_path):
+    """A HalfCheetah-v4 run makes its env three times (checked, trained on, evaluated on):
+    Gymnasium's 'out of date' and MuJoCo's 'settotalmass' come once each, and nothing
+    else comes before the run's first line."""
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "geppo.py"), "--env", "HalfCheetah-v4", "--n", "256",
+                           "--minibatches", "4", "--epochs", "1", "--total-steps", "512", "--eval-every", "256",
+                           "--episodes", "1", "--out", str(tmp_path / "hc")], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.count("is out of date") == 1 and proc.stderr.count("'settotalmass' is deprecated") == 1
+    assert [line for line in proc.stderr.splitlines() if line.strip()
+            and "is out of date" not in line and "settotalmass" not in line and "logger.deprecation(" not in line] == []
+    assert proc.stdout.startswith("geppo on HalfCheetah-v4")

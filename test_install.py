@@ -4,6 +4,7 @@ shipped run row for row."""
 import ast
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -206,3 +207,23 @@ def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
     for low in ("nets", "vtrace", "weights"):
         assert graph[low] == set(), f"{low}.py is at the bottom and imports {graph[low]}"
     assert not any("geppo" in graph[m] for m in ("envs", "runs", "agent"))
+
+
+def test_the_installed_geppo_command_trains_and_names_itself_in_what_it_prints(tmp_path):
+    """pip install makes a `geppo` command (pyproject.toml's script, cli:run); a run it starts
+    prints its commands as `geppo ...`, and config.json keeps the portable python geppo.py form."""
+    assert re.search(r'^\[project\.scripts\]\ngeppo = "cli:run"', open(os.path.join(HERE, "pyproject.toml")).read(), re.M)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    script = bin_dir / "geppo"          # what pip writes for the script: the interpreter, then cli.run
+    script.write_text(f"#!{sys.executable}\nimport sys\nsys.path.insert(0, {HERE!r})\nfrom cli import run\nrun()\n")
+    script.chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    proc = subprocess.run(["geppo", "--env", "Pendulum-v1", "--n", "256", "--minibatches", "4", "--epochs", "1",
+                           "--total-steps", "512", "--out", "run"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "  evaluate it    geppo --evaluate run --episodes 10\n" in proc.stdout
+    assert json.load(open(tmp_path / "run" / "config.json"))["command"].startswith("python ")
+    assert json.load(open(tmp_path / "run" / "config.json"))["command"].endswith(
+        "geppo.py --env Pendulum-v1 --n 256 --minibatches 4 --epochs 1 --total-steps 512 --out run")
