@@ -13,7 +13,7 @@ import numpy as np
 
 import nets
 from envs import make_env
-from runs import load_checkpoint, upgrade_config
+from rundir import load_checkpoint, upgrade_config
 
 
 def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):

@@ -28,8 +28,8 @@ import weights
 from agent import load_policy
 from envs import EVAL_CAP, CheckedEnv, check_renders, env_failure, evaluate, make_env, time_limit
 from geppo import ALGOS
-from runs import (Interrupt, Run, new_run_dir, load_checkpoint, lock_run_dir, try_lock, report, upgrade_config,
-                  geppo_command)
+from rundir import load_checkpoint, lock_run_dir, try_lock, upgrade_config
+from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 

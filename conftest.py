@@ -17,7 +17,7 @@ import pytest
 
 import cli
 import nets
-import runs
+import rundir
 
 HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, README.md and docs/
 
@@ -78,11 +78,11 @@ def run(tmp_path, name, *extra):
 def read_log(out, drop_time=True):
     with open(os.path.join(out, "progress.csv")) as f:
         rows = list(csv.DictReader(f))
-    return [{k: v for k, v in r.items() if not (drop_time and k in runs.TIME_COLUMNS)} for r in rows]
+    return [{k: v for k, v in r.items() if not (drop_time and k in rundir.TIME_COLUMNS)} for r in rows]
 
 
 def load(out):
-    return runs.load_checkpoint(os.path.join(out, "checkpoint.npz"))
+    return rundir.load_checkpoint(os.path.join(out, "checkpoint.npz"))
 
 
 def wait_for(proc, ready, seconds, what):
@@ -174,10 +174,10 @@ def fake_run(root, env, algo, seed, returns, minutes=1.0, total=60000, eps=0.1):
     json.dump({"env": env, "algo": algo, "seed": seed, "n": 10000, "total_steps": total, "eps": eps,
                "eps_ppo": 0.2}, open(os.path.join(d, "config.json"), "w"))
     with open(os.path.join(d, "progress.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=runs.COLUMNS)
+        w = csv.DictWriter(f, fieldnames=rundir.COLUMNS)
         w.writeheader()
         for i, ret in enumerate(returns):
-            row = dict.fromkeys(runs.COLUMNS, 0)
+            row = dict.fromkeys(rundir.COLUMNS, 0)
             row.update(steps=10000 * (i + 1), update=i + 1, return_mean="" if np.isnan(ret) else ret, eval_return="",
                        tv=0.01 * (i + 1), time=minutes * 60 * (i + 1) / len(returns))
             w.writerow(row)
@@ -275,3 +275,8 @@ def hostile(tmp_path, monkeypatch):
 
 
 HOSTILE_RUN = ["--n", "256", "--minibatches", "8", "--epochs", "2", "--seed", "1"]
+
+
+def files_of(out):
+    """Every file of a run directory and its bytes, to show that a refusal changed nothing."""
+    return {f: open(os.path.join(out, f), "rb").read() for f in sorted(os.listdir(out))}

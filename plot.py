@@ -41,7 +41,7 @@ import sys
 import numpy as np
 
 from geppo import ALGOS
-from runs import upgrade_config, file_name, rounded, NOT_SETTINGS
+from rundir import upgrade_config, file_name, rounded, NOT_SETTINGS
 
 BIN = 10_000
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour

@@ -40,7 +40,7 @@ import numpy as np
 from geppo import ALGOS
 from cli import CLI_ONLY, parse_args, configure
 from envs import make_env
-from runs import rounded, try_lock, run_name, upgrade_config, died_before_checkpoint, NOT_SETTINGS
+from rundir import rounded, try_lock, run_name, upgrade_config, died_before_checkpoint, NOT_SETTINGS
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs

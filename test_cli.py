@@ -15,7 +15,7 @@ import pytest
 import cli
 import nets
 import plot
-import runs
+import rundir
 import weights
 
 from conftest import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
@@ -217,7 +217,7 @@ def test_settings_that_cannot_be_written_or_trained_are_refused(tmp_path, hostil
         cli.main(["--env", hostile[0], "--env-kwargs", '{"g": 1e400}', "--out", str(tmp_path / "inf")])
     assert "not JSON of finite numbers" in capsys.readouterr().err and not os.path.exists(tmp_path / "inf")
     with pytest.raises(ValueError, match="Out of range float values are not JSON compliant"):
-        runs.write_config(str(tmp_path), {"g": math.inf})
+        rundir.write_config(str(tmp_path), {"g": math.inf})
     for kwargs, message in (({"actions": 0}, "a 1-D Box of at least one action"),
                             ({"width": 0.0}, "action bounds of width 0"), ({"width": 1e-30}, "width 1e-30")):
         with pytest.raises(SystemExit, match=re.escape(message)):
@@ -240,7 +240,7 @@ def test_wrong_advice_is_gone(tmp_path, monkeypatch, hostile):
     warm = tmp_path / "warm"
     warm.mkdir()
     shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
-    fd = runs.try_lock(str(warm))                              # a live run, before its first checkpoint
+    fd = rundir.try_lock(str(warm))                              # a live run, before its first checkpoint
     try:
         with pytest.raises(SystemExit):
             cli.main(["--evaluate", str(warm)])
@@ -254,7 +254,7 @@ def test_wrong_advice_is_gone(tmp_path, monkeypatch, hostile):
     assert os.listdir(sub / "rel") == ["config.json"]
     monkeypatch.chdir(tmp_path)
     cli.main(["--env", hostile[0], *HOSTILE_RUN, "--total-steps", "512", "--out", os.path.join("sub", "rel")])
-    assert runs.died_before_checkpoint(str(sub / "rel")) is False and os.path.exists(sub / "rel" / "checkpoint.npz")
+    assert rundir.died_before_checkpoint(str(sub / "rel")) is False and os.path.exists(sub / "rel" / "checkpoint.npz")
 
 
 def test_wrong_advice_warm_up_message(tmp_path, capsys):
@@ -262,7 +262,7 @@ def test_wrong_advice_warm_up_message(tmp_path, capsys):
     warm = tmp_path / "warm"
     warm.mkdir()
     shutil.copy(os.path.join(out, "config.json"), warm / "config.json")
-    fd = runs.try_lock(str(warm))
+    fd = rundir.try_lock(str(warm))
     try:
         with pytest.raises(SystemExit):
             cli.main(["--evaluate", str(warm)])

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-import runs
+import rundir
 
 from conftest import HERE, read_log
 
@@ -97,7 +97,7 @@ def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
     candidates = list(shipped_runs_with_a_kernel())
     if not candidates:
         pytest.skip("no shipped run under results/runs* records its BLAS kernel yet (config.json's 'blas')")
-    versions, kernels = runs.package_versions(), runs.blas_kernels()
+    versions, kernels = rundir.package_versions(), rundir.blas_kernels()
 
     def differences(cfg):
         return ([f"{name}: {versions.get(name)} here, {ver} in the run" for name, ver in cfg["versions"].items()
@@ -125,8 +125,8 @@ def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
     made = json.load(open(out / "config.json"))
     assert (made["versions"], made["blas"]) == (cfg["versions"], cfg["blas"]), "the run's process saw other ones"
     again = read_log(str(out))
-    shipped = [{k: v for k, v in r.items() if k not in runs.TIME_COLUMNS} for r in shipped]
-    settings = lambda c: {k: v for k, v in c.items() if k not in runs.NOT_SETTINGS and k != "total_steps"}
+    shipped = [{k: v for k, v in r.items() if k not in rundir.TIME_COLUMNS} for r in shipped]
+    settings = lambda c: {k: v for k, v in c.items() if k not in rundir.NOT_SETTINGS and k != "total_steps"}
     changed = sorted(k for k in settings(cfg).keys() | settings(made).keys() if cfg.get(k) != made.get(k))
     where = f"{d.parent.name}/{d.name} (made at {cfg['code']['commit'][:7]})" + (
         f"; settings now other than the run's: {changed}" if changed else "")
@@ -162,7 +162,7 @@ def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
     files = tracked.stdout.split() if tracked.returncode == 0 and tracked.stdout.strip() else os.listdir(HERE)
     modules = {f for f in files if f.endswith(".py") and "/" not in f     # a user's own scripts aside
                and not f.startswith("test_") and f != "conftest.py"}
-    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "envs.py", "runs.py", "cli.py", "agent.py"} <= modules
+    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "envs.py", "rundir.py", "runs.py", "cli.py", "agent.py"} <= modules
     assert {n for n in names if ".dist-info/" not in n} == modules
     (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
     requires = [line.split(":", 1)[1].replace(" ", "") for line in zipfile.ZipFile(wheel).read(meta).decode().splitlines()

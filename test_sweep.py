@@ -12,7 +12,7 @@ import pytest
 
 import cli
 import plot
-import runs
+import rundir
 import sweep
 
 from conftest import HERE, run, load, wait_for, ENV_MODULE
@@ -96,7 +96,7 @@ def test_finished_unfinished_new(tmp_path, capsys):
     assert dry_run(capsys, *argv, "--", "--n", "512", "--epochs", "2")[2] == f"[2] skip {died}: it holds a config.json " \
         "that geppo.py did not leave there for a run of this directory that died before its first checkpoint " \
         "(written by hand, or for another directory, or resumed); move the directory away to run it again"
-    fd = runs.try_lock(done)
+    fd = rundir.try_lock(done)
     assert sweep.busy(done) and not sweep.busy(died)                       # a geppo.py holds done's lock
     os.close(fd)
     assert not sweep.busy(done)

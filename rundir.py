@@ -1,0 +1,385 @@
+"""A run directory's files, as geppo.py writes and reads them: each written whole
+or not at all (write_atomic), the checkpoint, the progress.csv log, config.json
+(and what in it makes a run's setting), the record of the code and packages that
+made the run, and the lock that gives the directory one owner. What a run reads
+back is checked here, so that a damaged or foreign file stops with a message that
+names it, never a traceback from deep inside NumPy. runs.py's Run, the run as the
+training loop sees it, is built on these; plot.py and sweep.py read runs with them.
+"""
+import csv
+import io
+import json
+import os
+import sys
+import zipfile
+
+try:
+    import fcntl                  # POSIX: the lock that gives a run directory one owner
+except ImportError:
+    fcntl = None
+
+import numpy as np
+
+
+
+def write_atomic(path, write, dir_fd=None):
+    """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
+    a full disk or a power cut leaves the old file or the new one, whole, and no .tmp.
+    With dir_fd (the run directory's own descriptor: its lock), the file goes into that
+    directory, whatever its path names by now (a run directory renamed while its run
+    goes on, and another run started under the old name)."""
+    if dir_fd is not None and not {os.open, os.rename} <= os.supports_dir_fd:   # os.replace is os.rename's twin
+        dir_fd = None                     # not POSIX: by path
+    at = {} if dir_fd is None else {"dir_fd": dir_fd}
+    target = path if dir_fd is None else os.path.basename(path)
+    tmp = target + ".tmp"
+    try:
+        with os.fdopen(os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666, **at), "w+b") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())          # the data first: a rename could otherwise reach the disk before it
+        if dir_fd is None:
+            os.replace(tmp, path)
+            sync_dir(os.path.dirname(path))
+        else:
+            os.replace(tmp, target, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+            os.fsync(dir_fd)
+    finally:
+        try:                              # a failed write: the last file stays as it was
+            os.remove(tmp, **at)
+        except FileNotFoundError:
+            pass
+
+
+def sync_dir(d):
+    """Put the directory's entries (a rename) on disk, where the system allows it."""
+    try:
+        fd = os.open(d or ".", os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass                              # not every system syncs a directory
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(path, state, dir_fd=None):
+    write_atomic(path, lambda f: np.savez(f, **state), dir_fd)
+
+
+OPTIONAL_KEYS = ("gym_id", "settings")      # keys that checkpoints of earlier versions lack
+
+
+RENAMED = {"k": "batches", "buf_r": "buf_rew"}     # keys that checkpoints of earlier versions named so
+
+
+def load_checkpoint(path, like=None, env_id=None):
+    """The arrays of a checkpoint.npz. With `like` (what this run's flat_state
+    holds), every key must be there with its shape, or the error names the first that is not.
+    With env_id (config.json's env), the agent must have been trained on it: another
+    version of the same task has the same shapes and would otherwise pass."""
+    if not os.path.exists(path):
+        d = os.path.dirname(path)
+        raise SystemExit(f"error: no checkpoint at {path}: " + (
+            "the run there stopped before its first checkpoint, so there is nothing to continue or evaluate; "
+            "run its command again (config.json's \"command\"): it starts afresh in that directory"
+            if died_before_checkpoint(d) else
+            "this directory holds a run's logs only (the shipped results keep config.json and progress.csv): "
+            "plot.py and --report read it; to evaluate or continue that run, train it again"
+            if os.path.exists(os.path.join(d, "progress.csv")) else "was the run started with this --out directory?"))
+    try:
+        f = np.load(path)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError("a single array, not an .npz archive")
+        with f:
+            st = {k: f[k] for k in f.files}
+    except PermissionError as e:          # the file may be whole: nothing to delete
+        raise SystemExit(f"error: cannot read the checkpoint {path} ({e.strerror}): give this user read access "
+                         f"to it (chmod u+r {path}), then run the command again")
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise SystemExit(f"error: the checkpoint {path} is corrupt or unreadable ({type(e).__name__}: {e}); "
+                         "delete it and start a new run, or restore a copy")
+    for old, new in RENAMED.items():         # a checkpoint of an earlier version
+        if old in st and new not in st:
+            st[new] = st.pop(old)
+    if "ep" in st and np.shape(st["ep"]) == (2,):
+        st["ep_ret"], st["ep_G"] = st.pop("ep")
+    for key, x in (like or {}).items():      # tv_hist holds up to B values, so its length varies
+        if key in OPTIONAL_KEYS and key not in st:
+            continue
+        if key not in st or (key != "tv_hist" and np.shape(st[key]) != np.shape(x)):
+            found = f"has shape {np.shape(st[key])}, not {np.shape(x)}" if key in st else "is missing"
+            raise SystemExit(f"error: the checkpoint {path} does not match this run's config.json ('{key}' {found}); "
+                             "it belongs to another run or another version of geppo.py")
+    if env_id is not None and str(st.get("gym_id", env_id)) != env_id:
+        raise SystemExit(f"error: the agent in {path} was trained on {st['gym_id']}, but config.json says {env_id}; "
+                         "restore config.json, or start a new run")
+    bad = [k for k, x in st.items() if x.dtype.kind == "f" and not np.all(np.isfinite(x)) and not k.startswith("act_")]
+    if bad:
+        raise SystemExit(f"error: the checkpoint {path} holds non-finite values ('{bad[0]}'), so no run can continue "
+                         "from it; start a new run, or restore a copy")
+    return st
+
+
+def check_counters(st, path, n, M):
+    """The checkpoint's counters must be ones a run can have reached."""
+    ok = {"batches": 0 <= st["batches"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
+          "adam_t": st["adam_t"] >= 0, "episodes": st["episodes"] >= 0, "tv_hist": st["tv_hist"].ndim == 1,
+          "lr": st["lr"] > 0, "obs_count": st["obs_count"] >= 0, "ret_count": st["ret_count"] >= 0,
+          "obs_var": np.all(st["obs_var"] >= 0), "ret_var": np.all(st["ret_var"] >= 0)}
+    bad = [key for key, good in ok.items() if not good]
+    if bad:
+        raise SystemExit(f"error: the checkpoint {path} holds '{bad[0]}' = {np.array2string(st[bad[0]], threshold=6)}, "
+                         "which no run reaches; "
+                         "it was damaged: start a new run, or restore a copy")
+
+
+def died_before_checkpoint(out):
+    """True when out holds what a run that stopped before its first checkpoint leaves:
+    a config.json geppo.py wrote for this directory and never resumed, perhaps a
+    progress.csv of its header alone, no checkpoint. Nothing of it can be resumed,
+    so starting there afresh loses nothing; anything else in doubt is False."""
+    log = os.path.join(out, "progress.csv")
+    try:
+        cfg = json.load(open(os.path.join(out, "config.json")))
+        recorded = os.path.normpath(str(cfg.get("out")))     # as given: relative to the directory it was given in
+        here = os.path.realpath(out)
+        ours = (isinstance(cfg, dict) and {"env", "algo", "nu", "command"} <= set(cfg) and "resumes" not in cfg
+                and (here == os.path.realpath(recorded) if os.path.isabs(recorded) else
+                     not recorded.startswith("..") and (here + os.sep).endswith(os.sep + recorded + os.sep)))
+        return (ours and not os.path.exists(os.path.join(out, "checkpoint.npz"))
+                and (not os.path.exists(log) or sum(1 for _ in open(log, "rb")) <= 1))
+    except (OSError, ValueError):
+        return False
+
+
+COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
+           "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
+           "t_env", "t_policy", "t_update",
+           "tv_per_N", "tv_per_N_ppo", "tv_penalty", "surrogate_before", "surrogate_after", "ess"]
+
+
+TIME_COLUMNS = ("sps", "time", "t_env", "t_policy", "t_update")   # seconds: wall time, and this iteration's split
+
+
+def columns(M):
+    """progress.csv's columns: COLUMNS, then TV to and clip fraction of each prior policy by age."""
+    return COLUMNS + [f"tv_prior_{i}" for i in range(M)] + [f"clip_frac_{i}" for i in range(M)]
+
+
+def read_progress(path, updates=None, fields=None):
+    """The rows of progress.csv, each checked to be whole and numeric; with `updates`,
+    only the rows of updates 1..updates, which must all be there in order; with
+    `fields`, the header must be those columns. Errors name the line and what to do."""
+    if not os.path.exists(path):
+        raise SystemExit(f"error: {path} is missing" + (f", but the checkpoint is at update {updates}: restore it "
+                         "from a copy, or start a new run" if updates else "; the run has not logged an update yet"))
+    rows = []
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if fields is not None and reader.fieldnames != fields:
+                raise ValueError(f"its columns are not this run's ({len(reader.fieldnames or [])} of {len(fields)})")
+            cut = None
+            for line, row in enumerate(reader, start=2):
+                if updates is not None and len(rows) == updates:
+                    break                      # rows logged after the checkpoint, a cut one among them
+                if cut:
+                    raise ValueError(f"line {cut} is cut short or has extra fields")
+                if None in row or None in row.values():
+                    cut = line                 # the last line, cut by a crash, is not logged yet; another is damage
+                    continue
+                try:
+                    [float(v) for v in row.values() if v != ""]
+                except ValueError:
+                    raise ValueError(f"line {line} is not numbers") from None
+                if row["update"] != str(len(rows) + 1):           # as geppo.py writes it: an integer
+                    raise ValueError(f"line {line} logs update {row['update']} where {len(rows) + 1} belongs")
+                rows.append(row)
+            if cut and updates is not None and len(rows) < updates:
+                raise ValueError(f"line {cut} is cut short or has extra fields")     # a row the checkpoint needs
+    except (ValueError, csv.Error, KeyError) as e:       # UnicodeDecodeError is a ValueError
+        raise SystemExit(f"error: {path} is damaged: {e}; restore it from a copy, or start a new run")
+    if updates is not None and len(rows) < updates:
+        raise SystemExit(f"error: {path} holds {len(rows)} updates, but the checkpoint is at update {updates}: "
+                         f"the rows of updates {len(rows) + 1}..{updates} are lost; restore the file from a copy, "
+                         "or start a new run")
+    return rows
+
+
+def log_value(x):
+    """A value as progress.csv holds it: floats to 6 significant digits."""
+    return f"{x:.6g}" if isinstance(x, (float, np.floating)) else x
+
+
+def open_log(path, fields, update, last=None, dir_fd=None):
+    """progress.csv, opened to append one row per update after `update` (the
+    checkpoint's; `last`: what the checkpoint knows of that update's row, which the
+    log must show): rows logged after the checkpoint are dropped, and said so, as the
+    run logs those updates anew; the kept rows are written aside and renamed, never
+    lost. Returns the file, a function that writes and flushes one row, and the rows kept."""
+    rows = read_progress(path, update, fields) if update else []
+    differ = [f"{k} {rows[-1][k]} against {log_value(v)}" for k, v in (last or {}).items()
+              if rows and rows[-1][k] != str(log_value(v))]
+    if differ:
+        raise SystemExit(f"error: {path} and the checkpoint are of different runs: at update {update} the log has "
+                         f"{', '.join(differ)} in the checkpoint; restore this run's progress.csv from a copy, or "
+                         "start a new run")
+    later = sum(1 for _ in open(path, "rb")) - 1 - update if update else 0
+    if later > 0:
+        print(f"note: {path} goes on from the checkpoint's update {update}; the {later} row{'s' * (later > 1)} "
+              "logged after it are dropped: the run logs those updates anew")
+    text = io.StringIO(newline="")
+    kept = csv.DictWriter(text, fieldnames=fields)
+    kept.writeheader()
+    kept.writerows(rows)
+    write_atomic(path, lambda f: f.write(text.getvalue().encode()), dir_fd)
+    logf = open(path, "a", newline="") if dir_fd is None else \
+        os.fdopen(os.open(os.path.basename(path), os.O_WRONLY | os.O_APPEND, dir_fd=dir_fd), "a", newline="")
+    writer = csv.DictWriter(logf, fieldnames=fields)
+
+    def log(row):
+        writer.writerow({c: log_value(row[c]) for c in fields})
+        logf.flush()
+    return logf, log, rows
+
+
+def file_name(env_id):
+    """An env id as part of a file name: module:EnvId and namespace/EnvId with _."""
+    return env_id.replace(":", "_").replace("/", "_")
+
+
+def run_name(env_id, algo, seed):
+    """A run directory's name, env__algo__seed."""
+    return f"{file_name(env_id)}__{algo}__{seed}"
+
+
+# config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every",
+                "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
+
+
+def rounded(x):
+    """A setting with its floats to 12 significant digits, the one rule by which runs are
+    of one setting (plot.py groups them, sweep.py refuses another): an eps that Lemma 4
+    set from an earlier version's nu differs from today's in its last digits."""
+    if isinstance(x, float):
+        return float(f"{x:.12g}")
+    if isinstance(x, list):
+        return [rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: rounded(v) for k, v in x.items()}
+    return x
+
+
+# what a resume may change in config.json (--total-steps), and what only records the run's history
+RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code", "resumes", "inexact_resumes",
+                     "resume_note", "resume", "evaluate", "report", "video")
+
+
+def run_settings(cfg):
+    """The settings a run was made under, as JSON: a checkpoint carries them, so that a
+    resume refuses a config.json edited since (Run.restore)."""
+    return json.dumps({k: v for k, v in sorted(vars(cfg).items()) if k not in RESUME_MAY_CHANGE})
+
+
+def upgrade_config(c):
+    """A config.json of an earlier version in today's keys (the dict itself, changed)."""
+    if "hidden" in c:                    # from before --hidden-pi/--hidden-v: one size for both
+        c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
+    c.setdefault("env_kwargs", {})       # from before --env-kwargs
+    c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    return c
+
+
+def write_config(out, config, dir_fd=None):
+    """config.json, strict JSON (a NaN or infinity has no place in it)."""
+    write_atomic(os.path.join(out, "config.json"),
+                 lambda f: f.write(json.dumps(config, indent=2, allow_nan=False).encode()), dir_fd)
+
+
+def package_versions():
+    from importlib.metadata import version, PackageNotFoundError
+    out = {"python": sys.version.split()[0]}
+    for name in ("numpy", "scipy", "gymnasium", "mujoco"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def blas_kernels():
+    """{library: kernel} of each OpenBLAS this process has loaded (numpy's, scipy's):
+    OpenBLAS picks its kernel for the CPU (Haswell, Zen, SkylakeX, ...) and the kernel
+    sets the round-off of every matrix product, so the same seed and package versions
+    give the same run only where the kernel is the same too. {} where it cannot tell
+    (no /proc/self/maps, another BLAS)."""
+    import ctypes
+    try:
+        paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+    except OSError:
+        return {}
+    out = {}
+    for path in sorted(p for p in paths if ".so" in p):
+        for symbol in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
+                       "openblas_get_corename"):
+            try:
+                f = getattr(ctypes.CDLL(path), symbol)
+            except (OSError, AttributeError):
+                continue
+            f.restype = ctypes.c_char_p
+            lib = os.path.basename(os.path.dirname(path)).removesuffix(".libs")    # numpy.libs/...: numpy
+            out[lib] = f().decode()
+            break
+    return out
+
+
+def code_version(here=os.path.dirname(os.path.abspath(__file__))):
+    """{"commit": the git commit of the checkout here (this file's), "modified": its
+    tracked .py files with uncommitted changes}, so that a run's config.json names the
+    code that made it; None for each where there is no git checkout (a copied tree)."""
+    import subprocess
+    git = lambda *a: subprocess.run(["git", "-C", here, *a], capture_output=True, text=True, timeout=30)
+    try:
+        head = git("rev-parse", "HEAD")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", "*.py")
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": None}
+    if head.returncode or changed.returncode:
+        return {"commit": None, "modified": None}
+    return {"commit": head.stdout.strip(), "modified": sorted(line[3:] for line in changed.stdout.splitlines())}
+
+
+def command_line(argv):
+    """The command as a user on another machine would type it: python, then the
+    script's path relative to the working directory, then the flags as given."""
+    import shlex
+    return shlex.join(["python", os.path.relpath(argv[0]) if argv else "geppo.py", *argv[1:]])
+
+
+RUN_FILES = ("config.json", "progress.csv", "checkpoint.npz")
+
+
+def try_lock(out):
+    """An exclusive flock on the directory out, held until the returned descriptor is
+    closed (or the process ends); None when another process holds it."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        if fcntl:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except OSError:
+        os.close(fd)
+        return None
+
+
+def lock_run_dir(parser, out):
+    """The run directory's lock, held while this process writes into it: a second
+    run, resume or sweep on the same directory stops instead of mixing files."""
+    fd = try_lock(out)
+    if fd is None:
+        parser.error(f"{out} is in use: another geppo.py process is writing to it; wait for it to end, or stop it")
+    return fd
