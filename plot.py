@@ -3,10 +3,10 @@ and the results tables, from the run directories under ROOT (any depth).
 
     python plot.py runs/sweep                      # ROOT/<env>_return.png and ROOT/<env>_tv.png
     python plot.py runs/sweep --table              # also print the tables and write ROOT/results.md
-    python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy
+    python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy and scipy
     python plot.py results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
     python plot.py results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
-    python plot.py results/runs --table --no-plots --extra        # also: headline interval, samples to reach, IQM
+    python plot.py results/runs --table --no-plots --extra        # also: headline interval, five-seed draws, ...
     python plot.py runs/sweep --out figs --window 100000 --partial
     python plot.py --readme README.md              # refill the README's results tables from the shipped logs
 
@@ -14,24 +14,30 @@ Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
 2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
-run), taken as whole bins (window_bins), and shade half a standard error over
+run), taken as whole bins (window_bins), over the bins so far while the window
+fills (a grey band marks those steps), and shade half a standard error over
 seeds, as the paper does.
 Average return throughout training (the paper's metric) is the mean over all
-bins of the unsmoothed curve; final return the mean of the last 5 bins. Each
+bins of the unsmoothed curve; final return the mean of the last 5 bins. The
+headline adds the same average read off curves drawn as the authors' are
+(authors_average), which is how the paper's figure is most likely read. Each
 window (final return's 50,000 steps, the TV table's 100,000 at each end, the
 smoothing) is cut to a quarter of a shorter run (run_window), and the tables'
 headings and the figures' titles say the window used.
 GePPO's improvement over a baseline is (GePPO - base) / |base| of the means
 over seeds, with a 95 % percentile bootstrap interval over seeds beside it
-(bootstrap_improvement); --extra (and README blocks of kind headline, reach,
-robust) adds the mean over envs with its interval, the samples GePPO needs to
-reach PPO's final return, and IQM and probability of improvement (robust).
+(bootstrap_improvement, by scipy.stats.bootstrap); --extra (and README blocks of
+kind headline, draws, reach, robust) adds the mean over envs with its interval,
+five-seed experiments drawn from more seeds against the paper's number (draws),
+the samples GePPO needs to reach PPO's final return, and IQM and probability of
+improvement (robust).
 Runs short of their total_steps are listed as partial and left out unless
 --partial is given. The tables are Markdown, to paste as they are. Only
 drawing needs matplotlib (pip install matplotlib).
 """
 import argparse
 import csv
+import inspect
 import json
 import math
 import os
@@ -39,6 +45,7 @@ import re
 import sys
 
 import numpy as np
+import scipy.stats
 
 from geppo import ALGOS
 from rundir import upgrade_config, file_name, rounded, NOT_SETTINGS
@@ -54,7 +61,13 @@ EDGE = 100_000           # steps at each end of training that the TV table avera
 DEFAULT_WINDOWS = {"final": FINAL, "edge": EDGE, "trend": WINDOW}      # of a full-length run; see run_windows
 SHARE = 4                # a window is at most 1/SHARE of a shorter run (run_window)
 KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
-EXTRA = ("headline", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
+EXTRA = ("headline", "draws", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
+READ_EVERY = 5_000       # steps between the readings of the authors' curves (plot_utils.py, --interval)
+PAPER_SEEDS = 5          # seeds per algorithm and task in the paper's experiments
+DRAWS = 100_000          # five-seed experiments drawn from the shipped seeds (draws)
+# GePPO's mean improvement over the paper's six tasks in average performance throughout training (its
+# Appendix E), by policy: Figure 4's 64-64 and Figure 6's 400-300
+PAPER_IMPROVEMENT = {(64, 64): {"ppo": 31.0, "ppo-adapt": 32.0}, (400, 300): {"ppo": 63.0, "ppo-adapt": 34.0}}
 
 
 def binned_curve(steps, values, bin_size=BIN, total=None):
@@ -80,6 +93,21 @@ def smooth(x, window):
     lo = np.maximum(i + 1 - window, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         return (c[i + 1] - c[lo]) / (k[i + 1] - k[lo])
+
+
+def authors_average(steps, returns, n, window=WINDOW, every=READ_EVERY):
+    """Average return throughout training read off a curve drawn as the authors' plot code draws
+    the paper's (plot_utils.py at 1bfe1fe, aggregate_sim and plot.py): each update's return (the
+    mean over the episodes its batch logs; NaN if none, left out) averaged over a trailing
+    window of int(window / n) updates, n steps each (204,800 steps: 200 GePPO updates of 1,024,
+    100 PPO updates of 2,048), over the updates so far while fewer have been made; read at steps
+    0, every, 2 every, ... up to the last update's steps, each reading the first update whose
+    steps reach it; the mean of those readings. The trailing mean counts early updates in up to
+    a window's worth of readings and the last ones in fewer, so it weighs early training more
+    than the mean of the bins (summarise's "average") does."""
+    steps, returns = np.asarray(steps, float), np.asarray(returns, float)
+    curve = smooth(returns, max(int(window / n), 1))
+    return float(np.nanmean(curve[np.searchsorted(steps, np.arange(0, steps[-1] + 1, every))]))
 
 
 def window_bins(steps, bin_size=BIN):
@@ -113,7 +141,7 @@ def group_curve(runs, what, window):
     smoothed by a trailing mean over `window` steps (window_bins)."""
     L = min(len(r[what]) for r in runs)
     y = np.array([smooth(r[what][:L], window_bins(window)) for r in runs])
-    half_se = 0.5 * y.std(0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else None
+    half_se = 0.5 * scipy.stats.sem(y, axis=0) if len(y) > 1 else None
     return (np.arange(L) + 1) * BIN, y.mean(0), half_se
 
 
@@ -125,18 +153,24 @@ def improvement(g, b):
 
 
 def bootstrap(samples, statistic, resamples=RESAMPLES, level=LEVEL, seed=0):
-    """The percentile bootstrap interval (lo, hi) of statistic(samples). Each array in `samples`
-    (an algorithm's per-seed values in one env: a stratum) is resampled with replacement to its
-    own size, independently of the others: a (resamples, len) array of draws per sample, drawn in
-    the order given from a Generator seeded afresh with `seed`, so an interval is reproducible
-    call to call. statistic takes the list of resampled (resamples, len) arrays and gives one
-    value per resample; the interval is the (1 - level)/2 and (1 + level)/2 percentiles of those
-    (np.percentile, linear)."""
+    """The percentile bootstrap interval (lo, hi) of statistic(samples), by scipy.stats.bootstrap
+    (method "percentile", vectorised). Each array in `samples` (an algorithm's per-seed values in
+    one env: a stratum) is resampled with replacement to its own size, independently of the
+    others (SciPy's unpaired resampling of several samples): a (resamples, len) array of draws per
+    sample, drawn in the order given from a Generator seeded afresh with `seed`, so an interval is
+    reproducible call to call. statistic takes the list of resampled (resamples, len) arrays and
+    gives one value per resample; the interval is the (1 - level)/2 and (1 + level)/2 quantiles
+    of those (linear interpolation, as np.percentile's default)."""
     rng = np.random.default_rng(seed)
-    drawn = [x[rng.integers(0, len(x), (resamples, len(x)))] for x in map(np.asarray, samples)]
+    seeded = {"rng": rng} if "rng" in _BOOTSTRAP_KEYWORDS else {"random_state": rng}     # SciPy < 1.15: random_state
     with np.errstate(divide="ignore", invalid="ignore"):       # a resampled baseline mean of 0: inf, as improvement's NaN
-        lo, hi = np.percentile(statistic(drawn), [50 * (1 - level), 50 * (1 + level)])
-    return float(lo), float(hi)
+        ci = scipy.stats.bootstrap([np.asarray(x, float) for x in samples], lambda *drawn, axis=-1: statistic(list(drawn)),
+                                   n_resamples=resamples, confidence_level=level, method="percentile",
+                                   vectorized=True, **seeded).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
+_BOOTSTRAP_KEYWORDS = set(inspect.signature(scipy.stats.bootstrap).parameters)
 
 
 def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
@@ -170,9 +204,10 @@ def bootstrap_mean_improvement(pairs, resamples=RESAMPLES, level=LEVEL, seed=0):
 
 
 def mean_se(x):
-    """Mean and standard error (std with ddof=1 / sqrt(count)) over seeds; se is None for one seed."""
+    """Mean and standard error (scipy.stats.sem: std with ddof=1 / sqrt(count)) over seeds; se is
+    None for one seed."""
     x = np.asarray(x, float)
-    return x.mean(), (x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else None)
+    return x.mean(), (float(scipy.stats.sem(x)) if len(x) > 1 else None)
 
 
 def load_run(d):
@@ -206,9 +241,10 @@ def load_run(d):
     steps = int(col["steps"][-1]) if rows else 0
     settings = {k: json.dumps(rounded(v), sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
-            "total": cfg["total_steps"], "finished": steps + cfg["n"] > cfg["total_steps"],
+            "total": cfg["total_steps"], "n": cfg["n"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
-            "minutes": minutes, "curve": curve, "tv": tv}
+            "minutes": minutes, "curve": curve, "tv": tv,
+            "updates": (col["steps"], col["return_mean"])}      # per update: its steps and its batch's return
 
 
 def parse_seeds(tokens):
@@ -283,6 +319,7 @@ def summarise(root, partial=False, only=None, seeds=None):
     # partial run included with --partial does not shorten them)
     w = run_windows(min((r["total"] for rs in groups.values() for r in rs), default=None))
     table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
+                   "authors": [authors_average(*r["updates"], r["n"], w["trend"]) for r in rs],
                    "final": [np.nanmean(r["curve"][-window_bins(w["final"]):]) for r in rs],
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
     imp, interval = {}, {}
@@ -411,6 +448,8 @@ def section(s, kind):
         return "## Peak and end of the smoothed return", out
     if kind == "headline":
         return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
+    if kind == "draws":
+        return f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws(s)
     if kind == "reach":
         return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
     if kind == "robust":
@@ -419,21 +458,21 @@ def section(s, kind):
 
 
 def iqm(x, axis=-1):
-    """The interquartile mean (Agarwal et al., 2021): the mean of the middle half of x's values
-    along axis, floor(n/4) of the n cut from each end of the sorted values, as
-    scipy.stats.trim_mean(x, 0.25) (rliable's IQM). Half the values decide it, so one outlying
-    seed moves it less than the mean, while it uses more of the runs than the median."""
-    x = np.sort(x, axis)
-    n = x.shape[axis]
-    return np.take(x, np.arange(n // 4, n - n // 4), axis).mean(axis)
+    """The interquartile mean (Agarwal et al., 2021): scipy.stats.trim_mean(x, 0.25) along axis,
+    the mean of the middle half of x's values, floor(n/4) of the n cut from each end of the
+    sorted values (rliable's IQM). Half the values decide it, so one outlying seed moves it less
+    than the mean, while it uses more of the runs than the median."""
+    return scipy.stats.trim_mean(x, 0.25, axis=axis)
 
 
 def improvement_probability(x, y):
     """P(X > Y) of two algorithms' runs in one env, the Mann-Whitney form: the mean over all
-    pairs (i, j) of [x_i > y_j] + 1/2 [x_i = y_j] (the last axis of each holds the runs, any
-    axes before it are resamples). Ranks only: a monotone normalisation leaves it unchanged."""
-    d = np.asarray(x)[..., :, None] - np.asarray(y)[..., None, :]
-    return ((d > 0) + 0.5 * (d == 0)).mean((-2, -1))
+    pairs (i, j) of [x_i > y_j] + 1/2 [x_i = y_j], which is scipy.stats.mannwhitneyu's U of x
+    over len(x) len(y) (the last axis of each holds the runs, any axes before it are resamples;
+    its p-value, unused, by the cheap asymptotic method). Ranks only: a monotone normalisation
+    leaves it unchanged."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    return scipy.stats.mannwhitneyu(x, y, axis=-1, method="asymptotic").statistic / (x.shape[-1] * y.shape[-1])
 
 
 def normalised_scores(groups, names, algos):
@@ -533,8 +572,9 @@ def reach(s):
 def headline(s):
     """The headline: GePPO's improvement over each baseline averaged over envs, (1/E) sum_e
     improvement(GePPO_e, base_e), in average return throughout training (the average table's
-    mean rows, the same numbers) and in final return, over every env and without Ant, each
-    with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
+    mean rows, the same numbers), in the same read off the authors' smoothed curves
+    (authors_average; over every env) and in final return, over every env and without Ant,
+    each with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
     algorithm's seeds resampled independently)."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
@@ -546,9 +586,12 @@ def headline(s):
         keeps.append((f", without {', '.join(ants)}", lambda env: not is_ant(env)))
     out = ["| mean over envs | " + " | ".join(f"GePPO vs {label(b)}" for b in bases) + " |",
            "|---" * (1 + len(bases)) + "|"]
-    for metric, name in (("average", "average return throughout training"),
-                         ("final", f"final return (last {w['final']:,} steps)")):
-        for suffix, keep in keeps:
+    for metric, name, rows in (("average", "average return throughout training", keeps[:1]),
+                               ("authors", "average return throughout training, the authors' smoothed curves",
+                                keeps[:1]),
+                               ("average", "average return throughout training", keeps[1:]),
+                               ("final", f"final return (last {w['final']:,} steps)", keeps)):
+        for suffix, keep in rows:
             cells = []
             for b in bases:
                 pairs = [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
@@ -562,8 +605,75 @@ def headline(s):
                              + f" ({len(pairs)} env{'s' * (len(pairs) != 1)})")
             out.append(f"| {name}{suffix} | " + " | ".join(cells) + " |")
     out += ["", f"In brackets the {100 * LEVEL:g} % bootstrap interval of the mean over envs: {RESAMPLES:,} "
-            "resamples, each env's and algorithm's seeds drawn independently (percentile interval)."]
+            "resamples, each env's and algorithm's seeds drawn independently (percentile interval). Average "
+            "return throughout training: the mean of a run's 10,000-step bins; the authors' smoothed curves: "
+            f"its return per update averaged over the trailing {w['trend']:,} steps (fewer at the start), read "
+            f"every {READ_EVERY:,} steps and averaged, as the authors' plot code draws the paper's figures "
+            "(plot_utils.py)."]
     return out
+
+
+def draws(s, k=PAPER_SEEDS, count=DRAWS):
+    """Experiments of the paper's k seeds, drawn from more: per baseline, `count` draws of GePPO's
+    mean improvement over envs in average return throughout training (the headline's first
+    row), each from k of every (env, algorithm)'s seeds (draw_means), drawn without replacement
+    (k distinct runs, as an experiment has) and, apart, with replacement; against the paper's
+    mean improvement for the runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it,
+    and the middle 95 % of the draws. So it says how often this code, run as the paper ran it,
+    would have given the paper's number."""
+    groups, names = s["groups"], envs(s["groups"])
+    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    if not bases:
+        return ["No env has runs of GePPO and of a baseline: no improvement to draw."]
+    pairs = {b: [(groups[e, "geppo"]["average"], groups[e, b]["average"]) for e in names
+                 if (e, "geppo") in groups and (e, b) in groups] for b in bases}
+    sizes = sorted({len(x) for b in bases for pair in pairs[b] for x in pair})
+    if sizes[0] <= k:
+        return [f"Drawing {k} seeds (the paper's count) needs more than {k} seeds of every algorithm in every env; "
+                f"the fewest here are {sizes[0]}."]
+    policies = {tuple(r["hidden_pi"]) for g in groups.values() for r in g["runs"]}
+    policy = policies.pop() if len(policies) == 1 else None
+    paper = PAPER_IMPROVEMENT.get(policy)
+    seeds = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]} to {sizes[-1]}"
+    row = lambda name, cell: f"| {name} | " + " | ".join(cell(b) for b in bases) + " |"
+    out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"GePPO vs {label(b)}"),
+           "|---" * (1 + len(bases)) + "|"]
+    if paper:
+        out.append(row("the paper's mean improvement over its six tasks", lambda b: f"{paper[b]:+.0f} %"))
+    for replace, how in ((False, "without replacement"), (True, "with replacement")):
+        means = {b: draw_means(pairs[b], k, count, replace=replace) for b in bases}
+        if paper:
+            out.append(row(f"{how}: draws whose mean over envs reaches it",
+                           lambda b: f"{100 * np.mean(means[b] >= paper[b]):.1f} %"))
+        out.append(row(f"{how}: middle {100 * LEVEL:g} % of the draws' means", lambda b: "{:+.1f} % to {:+.1f} %".format(
+            *np.percentile(means[b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
+    E = len(pairs[bases[0]])
+    out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
+            f"and computes GePPO's mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
+            f"training (the headline's first row): the result of a {k}-seed experiment made with this code. "
+            f"Drawn without replacement, {k} distinct runs as in an experiment, the draws share runs and spread "
+            f"less than independent {k}-seed experiments would (a standard deviation about "
+            f"{np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); drawn with replacement, "
+            f"about {np.sqrt((sizes[0] - 1) / sizes[0]):.2f}"
+            + (": the first share understates their chance of reaching the paper's number, the second is nearer "
+               f"it. A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
+               f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."
+               if paper else ". The paper reports no mean improvement for this policy.")]
+    return out
+
+
+def draw_means(pairs, k, count=DRAWS, seed=0, replace=False):
+    """`count` draws of the mean over envs of improvement(g_e[S], b_e[T]) for pairs [(g_e, b_e),
+    ...] of per-seed values, each S and T k of that side's seeds: without replacement (the
+    first k of a uniform random permutation) or with, every (env, algorithm) independently,
+    from a Generator seeded afresh with `seed`, in the order g_1, b_1, g_2, b_2, ..."""
+    rng = np.random.default_rng(seed)
+    def drawn(x):
+        x = np.asarray(x, float)
+        pick = rng.integers(0, len(x), (count, k)) if replace else np.argsort(rng.random((count, len(x))), 1)[:, :k]
+        return x[pick].mean(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.mean([100 * (gm - bm) / np.abs(bm) for gm, bm in ((drawn(g), drawn(b)) for g, b in pairs)], 0)
 
 
 def markdown(lines):
@@ -578,9 +688,9 @@ def table(s, title=None, extra=False):
     start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
     per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
     s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
-    sections of EXTRA (the headline with its interval, samples to reach PPO's final return, robust
-    statistics), which are left out by default so that
-    the tables made before them (results/*.md) stay as they were."""
+    sections of EXTRA (the headline with its interval, five-seed draws, samples to reach PPO's
+    final return, robust statistics), which are left out by default so that the tables made
+    before them (results/*.md) stay as they were."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     k = window_bins(w["final"])
     cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
@@ -674,7 +784,9 @@ def plot(s, out, window=None):
     """One PNG per env of the training return and one of the TV step per update, each smoothed
     by a trailing mean over `window` steps (group_curve); by default the authors' WINDOW, cut
     to a quarter of the env's shortest run (run_window), as the tables cut theirs. The title
-    says the window used; the x axis counts steps in k and M."""
+    says the window used; the x axis counts steps in k and M. A grey band covers the first
+    window, where the trailing mean is over all the steps so far: a curve's slope changes where
+    the band ends, the window then full and moving on, which is the smoothing, not learning."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -712,6 +824,9 @@ def plot(s, out, window=None):
                                 bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
                 lo, hi = ax.get_ylim()
                 ax.set_ylim(lo, max(hi, max(targets) + 0.08 * (hi - lo)))    # room for the top label inside
+            if bins > 1:       # the trailing mean's window still filling: the curve's slope changes where it is full
+                ax.axvspan(0, bins * BIN, color="0.5", alpha=0.12, lw=0,
+                           label=f"to {steps_label(bins * BIN)}: mean of all steps so far")
             smoothing = f"trailing mean over {bins * BIN:,} steps" if bins > 1 else "unsmoothed"
             ax.set_title(f"{env}{policy}\nmean over seeds, $\\pm$1/2 SE, {smoothing}", fontsize=10, loc="left")
             ax.set_xlabel("environment steps", fontsize=11)
@@ -736,9 +851,9 @@ def main(argv=None):
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
     p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
-                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, the samples "
-                   "GePPO needs to reach PPO's final return, and robust statistics (IQM and probability of "
-                   "improvement)")
+                   f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, five-seed "
+                   "experiments drawn from more seeds against the paper's number, the samples GePPO needs to "
+                   "reach PPO's final return, and robust statistics (IQM and probability of improvement)")
     p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")

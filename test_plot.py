@@ -1,6 +1,7 @@
 """plot.py: curves, the results tables, the bootstrap intervals, the seed filter,
-samples to reach PPO's final return, the robust statistics, and the figures
-(which never need matplotlib for a table)."""
+samples to reach PPO's final return, the robust statistics, the average read off
+the authors' smoothed curves, five-seed experiments drawn against the paper's
+number, and the figures (which never need matplotlib for a table)."""
 import csv
 import itertools
 import json
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 import plot
+import rundir
 
 from conftest import HERE, run, NAN, fake_run, make_fake_sweep
 
@@ -396,11 +398,14 @@ def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
     heading, lines = plot.section(s, "headline")
     assert heading == "## Mean improvement over envs, with its 95 % interval"
     # over the three: (50 + 0 + 200) / 3; a resample's mean is 200/3, 250/3 or 100 (each at least 1/4: the ends);
-    # without Ant: (50 + 0) / 2, a resample 0, 25 or 50; PPO-Adapt has Hopper only, at one seed
-    assert lines[:6] == [
+    # without Ant: (50 + 0) / 2, a resample 0, 25 or 50; PPO-Adapt has Hopper only, at one seed; the authors'
+    # smoothed curves of these flat runs are flat too, so their row is the first one's
+    assert lines[:7] == [
         "| mean over envs | GePPO vs PPO | GePPO vs PPO-Adapt |", "|---|---|---|",
         "| average return throughout training | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
         "no interval) (1 env) |",
+        "| average return throughout training, the authors' smoothed curves | +83.3 % [+66.7, +100.0] (3 envs) | "
+        "+0.0 % (a side with one seed: no interval) (1 env) |",
         "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0] (2 envs) | +0.0 % (a side with "
         "one seed: no interval) (1 env) |",
         "| final return (last 10,000 steps) | +83.3 % [+66.7, +100.0] (3 envs) | +0.0 % (a side with one seed: "
@@ -462,11 +467,10 @@ def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
 def test_plot_robust_statistics_by_hand(tmp_path):
     """IQM of min-max normalised scores and the probability of improvement (Agarwal et al.,
     2021), with stratified bootstrap intervals, against numbers by hand."""
-    scipy_stats = pytest.importorskip("scipy.stats")
     rng = np.random.default_rng(1)
-    for n in range(1, 14):                                   # floor(n/4) cut from each end, as trim_mean
+    for n in range(1, 14):                                   # floor(n/4) cut from each end of the sorted values
         x = rng.normal(size=(3, n))
-        np.testing.assert_allclose(plot.iqm(x, 1), scipy_stats.trim_mean(x, 0.25, axis=1))
+        np.testing.assert_allclose(plot.iqm(x, 1), np.sort(x, 1)[:, n // 4:n - n // 4].mean(1))
     assert plot.iqm(np.array([5.0, 0, 1, 2, 3, 4, 100, -50])) == pytest.approx(2.5)     # mean of 1, 2, 3, 4
     # pairs (1, 2), (1, 2), (2, 2), (2, 2), (3, 2), (3, 2): 0 + 0 + 1/2 + 1/2 + 1 + 1 over 6
     assert plot.improvement_probability([1.0, 2, 3], [2.0, 2]) == pytest.approx(0.5)
@@ -501,7 +505,7 @@ def test_plot_robust_statistics_by_hand(tmp_path):
         drawn = [x[rng.integers(0, len(x), (10_000, len(x)))] for x in strata]
         return tuple(np.percentile(statistic(drawn), [2.5, 97.5]))
     g, p = [z["Hopper-v4", "geppo"], z["Walker2d-v4", "geppo"]], [z["Hopper-v4", "ppo"], z["Walker2d-v4", "ppo"]]
-    lo, hi = written_out(g, lambda d: scipy_stats.trim_mean(np.concatenate(d, 1), 0.25, axis=1))
+    lo, hi = written_out(g, lambda d: np.sort(np.concatenate(d, 1), 1)[:, 1:3].mean(1))     # the middle 2 of 4
     assert f"0.75 [{lo:.2f}, {hi:.2f}]" in lines[2]
     def prob_all(d):            # per resample r: per env the pairs' mean, then the mean over the two envs
         return np.array([np.mean([np.mean([(x > y) + 0.5 * (x == y) for x in d[i][r] for y in d[i + 1][r]])
@@ -579,3 +583,205 @@ def test_plot_speaks_of_runs_without_a_finished_episode_and_of_a_bad_md_path(tmp
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path / "root"), "--table", "--no-plots", "--md", str(tmp_path)])
     assert "is a directory; give the Markdown file" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------
+# The paper's number: the authors' smoothed curves, five-seed draws, the stratified bootstrap
+# by enumeration, the smoothing window in the figures
+# ----------------------------------------------------------------------------
+def write_run(root, env, algo, seed, returns, n=10_000, total=None, hidden_pi=None):
+    """A run directory as geppo.py writes it: one progress row per update of n steps, whose
+    return_mean is the next of `returns` (NaN: no episode ended, an empty cell)."""
+    d = os.path.join(root, f"{env}__{algo}__{seed}")
+    os.makedirs(d)
+    cfg = {"env": env, "algo": algo, "seed": seed, "n": n, "total_steps": total or n * len(returns),
+           "eps": 0.1 if algo == "geppo" else 0.2, "eps_ppo": 0.2}
+    if hidden_pi:
+        cfg.update(hidden_pi=hidden_pi, hidden_v=[64, 64])
+    json.dump(cfg, open(os.path.join(d, "config.json"), "w"))
+    with open(os.path.join(d, "progress.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=rundir.COLUMNS)
+        w.writeheader()
+        for i, ret in enumerate(returns):
+            row = dict.fromkeys(rundir.COLUMNS, 0)
+            row.update(steps=n * (i + 1), update=i + 1, return_mean="" if np.isnan(ret) else ret, eval_return="",
+                       tv=0.01, time=i + 1)
+            w.writerow(row)
+    return d
+
+
+def authors_curve_reading(steps, returns, n, window, every=5_000):
+    """The authors' plot code at 1bfe1fe, transcribed (plot_utils.py, aggregate_sim, and
+    plot.py's x = np.arange(0, timesteps + 1, interval)), on a run's cumulative steps and per-update
+    returns, timesteps its last step; then the mean of the curve's readings."""
+    window = int(window / n)                                             # open_and_aggregate's window_batch
+    x = np.arange(0, steps[-1] + 1, every)
+    x_filter = np.argmax(np.expand_dims(steps, 1) >= np.expand_dims(x, 0), 0)
+    data_totsmooth = np.convolve(returns, np.ones(window), "full")[:-(window - 1)]
+    len_totsmooth = np.convolve(np.ones_like(returns), np.ones(window), "full")[:-(window - 1)]
+    return np.mean((data_totsmooth / len_totsmooth)[x_filter])
+
+
+def test_authors_average_reads_the_curve_the_authors_plot_code_draws():
+    # by hand: 2,048-step updates, a window of 4,096 steps = 2 updates; the NaN update (no episode ended) is
+    # left out of its windows: smoothed [10, 15, 20, 40, 45]; read at 0, 5,000 and 10,000 steps, the updates
+    # ending at 2,048, 6,144 and 10,240: (10 + 20 + 45) / 3
+    steps, returns = np.array([2048, 4096, 6144, 8192, 10240.0]), np.array([10, 20, np.nan, 40, 50.0])
+    assert plot.authors_average(steps, returns, 2048, window=4096) == pytest.approx(25)
+    # the authors' code transcribed, on GePPO's and PPO's batches and the default 204,800 steps: 200 and 100 updates
+    rng = np.random.default_rng(0)
+    for n in (1024, 2048):
+        steps = n * np.arange(2, 1_000_000 // n + 1.0)                   # the warm-up batch counted, as here
+        returns = np.cumsum(rng.normal(3, 10, len(steps)))
+        assert plot.authors_average(steps, returns, n) == pytest.approx(
+            authors_curve_reading(steps, returns, n, plot.WINDOW), rel=1e-12)
+        # and a plain loop: the mean of the last int(204,800 / n) updates up to the first that reaches each reading
+        k, readings = int(204_800 / n), []
+        for x in range(0, int(steps[-1]) + 1, 5_000):
+            j = int(np.flatnonzero(steps >= x)[0])
+            readings.append(returns[max(0, j - k + 1):j + 1].mean())
+        assert plot.authors_average(steps, returns, n) == pytest.approx(np.mean(readings), rel=1e-12)
+
+
+def test_headline_has_the_average_of_the_authors_smoothed_curves(tmp_path):
+    """The headline's second row: GePPO's mean improvement over envs in the average read off the
+    authors' smoothed curves, each run's value as a loop computes it, with its bootstrap interval
+    (two seeds a side: the interval's ends are the extreme resamples)."""
+    root = str(tmp_path)
+    rise = np.linspace(0, 1000, 100)                  # 100 updates of 10,000 steps: a full-length run, window 20
+    for seed, scale in enumerate((1.0, 2.0)):
+        write_run(root, "Hopper-v4", "geppo", seed, scale * rise)
+        write_run(root, "Hopper-v4", "ppo", seed, [300.0 + 100 * seed] * 100)
+    s = plot.summarise(root)
+    def by_loop(returns):
+        steps = 10_000 * np.arange(1, 101)
+        return np.mean([np.mean(returns[max(0, j - 19):j + 1])
+                        for j in (int(np.flatnonzero(steps >= x)[0]) for x in range(0, 1_000_001, 5_000))])
+    g = [by_loop(rise), by_loop(2 * rise)]
+    np.testing.assert_allclose(s["groups"]["Hopper-v4", "geppo"]["authors"], g, rtol=1e-12)
+    np.testing.assert_allclose(s["groups"]["Hopper-v4", "ppo"]["authors"], [300, 400])
+    imp = lambda gs, bs: 100 * (np.mean(gs) - np.mean(bs)) / np.mean(bs)
+    lo, hi = 100 * (g[0] - 400) / 400, 100 * (g[1] - 300) / 300           # both GePPO draws its worst, PPO its best
+    lines = plot.section(s, "headline")[1]
+    row = ("| average return throughout training, the authors' smoothed curves | "
+           f"{imp(g, [300, 400]):+.1f} % [{lo:+.1f}, {hi:+.1f}] (1 env) |")
+    assert lines[3] == row and lines[2].startswith("| average return throughout training | ")
+    # the rising curve: its trailing mean lags it, so it reads lower than the plain average of the bins
+    assert np.mean(g) < 1.5 * rise.mean()
+    assert "averaged over the trailing 204,800 steps (fewer at the start), read every 5,000 steps" in lines[-1]
+
+
+def brute_force_draws(pairs, k, replace):
+    """Every equally likely draw of k seeds per side of every env, enumerated: without replacement
+    the k-subsets, with replacement the ordered k-tuples; the mean over envs of the improvement
+    of each combination, with its probability (all equal)."""
+    choose = (lambda x: list(itertools.product(x, repeat=k))) if replace else (lambda x: list(itertools.combinations(x, k)))
+    sides = [[np.mean(c) for c in choose(x)] for pair in pairs for x in pair]
+    values = []
+    for combo in itertools.product(*sides):
+        values.append(np.mean([100 * (combo[i] - combo[i + 1]) / abs(combo[i + 1]) for i in range(0, len(combo), 2)]))
+    return np.array(values)
+
+
+PAIRS = [([100.0, 112, 140, 150], [100.0, 96, 110, 124]), ([50.0, 60, 95, 70], [50.0, 56, 64, 45])]
+
+
+def test_draw_means_are_draws_of_k_seeds_with_and_without_replacement():
+    """draw_means against every draw enumerated: the share that reaches a target and the
+    quantiles, to the Monte Carlo error of 100,000 draws, with replacement and without (which
+    differ here by far more than that error)."""
+    for replace in (False, True):
+        exact = brute_force_draws(PAIRS, 2, replace)
+        drawn = plot.draw_means(PAIRS, 2, 100_000, replace=replace)
+        assert drawn.shape == (100_000,) and set(np.round(drawn, 9)) <= set(np.round(exact, 9))   # only possible values
+        for target in (20.0, 31.0, 40.0):
+            assert np.mean(drawn >= target) == pytest.approx(np.mean(exact >= target), abs=0.006)
+        np.testing.assert_allclose(np.percentile(drawn, [10, 50, 90]), np.percentile(exact, [10, 50, 90]), atol=1.0)
+    without, with_ = brute_force_draws(PAIRS, 2, False), brute_force_draws(PAIRS, 2, True)
+    assert abs(np.mean(without >= 40) - np.mean(with_ >= 40)) > 0.04        # the two are told apart
+    # all of a side's seeds drawn without replacement: always the full means
+    full = plot.draw_means(PAIRS, 4, 1_000)
+    np.testing.assert_allclose(full, np.mean([100 * (np.mean(g) - np.mean(b)) / np.mean(b) for g, b in PAIRS]))
+    assert (plot.draw_means(PAIRS, 2, 1_000, seed=3) == plot.draw_means(PAIRS, 2, 1_000, seed=3)).all()
+
+
+def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
+    """The draws block: the paper's number for the runs' policy, the share of draws that reach
+    it and the middle 95 % of the draws, each as the enumeration gives it; a message where the
+    seeds are too few, and no paper row for a policy the paper did not run."""
+    root = str(tmp_path / "runs")
+    for e, (g, b) in zip(("Hopper-v4", "Walker2d-v4"), PAIRS):
+        for seed, (x, y) in enumerate(zip(g, b)):
+            write_run(root, e, "geppo", seed, [x] * 6)
+            write_run(root, e, "ppo", seed, [y] * 6)
+    s = plot.summarise(root)
+    lines = plot.draws(s, k=2)
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1].rstrip(" |") for line in lines if line.startswith("| ")}
+    assert lines[0] == "| 2 of each env's and algorithm's 4 seeds, drawn 100,000 times | GePPO vs PPO |"
+    assert rows["the paper's mean improvement over its six tasks"] == "+31 %"
+    for replace, how in ((False, "without replacement"), (True, "with replacement")):
+        exact = brute_force_draws(PAIRS, 2, replace)
+        share = float(rows[f"{how}: draws whose mean over envs reaches it"].rstrip(" %"))
+        assert share == pytest.approx(100 * np.mean(exact >= 31), abs=0.6)
+        lo, hi = (float(v.rstrip(" %")) for v in rows[f"{how}: middle 95 % of the draws' means"].split(" to "))
+        assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), abs=0.6)
+    assert "the 2 envs in average return throughout training" in lines[-1] and "64-64 policy" in lines[-1]
+    assert "about 0.71 of theirs, from 4 seeds" in lines[-1] and "about 0.87:" in lines[-1]   # sqrt(2/4), sqrt(3/4)
+    assert plot.draws(s) == ["Drawing 5 seeds (the paper's count) needs more than 5 seeds of every algorithm in "
+                             "every env; the fewest here are 4."]
+    assert plot.section(s, "draws")[0] == "## Experiments of the paper's 5 seeds, drawn from these"
+    # the wide policy: the paper's 63 %; another policy: no number to reach
+    for policy, expect in (([400, 300], "+63 %"), ([32, 32], None)):
+        other = str(tmp_path / "-".join(map(str, policy)))
+        for seed in range(3):
+            write_run(other, "Hopper-v4", "geppo", seed, [100.0 + seed] * 6, hidden_pi=policy)
+            write_run(other, "Hopper-v4", "ppo", seed, [100.0 - seed] * 6, hidden_pi=policy)
+        lines = plot.draws(plot.summarise(other), k=2)
+        assert (expect in lines[2]) if expect else ("paper" not in lines[2] and "reaches" not in "".join(lines)), lines
+        assert lines[-1].endswith("for the 400-300 policy." if expect else "no mean improvement for this policy.")
+    # in a README block: the section's lines, refilled from the logs
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- plot.py {root} : draws -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "needs more than 5 seeds" in readme.read_text() and plot.readme_blocks(readme.read_text()) == readme.read_text()
+
+
+def test_stratified_bootstrap_of_the_mean_over_envs_by_enumeration():
+    """bootstrap_mean_improvement (scipy.stats.bootstrap, each side of each env resampled on its
+    own) against every equally likely resample enumerated: its ends are the exact 2.5 % and
+    97.5 % quantiles where those fall on values of the distribution held with some margin."""
+    pairs = [([100.0, 200], [50.0, 150]), ([10.0, 30], [10.0, 12])]     # 4 x 4 x 4 x 4 resamples, equally likely
+    sides = [[np.mean(c) for c in itertools.product(x, repeat=len(x))] for pair in pairs for x in pair]
+    v = np.sort([np.mean([100 * (c[i] - c[i + 1]) / c[i + 1] for i in (0, 2)]) for c in itertools.product(*sides)])
+    expect = []
+    for q in (0.025, 0.975):
+        x = v[np.searchsorted(np.arange(1, len(v) + 1) / len(v), q)]
+        # three standard errors (0.16 % at 10,000 resamples) from q on both sides, so the percentile lands on x
+        assert np.mean(v < x) < q - 0.005 and np.mean(v <= x) > q + 0.005
+        expect.append(x)
+    assert plot.bootstrap_mean_improvement(pairs) == pytest.approx(expect)
+
+
+def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
+    """Both figures of a full-length run shade the first 200,000 steps, where the trailing mean is
+    over all the steps so far, and the legend says so; an unsmoothed figure has no band."""
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    seen = {}
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        bands = []
+        for p in ax.patches:
+            xs = p.get_path().transformed(p.get_patch_transform()).vertices[:, 0]
+            bands.append((float(xs.min()), float(xs.max())))
+        seen[os.path.basename(os.path.dirname(path)) + "/" + os.path.basename(path)] = (
+            bands, [t.get_text() for t in ax.get_legend().get_texts()])
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    for total in (20_000, 1_000_000):
+        root = str(tmp_path / f"r{total}")
+        for seed in (0, 1):
+            write_run(root, "Hopper-v4", "geppo", seed, np.arange(total // 10_000) + 10.0 * seed)
+        plot.plot(plot.summarise(root), root)
+    for name in ("return", "tv"):
+        bands, legend = seen[f"r1000000/Hopper-v4_{name}.png"]
+        assert bands == [(0.0, 200_000.0)] and legend == ["GePPO (n=2)", "to 200k: mean of all steps so far"]
+        assert seen[f"r20000/Hopper-v4_{name}.png"] == ([], ["GePPO (n=2)"])
