@@ -615,19 +615,20 @@ def headline(s):
 
 def draws(s, k=PAPER_SEEDS, count=DRAWS):
     """Experiments of the paper's k seeds, drawn from more: per baseline, `count` draws of GePPO's
-    mean improvement over envs in average return throughout training (the headline's first
-    row), each from k of every (env, algorithm)'s seeds (draw_means), drawn without replacement
-    (k distinct runs, as an experiment has) and, apart, with replacement; against the paper's
-    mean improvement for the runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it,
-    and the middle 95 % of the draws. So it says how often this code, run as the paper ran it,
-    would have given the paper's number."""
+    mean improvement over envs in average return throughout training and in the same read off
+    the authors' smoothed curves (the headline's first two rows), each from k of every (env,
+    algorithm)'s seeds (draw_means), drawn without replacement (k distinct runs, as an
+    experiment has) and, apart, with replacement; against the paper's mean improvement for the
+    runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and the middle 95 % of
+    the draws of the first. So it says how often this code, run as the paper ran it, would have
+    given the paper's number."""
     groups, names = s["groups"], envs(s["groups"])
     bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
     if not bases:
         return ["No env has runs of GePPO and of a baseline: no improvement to draw."]
-    pairs = {b: [(groups[e, "geppo"]["average"], groups[e, b]["average"]) for e in names
-                 if (e, "geppo") in groups and (e, b) in groups] for b in bases}
-    sizes = sorted({len(x) for b in bases for pair in pairs[b] for x in pair})
+    pairs = lambda b, metric: [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
+                               if (e, "geppo") in groups and (e, b) in groups]
+    sizes = sorted({len(x) for b in bases for pair in pairs(b, "average") for x in pair})
     if sizes[0] <= k:
         return [f"Drawing {k} seeds (the paper's count) needs more than {k} seeds of every algorithm in every env; "
                 f"the fewest here are {sizes[0]}."]
@@ -636,25 +637,28 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
     paper = PAPER_IMPROVEMENT.get(policy)
     seeds = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]} to {sizes[-1]}"
     row = lambda name, cell: f"| {name} | " + " | ".join(cell(b) for b in bases) + " |"
+    hows = ((False, "without replacement"), (True, "with replacement"))
+    means = {(metric, replace): {b: draw_means(pairs(b, metric), k, count, replace=replace) for b in bases}
+             for metric in ("average", "authors") for replace, _ in hows}
     out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"GePPO vs {label(b)}"),
            "|---" * (1 + len(bases)) + "|"]
     if paper:
         out.append(row("the paper's mean improvement over its six tasks", lambda b: f"{paper[b]:+.0f} %"))
-    for replace, how in ((False, "without replacement"), (True, "with replacement")):
-        means = {b: draw_means(pairs[b], k, count, replace=replace) for b in bases}
-        if paper:
-            out.append(row(f"{how}: draws whose mean over envs reaches it",
-                           lambda b: f"{100 * np.mean(means[b] >= paper[b]):.1f} %"))
-        out.append(row(f"{how}: middle {100 * LEVEL:g} % of the draws' means", lambda b: "{:+.1f} % to {:+.1f} %".format(
-            *np.percentile(means[b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
-    E = len(pairs[bases[0]])
+        for metric, of in (("average", ""), ("authors", ", the authors' smoothed curves")):
+            for replace, how in hows:
+                out.append(row(f"draws that reach it{of}: {how}",
+                               lambda b: f"{100 * np.mean(means[metric, replace][b] >= paper[b]):.1f} %"))
+    for replace, how in hows:
+        out.append(row(f"middle {100 * LEVEL:g} % of the draws' means: {how}", lambda b: "{:+.1f} % to {:+.1f} %".format(
+            *np.percentile(means["average", replace][b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
+    E = len(pairs(bases[0], "average"))
     out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
             f"and computes GePPO's mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
-            f"training (the headline's first row): the result of a {k}-seed experiment made with this code. "
-            f"Drawn without replacement, {k} distinct runs as in an experiment, the draws share runs and spread "
-            f"less than independent {k}-seed experiments would (a standard deviation about "
-            f"{np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); drawn with replacement, "
-            f"about {np.sqrt((sizes[0] - 1) / sizes[0]):.2f}"
+            "training and read off the authors' smoothed curves (the headline's first two rows): the result of a "
+            f"{k}-seed experiment made with this code. Drawn without replacement, {k} distinct runs as in an "
+            f"experiment, the draws share runs and spread less than independent {k}-seed experiments would (a "
+            f"standard deviation about {np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); "
+            f"drawn with replacement, about {np.sqrt((sizes[0] - 1) / sizes[0]):.2f}"
             + (": the first share understates their chance of reaching the paper's number, the second is nearer "
                f"it. A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
                f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."

@@ -721,9 +721,10 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
     assert rows["the paper's mean improvement over its six tasks"] == "+31 %"
     for replace, how in ((False, "without replacement"), (True, "with replacement")):
         exact = brute_force_draws(PAIRS, 2, replace)
-        share = float(rows[f"{how}: draws whose mean over envs reaches it"].rstrip(" %"))
-        assert share == pytest.approx(100 * np.mean(exact >= 31), abs=0.6)
-        lo, hi = (float(v.rstrip(" %")) for v in rows[f"{how}: middle 95 % of the draws' means"].split(" to "))
+        for of in ("", ", the authors' smoothed curves"):         # flat runs: the two metrics agree
+            share = float(rows[f"draws that reach it{of}: {how}"].rstrip(" %"))
+            assert share == pytest.approx(100 * np.mean(exact >= 31), abs=0.6)
+        lo, hi = (float(v.rstrip(" %")) for v in rows[f"middle 95 % of the draws' means: {how}"].split(" to "))
         assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), abs=0.6)
     assert "the 2 envs in average return throughout training" in lines[-1] and "64-64 policy" in lines[-1]
     assert "about 0.71 of theirs, from 4 seeds" in lines[-1] and "about 0.87:" in lines[-1]   # sqrt(2/4), sqrt(3/4)
