@@ -164,19 +164,27 @@ def test_readme_names_only_tracked_paths():
 def test_readme_results_are_the_shipped_logs():
     """Every results table in README.md and docs/ is what plot.py makes of the shipped logs now
     (python plot.py --readme README.md, and --readme docs/results.md, refill them): no number
-    there is typed by hand. The README shows the average return of both experiments (the
-    64-64 and the wide policy); docs/results.md has every table, the README's among them."""
+    there is typed by hand. The README opens with the main experiment's ten-seed tables (the
+    average return and the headline, whose rows include the average read off the authors'
+    smoothed curves), then its five-seed headline and the wide policy's; docs/results.md has
+    every table, the README's among them, the main experiment's at ten seeds and at five, and
+    the five-seed experiments drawn from the ten against the paper's number."""
     blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
     kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
     envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
     five, ten = envs + " --seeds 0-4", envs + " --seeds 0-9"        # the main experiment's five and ten seeds
-    assert kinds("README.md") == {("results/runs", five, "average"), ("results/runs_wide", envs, "average"),
-                                  ("results/runs", five, "headline"), ("results/runs", ten, "headline")}
-    assert kinds("README.md") <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 14
+    readme = [(m[1], m[2], m[3]) for m in blocks["README.md"]]
+    assert readme == [("results/runs", ten, "average"), ("results/runs", ten, "headline"),
+                      ("results/runs", five, "headline"), ("results/runs_wide", envs, "headline")]
+    assert "the authors' smoothed curves |" in read_doc("README.md")
+    assert set(readme) <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 21
     assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend", "headline",
-                                                                  "reach", "robust"}
-    assert {("results/runs", ten, kind)
-            for kind in ("average", "headline", "robust", "reach")} <= kinds("docs/results.md")
+                                                                  "draws", "reach", "robust"}
+    assert {("results/runs", seeds, kind) for seeds in (five, ten)
+            for kind in ("average", "headline", "robust", "final", "reach", "tv")} <= kinds("docs/results.md")
+    assert ("results/runs", ten, "draws") in kinds("docs/results.md")
+    main = [m for m in blocks["docs/results.md"] if m[1] == "results/runs"]
+    assert main[0][2] == ten and main[-1][2] == five          # ten seeds first, the paper's five second
     cwd = os.getcwd()
     os.chdir(HERE)                                 # the blocks name their roots relative to the repository
     try:
