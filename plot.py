@@ -768,10 +768,15 @@ def readme_blocks(text):
     """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
     ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
     envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
-    the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand."""
+    the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of
+    the same runs (ROOT, --envs and --seeds) share one summarise()."""
+    summaries = {}
     def fill(m):
         options = block_options(m.group(3))
-        _, lines = section(summarise(m.group(2), only=options["envs"], seeds=options["seeds"]), m.group(4))
+        key = (m.group(2), tuple(options["envs"] or ()), tuple(options["seeds"] or ()))
+        if key not in summaries:
+            summaries[key] = summarise(m.group(2), only=options["envs"], seeds=options["seeds"])
+        _, lines = section(summaries[key], m.group(4))
         return m.group(1) + markdown(lines).strip("\n") + "\n" + m.group(6)
     return README_BLOCK.sub(fill, text)
 
