@@ -16,9 +16,9 @@ from envs import make_env
 from rundir import load_checkpoint, upgrade_config
 
 
-def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
+def policy_act(mean_net, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
     """The policy as a function act(obs, deterministic=True, rng=None) -> action:
-    obs normalised with obs_stats, then the mean mu(s) (deterministic) or a sample
+    obs normalised with obs_stats, then the mean mu(s) of the layers mean_net (deterministic) or a sample
     mu(s) + sigma xi, xi ~ N(0, I) drawn from the numpy Generator rng (a fresh
     default_rng() if None), clipped to [low, high] as the env sees it in training.
     A batch of observations (one per row) gives a batch of actions. A dict obs (an
@@ -51,7 +51,7 @@ def policy_act(mu, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=No
             what = "NaN or infinite" if obs.dtype.kind in "biuf" else f"{obs.dtype} (not real numbers)"
             raise ValueError(f"act: the observation holds {what} values, which give no meaningful action; "
                              "check what the env returned")
-        a = nets.policy_mean(mu, nets.normalize(obs_stats, obs))
+        a = nets.policy_mean(mean_net, nets.normalize(obs_stats, obs))
         if not deterministic:
             rng = np.random.default_rng() if rng is None else rng
             a = a + np.exp(log_std) * rng.standard_normal(np.shape(a))
@@ -89,27 +89,28 @@ def load_policy(run_dir, ckpt=None):
     except SystemExit as e:           # load_checkpoint speaks to the command line; a library call raises
         missing = not os.path.exists(os.path.join(run_dir, "checkpoint.npz"))
         raise (FileNotFoundError if missing else ValueError)(str(e).removeprefix("error: ")) from None
-    lacking = [k for k in ("theta", "obs_mean", "obs_var") if k not in st]
-    if lacking or st["obs_mean"].shape != st["obs_var"].shape or st["theta"].ndim != 1:
+    lacking = [k for k in ("theta", "obs_stats_mean", "obs_stats_var") if k not in st]
+    if lacking or st["obs_stats_mean"].shape != st["obs_stats_var"].shape or st["theta"].ndim != 1:
         raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy ("
                          + (f"no '{lacking[0]}'" if lacking else "its arrays are of other shapes") +
                          "); it belongs to another program or another version of geppo.py")
     theta = st["theta"]
     # theta = the mean MLP [obs_dim, *hidden, act_dim], then log sigma (act_dim): the
     # last layer and log sigma hold act_dim * (hidden[-1] + 2) numbers
-    inner = sum(int(np.prod(s)) for s in nets.layer_shapes([st["obs_mean"].size, *hidden]))
+    obs_dim = st["obs_stats_mean"].size
+    inner = sum(int(np.prod(s)) for s in nets.layer_shapes([obs_dim, *hidden]))
     act_dim, rest = divmod(theta.size - inner, hidden[-1] + 2)
     if rest or act_dim < 1:
         raise ValueError(f"{run_dir}/checkpoint.npz does not hold a policy of config.json's hidden_pi {hidden}; "
                          "the two belong to different runs")
-    *mu, log_std = nets.views(theta, nets.policy_shapes([st["obs_mean"].size, *hidden, act_dim]))
+    *mean_net, log_std = nets.views(theta, nets.policy_shapes([obs_dim, *hidden, act_dim]))
     if "act_low" in st:
         low, high = st["act_low"], st["act_high"]
     else:
         env = make_env(cfg["env"], cfg.get("env_kwargs"))
         low, high = env.action_space.low, env.action_space.high
         env.close()
-    return policy_act(mu, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high,
+    return policy_act(mean_net, log_std, {"mean": st["obs_stats_mean"], "var": st["obs_stats_var"]}, low, high,
                       st["dict_keys"].tolist() if "dict_keys" in st else None,
                       st["dict_dtypes"].tolist() if "dict_dtypes" in st else None,
                       st["dict_sizes"].tolist() if "dict_sizes" in st else None)

@@ -15,9 +15,12 @@ takes the same settings, by the flags' names with underscores, and returns the r
 directory.
 """
 import argparse
+import dataclasses
+import inspect
 import json
 import math
 import os
+import re
 import sys
 import time
 
@@ -32,6 +35,11 @@ from rundir import load_checkpoint, lock_run_dir, try_lock, upgrade_config
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
+DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that configure sets, no flag's
+PER_TASK = ("n", "lr_actor", "std_mult", "hidden_pi", "hidden_v")   # their defaults depend on the algorithm or the env
+CHOICES = {"algo": ALGOS, "weights": weights.SCHEMES, "dtype": ("float32", "float64")}
+# each setting's help: the comment after its field in geppo.Settings
+SETTING_HELP = {m[1]: m[2] for m in re.finditer(r"^    (\w+): \w+ = .*?  # (.*)$", inspect.getsource(geppo.Settings), re.M)}
 
 
 def read_config(parser, run_dir):
@@ -118,36 +126,14 @@ def parse_args(argv=None, error=None):
       "module that registers EnvId; the env needs a 1-D Box action space, observations in a 1-D Box or a Dict of Boxes")
     a("--env-kwargs", type=json_object, default={}, metavar="JSON",
       help="keyword arguments for gym.make, a JSON object, e.g. '{\"use_contact_forces\": true}' for Ant")
-    a("--algo", default="geppo", choices=ALGOS, help="geppo; ppo (M=1, N=2048, eps 0.2); ppo-adapt (PPO + adaptive lr)")
-    a("--seed", type=int, default=0, help="seeds env, init, sampling and shuffling through one numpy Generator")
-    a("--total-steps", type=whole, default=None, help="environment steps, warm-up included (default 1,000,000)")
-    a("--n", type=int, default=None, help="new samples per update: n for GePPO (1024), N = B * 1024 for PPO (2048)")
-    a("--B", type=int, default=2, help="B = N / n: PPO's batch N in B GePPO batches of n (Theorems 2-5); "
-      "sets GePPO's weights and PPO's default N, not n")
-    a("--weights", default="optimal-ess", choices=weights.SCHEMES,
-      help="policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)")
-    a("--M-max", type=int, default=10, help="largest number M of prior policies the weight programs consider")
-    a("--prune", type=float, default=0.01, help="weights nu_i below this are dropped and the rest renormalised")
-    a("--eps-ppo", type=float, default=0.2, help="PPO's clipping parameter eps^PPO")
-    a("--eps", type=float, default=None, help="clipping parameter; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31))")
-    a("--gamma", type=float, default=0.995, help="discount rate gamma")
-    a("--lam", type=float, default=0.97, help="GAE / V-trace parameter lambda")
-    a("--c-bar", type=float, default=1.0, help="V-trace truncation c_bar")
-    a("--epochs", type=int, default=10, help="epochs per update")
-    a("--minibatches", type=int, default=32, help="minibatches per epoch (size = samples in buffer / this)")
-    a("--lr-actor", type=float, default=None, help="initial policy learning rate eta (3e-4; Ant 1e-4, Humanoid 3e-5)")
-    a("--lr-critic", type=float, default=3e-4, help="value function learning rate")
-    a("--alpha", type=float, default=0.03, help="adaptive lr factor alpha: lr /= or *= (1 + alpha)")
-    a("--beta", type=float, default=0.5, help="adaptive lr lower threshold factor beta: band [beta eps/2, eps/2]")
-    a("--std-mult", type=float, default=None, help="initial std as a multiple of half the action range (1.0; Ant, Humanoid 0.5)")
-    a("--max-grad-norm", type=float, default=0.5, help="global-norm clip of the actor gradient (inf: no clip)")
-    a("--hidden-pi", type=int, nargs="+", default=None, help="hidden layer sizes of the policy (64 64; Appendix E's wide "
-      "experiment: 400 300)")
-    a("--hidden-v", type=int, nargs="+", default=None, help="hidden layer sizes of the value network (64 64)")
+    for f in dataclasses.fields(geppo.Settings):        # the algorithm's settings: geppo.py's list, with its defaults
+        if f.name not in DERIVED:                       # a tuple: layer sizes, as a list of ints
+            a("--" + f.name.replace("_", "-"), type=int if f.type is tuple else f.type, nargs="+" if f.type is tuple
+              else None, default=None if f.name in PER_TASK else f.default, choices=CHOICES.get(f.name),
+              help=SETTING_HELP[f.name])
+        if f.name == "seed":
+            a("--total-steps", type=whole, default=None, help="environment steps, warm-up included (default 1,000,000)")
     a("--hidden", type=int, nargs="+", default=None, help="shorthand: the same sizes for both networks")
-    a("--dtype", default="float32", choices=("float32", "float64"),
-      help="precision of the networks and the update; float32 makes a critic step about twice as fast "
-      "(statistics stay float64)")
     a("--out", default=None, help="run directory (default runs/<env>__<algo>__<seed>__<time>)")
     a("--checkpoint-every", type=whole, default=100_000, help="environment steps between checkpoints")
     a("--eval-every", type=whole, default=0, help="environment steps between mean-action evaluations (0: none)")
@@ -216,23 +202,23 @@ def as_flag(problem):
 def configure(parser, args):
     """Resolve the per-algorithm and per-env defaults and reject impossible
     settings with an argparse error that names the flag."""
-    ppo = args.algo != "geppo"
+    ppo, default = args.algo != "geppo", geppo.Settings
     env_name = args.env.split("-")[0]
-    if args.total_steps is None:
-        args.total_steps = 1_000_000
-    if args.n is None:      # PPO's N = B n, as the authors size it (2048 at the defaults)
-        args.n = args.B * 1024 if ppo else 1024
     given = [f for f in ("weights", "M_max", "prune") if getattr(args, f) != parser.get_default(f)]
     if ppo and given:
         parser.error(f"--{given[0].replace('_', '-')} chooses GePPO's weights; --algo {args.algo} uses one policy (M = 1)")
+    if args.total_steps is None:
+        args.total_steps = 1_000_000
+    if args.n is None:      # PPO's N = B n, as the authors size it (2048 at the defaults)
+        args.n = args.B * default.n if ppo else default.n
     if args.lr_actor is None:
-        args.lr_actor = {"Ant": 1e-4, "Humanoid": 3e-5}.get(env_name, 3e-4)
+        args.lr_actor = {"Ant": 1e-4, "Humanoid": 3e-5}.get(env_name, default.lr_actor)
     if args.std_mult is None:
-        args.std_mult = 0.5 if env_name in ("Ant", "Humanoid") else 1.0
+        args.std_mult = 0.5 if env_name in ("Ant", "Humanoid") else default.std_mult
     if args.hidden is not None and (args.hidden_pi or args.hidden_v):
         parser.error("--hidden sets both networks; give it alone, or --hidden-pi and --hidden-v")
-    args.hidden_pi = args.hidden_pi or args.hidden or [64, 64]
-    args.hidden_v = args.hidden_v or args.hidden or [64, 64]
+    args.hidden_pi = args.hidden_pi or args.hidden or list(default.hidden_pi)
+    args.hidden_v = args.hidden_v or args.hidden or list(default.hidden_v)
     del args.hidden
     problem = check_settings(vars(args))
     if problem:
@@ -282,10 +268,12 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
 
 
 def learn_in(cfg, out, lock, resume=False):
-    """geppo.learn on the run directory out, whose lock this process holds (released here)."""
+    """geppo.learn, with the settings of the run cfg, on the run directory out, whose
+    lock this process holds (released here)."""
+    settings = geppo.Settings(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(geppo.Settings)})
     try:
         with Run(cfg, out, lock, resume) as run:
-            return geppo.learn(cfg, run)
+            return geppo.learn(settings, run)
     finally:
         os.close(lock)
 
@@ -320,9 +308,9 @@ def evaluate_run(parser, args):
     except ValueError as e:
         raise SystemExit(f"error: {e}")
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
-    if ckpt["obs_mean"].size != env.observation_space.shape[0]:
-        parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_mean'].size}, and {cfg.env} "
-                     f"gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
+    if ckpt["obs_stats_mean"].size != env.observation_space.shape[0]:
+        parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_stats_mean'].size}, and "
+                     f"{cfg.env} gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
     frames, every, progress = None, 1, None
     if args.video:
         check_renders(env, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))

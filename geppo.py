@@ -5,18 +5,21 @@
     run_dir = cli.train(env="Hopper-v4", total_steps=200_000, seed=0)     # the same from Python
     act = geppo.load_policy(run_dir)                   # the trained agent, NumPy only: action = act(obs)
 
-This file is the paper's algorithm alone, in the paper's order: the objective and
-its bounds, then `learn`, the algorithm as one loop (collect, weights, V-trace,
-epochs of minibatch steps, TV step and adaptive learning rate, normalisers), with
-its rollout and update beside it. Equation numbers are those of the paper's
-appendix. Where the authors' code, the paper and common practice differ, the
-comment says which is followed and why. What makes it a program lives elsewhere,
-and imports this file, never the other way: the env as the loop steps it in
-envs.py (`CheckedEnv`), the run's checkpoint, log and interrupt in runs.py (`Run`),
-the command line in cli.py, the trained agent in agent.py.
+This file is the paper's algorithm alone, each function after what it uses: the
+settings (Table 2), the objective and its bounds, the buffer, then `rollout`,
+`update` and `learn`, the algorithm as one loop, whose steps are named in this
+code's order (the appendix has no algorithm listing). Equation numbers are the
+appendix's; where the authors' code, the paper and common practice differ, the
+comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
+(PPO's r_t(theta)), r_k the same at pi_k, the policy before the update, and `rew`
+the appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats
+and G_stats are the running statistics of the observations and of the discounted
+return G (the reward scale). The program around it (envs.py, runs.py, cli.py,
+agent.py) imports this file, never the other way.
 """
 import math
 import os
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 # 64-wide layers gain nothing from BLAS threads and lose a lot when the cores are
@@ -33,24 +36,107 @@ ALGOS = ("geppo", "ppo", "ppo-adapt")
 
 
 # ----------------------------------------------------------------------------
+# The settings: Table 2's values (Appendix D), each with its symbol and meaning
+# ----------------------------------------------------------------------------
+@dataclass
+class Settings:
+    """Every setting the algorithm reads, Table 2's value its default. cli.py makes a flag of
+    each (lr_actor: --lr-actor, the comment its help) and cli.train takes them by name;
+    cli.configure sets the derived ones (nu, M, eps, adaptive_lr) and Ant's and Humanoid's."""
+    algo: str = "geppo"          # geppo; ppo (GePPO with M = 1, n = N = 2048, eps 0.2); ppo-adapt (PPO + adaptive lr)
+    seed: int = 0                # seeds env, init, sampling and shuffling through one numpy Generator
+    n: int = 1024                # new samples per update: n for GePPO (1024); for PPO its batch N = B * 1024 (2048)
+    B: int = 2                   # B = N / n: PPO's batch N in B GePPO batches (Theorems 2-5); sets nu and PPO's N
+    weights: str = "optimal-ess"  # policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)
+    M_max: int = 10              # largest number M of prior policies the weight programs consider
+    prune: float = 0.01          # weights nu_i below this are dropped and the rest renormalised (the authors' code)
+    nu: tuple = None             # derived: nu_i, the weight of the batch of age i, from weights, B, M_max, prune
+    M: int = None                # derived: M = len(nu), the batches kept; 1 for PPO
+    eps_ppo: float = 0.2         # PPO's clipping parameter eps^PPO
+    eps: float = None            # clipping parameter eps^GePPO; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31))
+    gamma: float = 0.995         # discount rate gamma
+    lam: float = 0.97            # GAE / V-trace parameter lambda
+    c_bar: float = 1.0           # V-trace truncation c_bar
+    epochs: int = 10             # epochs per update
+    minibatches: int = 32        # minibatches per epoch (size = samples in buffer / this)
+    lr_actor: float = 3e-4       # initial policy learning rate eta (3e-4; Ant 1e-4, Humanoid 3e-5)
+    lr_critic: float = 3e-4      # value function learning rate
+    adaptive_lr: bool = None     # derived: whether the adaptive learning rate runs (geppo, ppo-adapt)
+    alpha: float = 0.03          # adaptive lr factor alpha: lr /= or *= (1 + alpha)
+    beta: float = 0.5            # adaptive lr lower threshold factor beta: band [beta eps/2, eps/2]
+    std_mult: float = 1.0        # initial std as a multiple of half the action range (1.0; Ant, Humanoid 0.5)
+    max_grad_norm: float = 0.5   # global-norm clip of the actor gradient, the authors' code's (inf: no clip)
+    hidden_pi: tuple = (64, 64)  # hidden layer sizes of the policy (64 64; Appendix E's wide experiment: 400 300)
+    hidden_v: tuple = (64, 64)   # hidden layer sizes of the value network (64 64)
+    dtype: str = "float32"       # precision of the networks and the update (float32: twice as fast; statistics float64)
+
+
+# ----------------------------------------------------------------------------
 # The GePPO objective: Theorem 1's surrogate, clipped around r_k (the paper's main text)
 # ----------------------------------------------------------------------------
+def ratio(logp, logp_beh):
+    """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
+    float32 (which overflows past 88) gives a huge but finite ratio."""
+    return np.exp(np.minimum(logp - logp_beh, 80.0))
+
+
 def age_weights(nu, batches, n):
-    """The policy weight of every sample in a buffer of `batches` batches of n, oldest
-    first: w = M nu_i for a sample of age i (the newest batch is i = 0), so that
-    w has mean 1. Why M nu_i: the objective is the expectation over i ~ nu of each
-    prior policy's own expectation (Theorem 1), and each age holds 1/M of the buffer,
-    so a plain mean over the buffer of w x takes exactly E_{i~nu} E_{pi_{k-i}}[x].
-    While fewer than M batches exist, nu is cut to the ages present and
-    renormalised, and M is their number (the authors' warm-up rule)."""
+    """The policy weight M_nu = M nu_i of every sample in a buffer of `batches` batches of
+    n, oldest first (the newest batch is i = 0), so that M_nu has mean 1. Why M nu_i: the
+    objective is the expectation over i ~ nu of each prior policy's own expectation
+    (Theorem 1), and each age holds 1/M of the buffer, so a plain mean over the buffer
+    of M_nu x takes exactly E_{i~nu} E_{pi_{k-i}}[x]. While fewer than M batches exist,
+    nu is cut to the ages present and renormalised, and M is their number (the
+    authors' warm-up rule; the paper gives none)."""
     w_age = batches * nu[:batches] / nu[:batches].sum()
     return np.repeat(w_age[::-1], n)
+
+
+def policy_loss(mean_net, log_std, s, a, logp_beh, r_k, adv, M_nu, eps, grad_mean_net, grad_log_std):
+    """GePPO's clipped objective (the paper's main text; the appendix has no number for it)
+    on a minibatch, L = -mean( M_nu min(r A, clip(r, r_k - eps, r_k + eps) A) ), and its
+    gradient, written into grad_mean_net and grad_log_std (mean_net: the layers of the
+    mean action mu(s)). r = pi_theta / pi_{k-i}, r_k = pi_k / pi_{k-i}.
+
+    The clip is centred on r_k and additive; with M = 1, r_k = 1 (to round-off) and this
+    is PPO's clipped objective. Why r_k and not 1: a sample of an older policy pi_{k-i}
+    has r = 1 at pi_{k-i}, not at the current pi_k, and the trust region is around pi_k;
+    |r - r_k| <= eps bounds how far this update moves pi from pi_k, measured on that
+    sample (Lemma 3's TV step, eq. (27)).
+    """
+    size = len(adv)
+    # A standardised as eq. (43) asks: centred so that r_k A has mean zero over i ~ nu
+    r_k_w = r_k * M_nu
+    x = r_k_w * adv
+    mean_x = x.sum() / size
+    m_A = mean_x * size / r_k_w.sum()                            # the centre, mean(r_k w A) / mean(r_k w)
+    # the scale is the authors' code's, std(r_k w A) of the raw A (one pass here, two there), which
+    # does not give the centred r_k w A unit spread: we follow the code, whose numbers the paper reports
+    sigma = math.sqrt(max(x @ x / size - mean_x * mean_x, 0.0))
+    A = (adv - m_A) / (sigma + 1e-8)
+    logp, cache = nets.policy_logp(mean_net, log_std, s, a)
+    r = ratio(logp, logp_beh)
+    r_clip = np.minimum(np.maximum(r, r_k - eps), r_k + eps)
+    rA, r_clip_A = r * A, r_clip * A
+    surrogate = np.minimum(rA, r_clip_A)                         # per sample: the smaller, pessimistic one
+    loss = -(M_nu @ surrogate) / size
+    # backward: where the min takes r A, the gradient flows through r, and dr/dlog pi = r
+    dlogp = (rA <= r_clip_A) * (M_nu * A) * r / -size
+    nets.policy_backward(mean_net, log_std, cache, dlogp, grad_mean_net, grad_log_std)
+    return loss
+
+
+def tv_step(r, r_k, M_nu):
+    """Lemma 3, eq. (27): the TV step of an update, 1/2 E_{i~nu} E_{pi_{k-i}}[|r - r_k|]
+    with r = pi / pi_{k-i} and r_k = pi_k / pi_{k-i}, the weights M_nu taking E_{i~nu}."""
+    return 0.5 * np.mean(M_nu * np.abs(r - r_k))
 
 
 def adapt_lr(lr, tv, eps, alpha, beta):
     """The adaptive learning rate, once per update (the authors' rule): keep the
     TV step of Lemma 3, eq. (27), inside [beta eps/2, eps/2] by dividing lr by
-    1 + alpha when the step was above eps/2 and multiplying it when below."""
+    1 + alpha when the step was above eps/2 and multiplying it by 1 + alpha when
+    the step was below beta eps/2."""
     if tv > eps / 2:
         return lr / (1 + alpha)
     if tv < beta * eps / 2:
@@ -58,172 +144,99 @@ def adapt_lr(lr, tv, eps, alpha, beta):
     return lr
 
 
-def ratio(logp, logp_beh):
-    """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
-    float32 (which overflows past 88) gives a huge but finite ratio."""
-    return np.exp(np.minimum(logp - logp_beh, 80.0))
-
-
-def policy_loss(mu, log_std, s, a, logp_beh, r_k, adv, w, eps, grad_mu, grad_log_std):
-    """GePPO's clipped objective (the paper's main text; the appendix has no number for
-    it): L = -mean( w min(r A, clip(r, r_k - eps, r_k + eps) A) ) over a minibatch, its
-    gradient written into grad_mu and grad_log_std (mu: the mean network's layers).
-    r = pi_theta / pi_beh,
-    r_k = pi_k / pi_beh, w = M nu_age.
-
-    A is first standardised as eq. (43) asks: centred so that r_k A has mean
-    zero over the samples of the prior policies, i ~ nu (the weights w take
-    that expectation over the buffer): m_A = mean(r_k w A) / mean(r_k w). The
-    scale is the authors' code's, sigma = std(r_k w A) of the raw A (one pass here,
-    two there: the same to round-off), which does not give the centred r_k w A
-    unit spread; we follow the code, whose numbers the paper reports.
-    The clip is centred on r_k and additive; with M = 1, r_k = 1 (to round-off) and
-    this is PPO's clipped objective. Why r_k and not 1: a sample of an older policy
-    pi_{k-i} has r = 1 at pi_{k-i}, not at the current pi_k, and the trust region is
-    around pi_k; |r - r_k| <= eps bounds how far this update moves pi from pi_k,
-    measured on that sample (Lemma 3's TV step, eq. (27)).
-    """
-    size, rkw = len(adv), r_k * w
-    x = rkw * adv
-    mean_x = x.sum() / size
-    A = (adv - mean_x * size / rkw.sum()) / (math.sqrt(max(x @ x / size - mean_x * mean_x, 0.0)) + 1e-8)
-    logp, cache = nets.policy_logp(mu, log_std, s, a)
-    r = ratio(logp, logp_beh)
-    rA, clipped_A = r * A, np.minimum(np.maximum(r, r_k - eps), r_k + eps) * A
-    wA = w * A
-    loss = -(w @ np.minimum(rA, clipped_A)) / size
-    # where the min takes r A, the gradient flows through r, and dr/dlog pi = r
-    nets.policy_backward(mu, log_std, cache, (rA <= clipped_A) * wA * r / -size, grad_mu, grad_log_std)
-    return loss
-
-
-def tv_step(r, r_k, w):
-    """Lemma 3, eq. (27): the TV step of an update, 1/2 E_{i~nu} E_{pi_{k-i}}[|r - r_k|]
-    with r = pi / pi_{k-i} and r_k = pi_k / pi_{k-i}, the weights w taking E_{i~nu}."""
-    return 0.5 * np.mean(w * np.abs(r - r_k))
-
-
-def bound_terms(r, r_k, adv, w, age, nu, eps):
+def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
     """The quantities of the paper's bounds on the buffer, after an update.
 
     r = pi / pi_{k-i} (the updated policy), r_k = pi_k / pi_{k-i}, adv the V-trace
-    advantage, w = M nu_i per sample, age = i per sample (the ages present: 0..batches-1).
+    advantage, M_nu = M nu_i per sample, age = i per sample (the ages present: 0..batches-1).
       tv_prior_i  Lemma 2, eq. (25) for pi_{k-i}: 1/2 E_{d^{pi_{k-i}}}[|pi / pi_{k-i} - 1|], TV to pi_{k-i}
       tv_penalty  Theorem 1, eq. (23): E_{i~nu}[TV(pi, pi_{k-i})], the penalty term (without its constant)
       surrogate_before/after  eq. (23)'s first term E_{i~nu} E[(pi / pi_{k-i}) A] at pi = pi_k and after,
                   without its factor 1/(1 - gamma) (a constant that only scales it: 200 at gamma 0.995)
-      ess         eq. (36), in samples: (sum w)^2 / sum w^2 = n / sum nu_i^2 on a full buffer
+      ess         eq. (36), in samples: (sum M_nu)^2 / sum M_nu^2 = n / sum nu_i^2 on a full buffer
       clip_frac_i the fraction of age-i samples at or beyond the clip, |r - r_k| >= eps
       approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted
     """
     batches = int(age.max()) + 1
     nu_present = nu[:batches] / nu[:batches].sum()      # the warm-up rule: nu cut to the ages present
-    step = np.abs(r - r_k)                  # per sample: how far this update moved the ratio
+    r_change = np.abs(r - r_k)              # per sample: how far this update moved the ratio
     out = {}
     tv_prior = np.array([0.5 * np.mean(np.abs(r[age == i] - 1)) for i in range(batches)])
     out["tv_penalty"] = nu_present @ tv_prior
-    out["surrogate_before"], out["surrogate_after"] = np.mean(w * r_k * adv), np.mean(w * r * adv)
-    out["ess"] = w.sum() ** 2 / (w @ w)
+    out["surrogate_before"], out["surrogate_after"] = np.mean(M_nu * r_k * adv), np.mean(M_nu * r * adv)
+    out["ess"] = M_nu.sum() ** 2 / (M_nu @ M_nu)
     rho = r / r_k
-    out["approx_kl"] = np.mean(w * r_k * (rho - 1 - np.log(rho)))
-    out["clip_frac"] = np.mean(step >= eps)
+    out["approx_kl"] = np.mean(M_nu * r_k * (rho - 1 - np.log(rho)))
+    out["clip_frac"] = np.mean(r_change >= eps)
     for i in range(len(nu)):
         out[f"tv_prior_{i}"] = tv_prior[i] if i < batches else ""
-        out[f"clip_frac_{i}"] = np.mean(step[age == i] >= eps) if i < batches else ""
+        out[f"clip_frac_{i}"] = np.mean(r_change[age == i] >= eps) if i < batches else ""
     return out
+
+
+# ----------------------------------------------------------------------------
+# The buffer: the newest M batches
+# ----------------------------------------------------------------------------
+def buffer(M, n, obs_dim, act_dim):
+    """The newest M batches of n samples: M n rows in the order they were collected,
+    so the batch of age i (collected by pi_{k-i}; the newest is i = 0) fills rows
+    (M - 1 - i) n to (M - i) n - 1. A row holds one env step, raw (an update
+    normalises it with the statistics of the moment):
+      s, a, s2    the observation, the action as sampled (unclipped: its log-probability
+                  stays exact) and the observation the env returned (at a time limit the
+                  final one, not the reset's)
+      logp        log pi_{k-i}(a|s), the behaviour probability, recorded when a was sampled
+      rew         the reward, the appendix's r(s, a)
+      G           the episode's discounted return so far, which the reward scale's statistics take
+      term, done  the episode truly ended (no V(s2)) / it ended or a time limit cut it
+    While fewer than M batches exist (the first M - 1 updates), only the last ones hold
+    data. Each iteration moves every row n up (drop_oldest), and rollout writes the new
+    batch into the last n rows. A checkpoint saves the last (M - 1) n rows: what the next
+    update keeps."""
+    rows = M * n
+    return {"s": np.zeros((rows, obs_dim)), "s2": np.zeros((rows, obs_dim)), "a": np.zeros((rows, act_dim)),
+            "logp": np.zeros(rows), "rew": np.zeros(rows), "G": np.zeros(rows),
+            "term": np.zeros(rows, bool), "done": np.zeros(rows, bool)}
+
+
+def drop_oldest(buf, n):
+    """The oldest batch out: every row moves n up, the last n are the new batch's."""
+    for x in buf.values():
+        x[:-n] = x[n:]
+
+
+def present(buf, size, S, dtype):
+    """The last `size` rows (the batches present) as the networks see them now, normalised
+    with the current statistics (docs/departures.md) in the networks' dtype, and where
+    V-trace's pieces end: at every episode end, and at the last row, whose episode goes on
+    past what was collected, so its target bootstraps from V(s2) as at a time limit."""
+    D = {x: v[-size:] for x, v in buf.items()}
+    s, s2 = nets.normalize(S.obs_stats, D["s"]).astype(dtype), nets.normalize(S.obs_stats, D["s2"]).astype(dtype)
+    rew = nets.scale(S.G_stats, D["rew"]).astype(dtype)
+    ends = D["done"].copy()
+    ends[-1] = True
+    return s, s2, D["a"].astype(dtype), D["logp"].astype(dtype), rew, D["term"], ends
 
 
 # ----------------------------------------------------------------------------
 # The algorithm: one iteration per batch of n new samples
 # ----------------------------------------------------------------------------
-def networks(cfg, obs_dim, act_dim, low, high, rng):
-    """Separate policy-mean and value MLPs (Appendix D). Policy theta and value phi
-    share one flat vector (and one gradient vector), so one Adam call steps both: the
-    two losses do not depend on each other's parameters, so this equals the authors'
-    critic step followed by an actor step (up to Adam's epsilon, docs/departures.md).
-    mu: the layers of the mean mu(s) (views into theta), log_std: log sigma, critic:
-    the layers of V(s)."""
-    sizes_pi, sizes_v = [obs_dim, *cfg.hidden_pi, act_dim], [obs_dim, *cfg.hidden_v, 1]
-    theta = nets.policy_init(sizes_pi, nets.initial_std(low, high, cfg.std_mult), rng)
-    params = np.concatenate([theta, nets.value_init(sizes_v, rng)]).astype(cfg.dtype)
-    theta, phi = params[:theta.size], params[theta.size:]
-    grad = np.zeros_like(params)
-    *mu, log_std = nets.views(theta, nets.policy_shapes(sizes_pi))
-    *grad_mu, grad_log_std = nets.views(grad[:theta.size], nets.policy_shapes(sizes_pi))
-    return SimpleNamespace(params=params, grad=grad, theta=theta, phi=phi, mu=mu, log_std=log_std,
-                           critic=nets.views(phi, nets.layer_shapes(sizes_v)), grad_theta=grad[:theta.size],
-                           grad_mu=grad_mu, grad_log_std=grad_log_std,
-                           grad_critic=nets.views(grad[theta.size:], nets.layer_shapes(sizes_v)),
-                           opt=nets.adam_init(params))
-
-
-def learn(cfg, run):
-    """The paper's algorithm (cfg.algo: GePPO, or PPO as its special case M = 1) on
-    run.env, until cfg.total_steps environment steps or a Ctrl-C. S holds everything
-    a checkpoint holds, so that a resume continues exactly. Returns (theta, phi)."""
-    env, n, M = run.env, cfg.n, cfg.M
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    low, high = env.action_space.low, env.action_space.high
-    rng = np.random.default_rng(cfg.seed)
-    net = networks(cfg, obs_dim, act_dim, low, high, rng)
-    # The buffer: the newest M batches, oldest first, in time order, inputs raw
-    buf = {"s": np.zeros((M * n, obs_dim)), "s2": np.zeros((M * n, obs_dim)), "a": np.zeros((M * n, act_dim)),
-           "logp": np.zeros(M * n), "rew": np.zeros(M * n), "ret": np.zeros(M * n),
-           "term": np.zeros(M * n, bool), "done": np.zeros(M * n, bool)}
-    S = SimpleNamespace(theta=net.theta, phi=net.phi, adam=net.opt, lr=cfg.lr_actor,
-                        batches=0,              # batches in the buffer: fewer than M in the first updates
-                        steps=0, update=0, tv_hist=[], episodes=0, o=None,
-                        ep={"ret": 0.0, "G": 0.0},      # the running episode's return and discounted return
-                        rng=rng, obs=nets.stats_init(obs_dim), ret=nets.stats_init(),   # obs, return normalisers
-                        buf={x: v[n:] for x, v in buf.items()},     # the M - 1 batches the next update keeps
-                        env=env)
-    env.action_space.seed(int(rng.integers(2**31)))
-    S.o, _ = env.reset(seed=int(rng.integers(2**31)))
-    run.restore(S)                                 # a resume: S as the checkpoint left it
-    if S.steps == 0:
-        # Warm-up: one batch with the initial policy, only to start the normalisers
-        # (the authors discard one batch too); its steps count toward the budget.
-        rollout(env, S, buf, n, net, cfg.gamma)
-        nets.stats_update(S.obs, buf["s"][-n:])
-        nets.stats_update(S.ret, buf["ret"][-n:])
-        S.steps = n
-        run.save(S)                                # so a run always has a checkpoint to resume from
-    act = lambda o: np.clip(nets.policy_mean(net.mu, nets.normalize(S.obs, o)), low, high)   # S.obs as it is then
-    run.open_log(S, act)                           # act: the mean action, which the evaluations take
-    while run.going(S):                            # stop: the step budget, or a Ctrl-C
-        # 1. Collect n new samples with pi_k; the oldest batch leaves the buffer
-        for x in buf.values():
-            x[:-n] = x[n:]
-        finished = rollout(env, S, buf, n, net, cfg.gamma)
-        run.lap()
-        S.steps += n
-        S.batches = min(S.batches + 1, M)
-        diagnostics = update(cfg, S, net, buf, run.check_finite)          # steps 2-6
-        row = {"steps": S.steps, "update": S.update, "episodes": S.episodes,
-               "return_mean": np.mean(finished) if finished else "", **diagnostics}
-        run.log(row)
-        run.checkpoint(S)
-        run.print(row, finished)
-    run.finish(S)
-    return net.theta, net.phi
-
-
 def rollout(env, S, buf, n, net, gamma):
     """Collect n steps with the current policy into the last n rows of buf (raw
-    inputs, unclipped actions); episodes continue across calls. Returns the returns
-    of the episodes that finished."""
+    inputs, unclipped actions); episodes continue across calls. Returns the
+    undiscounted returns of the episodes that finished."""
     low, high, start = env.action_space.low, env.action_space.high, len(buf["a"]) - n
     # the batch's sampling noise, drawn at once: sigma xi and log pi(a|s) of every action
     noise, buf["logp"][-n:] = nets.policy_noise(net.log_std, S.rng.standard_normal((n, len(net.log_std)),
                                                                                     dtype=net.params.dtype))
     finished, o, ep = [], S.o, S.ep
     for t in range(start, start + n):
-        a = nets.policy_mean(net.mu, nets.normalize(S.obs, o).astype(net.params.dtype)) + noise[t - start]
+        a = nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o).astype(net.params.dtype)) + noise[t - start]
         o2, rew, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))   # the env sees a clipped copy
         ep["ret"] += rew
         ep["G"] = gamma * ep["G"] + rew            # forward discounted return, for the reward scale
         buf["s"][t], buf["a"][t], buf["rew"][t], buf["s2"][t] = o, a, rew, o2
-        buf["ret"][t], buf["term"][t], buf["done"][t] = ep["G"], term, term or trunc
+        buf["G"][t], buf["term"][t], buf["done"][t] = ep["G"], term, term or trunc
         if term or trunc:
             finished.append(ep["ret"])
             ep.update(ret=0.0, G=0.0)
@@ -234,34 +247,31 @@ def rollout(env, S, buf, n, net, gamma):
 
 
 def update(cfg, S, net, buf, check_finite):
-    """Steps 2-6 of an iteration on the batches in the buffer: weights, V-trace,
-    epochs of minibatch steps, the TV step with the adaptive learning rate, and the
-    normalisers. Returns the diagnostics of the update for the log."""
-    n, nu, eps, dt = cfg.n, np.array(cfg.nu), cfg.eps, net.params.dtype
+    """One update on the batches in the buffer: weights, V-trace, epochs of minibatch
+    steps, the TV step with the adaptive learning rate, and the normalisers. Returns
+    the diagnostics of the update for the log."""
+    n, nu, eps = cfg.n, np.array(cfg.nu), cfg.eps
     size = S.batches * n
-    D = {x: v[-size:] for x, v in buf.items()}          # the data of the batches present
+    s, s2, a, logp_beh, rew, term, ends = present(buf, size, S, net.params.dtype)
 
-    # 2. Policy weights by age, w = M nu_i. While the buffer fills (batches < M)
-    #    eps stays the full nu's, the smaller clip, as in the authors' code: Lemma 4
-    #    with nu cut to the ages present would allow 0.2, 0.14 and 0.11 at first.
-    w = age_weights(nu, S.batches, n).astype(dt)
+    # Weights by age, M_nu = M nu_i. While the buffer fills (batches < M) eps stays
+    # the full nu's, the smaller clip, as in the authors' code: Lemma 4 with nu cut
+    # to the ages present would allow 0.2, 0.14 and 0.11 at first.
+    M_nu = age_weights(nu, S.batches, n).astype(net.params.dtype)
 
-    # 3. V-trace, eqs. (41)-(42), with c = min(c_bar, pi_k / pi_{k-i}) per sample;
-    #    inputs normalised with the current statistics (docs/departures.md).
-    #    Truncating c keeps the product of ratios along a trajectory from exploding
-    #    on old samples, at the price of a bias toward the behaviour policy's values.
-    s, s2 = nets.normalize(S.obs, D["s"]).astype(dt), nets.normalize(S.obs, D["s2"]).astype(dt)
-    rew = nets.scale(S.ret, D["rew"]).astype(dt)
-    a, logp_beh = D["a"].astype(dt), D["logp"].astype(dt)       # logp_beh: recorded when a was sampled
-    r_k = ratio(nets.policy_logp(net.mu, net.log_std, s, a)[0], logp_beh)    # pi_k / pi_{k-i}
+    # V-trace, eqs. (41)-(42), with c = min(c_bar, pi_k / pi_{k-i}) per sample. c_bar
+    # cuts the trace, so that a product of ratios along an old policy's trajectory
+    # cannot grow without bound (variance, at the price of slower contraction); Espeholt
+    # et al.'s rho_bar on the last ratio of each term, which sets the bias toward the
+    # behaviour policy's values, is the same c_bar here (the appendix: equal in practice).
+    r_k = ratio(nets.policy_logp(net.mean_net, net.log_std, s, a)[0], logp_beh)    # pi_k / pi_{k-i}
     v, v2 = nets.value(net.critic, s), nets.value(net.critic, s2)
-    ends = D["done"].copy()
-    ends[-1] = True                                                 # the buffer's end cuts the recursion
-    adv, v_target = vtrace.vtrace(rew, v, v2, D["term"], ends, np.minimum(cfg.c_bar, r_k), cfg.gamma, cfg.lam)
+    adv, v_target = vtrace.vtrace(rew, v, v2, term, ends, np.minimum(cfg.c_bar, r_k), cfg.gamma, cfg.lam)
 
-    # 4. Epochs of minibatch steps on the clipped objective: a critic step, then an
-    #    actor step. Shuffled once an epoch, so that each minibatch is a slice.
-    data = {"s": s, "a": a, "logp_beh": logp_beh, "r_k": r_k, "adv": adv, "w": w, "v_target": v_target}
+    # Epochs of minibatch steps on the clipped objective: both gradients, then one Adam
+    # step for theta and phi (equal to the authors' critic step then actor step: see
+    # nets.actor_critic). Shuffled anew each epoch, so that each minibatch is a slice.
+    data = {"s": s, "a": a, "logp_beh": logp_beh, "r_k": r_k, "adv": adv, "M_nu": M_nu, "v_target": v_target}
     critic_loss = actor_loss = actor_grad_norm = 0.0
     edges = np.arange(cfg.minibatches + 1) * size // cfg.minibatches
     rates = ((net.theta.size, S.lr), (net.phi.size, cfg.lr_critic))      # Adam's: eta for theta, the critic's for phi
@@ -270,31 +280,83 @@ def update(cfg, S, net, buf, check_finite):
         shuffled = {key: np.take(x, perm, axis=0) for key, x in data.items()}
         for j0, j1 in zip(edges[:-1], edges[1:]):
             mb = {key: x[j0:j1] for key, x in shuffled.items()}
-            critic_loss += nets.value_loss(net.critic, mb["s"], mb["v_target"], mb["w"], net.grad_critic)
-            actor_loss += policy_loss(net.mu, net.log_std, mb["s"], mb["a"], mb["logp_beh"], mb["r_k"], mb["adv"],
-                                      mb["w"], eps, net.grad_mu, net.grad_log_std)
+            critic_loss += nets.value_loss(net.critic, mb["s"], mb["v_target"], mb["M_nu"], net.grad_critic)
+            actor_loss += policy_loss(net.mean_net, net.log_std, mb["s"], mb["a"], mb["logp_beh"], mb["r_k"],
+                                      mb["adv"], mb["M_nu"], eps, net.grad_mean_net, net.grad_log_std)
+            # the actor's gradient clipped at global norm 0.5, as in the authors' code (not in Table 2)
             actor_grad_norm += nets.clip_grad_norm(net.grad_theta, cfg.max_grad_norm)
             nets.adam_step(net.params, net.grad, net.opt, rates)
     S.update += 1
     check_finite(f"update {S.update} (step {S.steps})", critic_loss=critic_loss, actor_loss=actor_loss,
                  actor_gradient=actor_grad_norm, policy_parameters=net.theta, value_parameters=net.phi)
 
-    # 5. The TV step of this update, Lemma 3, eq. (27), and the adaptive
-    #    learning rate that keeps it inside [beta eps/2, eps/2]
-    r = ratio(nets.policy_logp(net.mu, net.log_std, s, a)[0], logp_beh)     # pi / pi_{k-i}, after the update
-    tv = tv_step(r, r_k, w)
+    # The TV step of this update, Lemma 3, eq. (27), and the adaptive learning rate
+    # that keeps it inside [beta eps/2, eps/2]
+    r = ratio(nets.policy_logp(net.mean_net, net.log_std, s, a)[0], logp_beh)     # pi / pi_{k-i}, after the update
+    tv = tv_step(r, r_k, M_nu)
     if cfg.adaptive_lr:
         S.lr = adapt_lr(S.lr, tv, eps, cfg.alpha, cfg.beta)
-    S.tv_hist = (S.tv_hist + [tv])[-(cfg.B if cfg.algo == "geppo" else 1):]   # eq. (37): the TV moved per N = B n
+    # the TV steps of the last N = B n samples (B GePPO updates, one PPO update): their
+    # sum bounds the TV moved over them by the triangle inequality, eq. (29)'s proxy
+    S.tv_hist = (S.tv_hist + [tv])[-(cfg.B if cfg.algo == "geppo" else 1):]
 
-    # 6. The normalisers take in the newest batch
-    nets.stats_update(S.obs, buf["s"][-n:])
-    nets.stats_update(S.ret, buf["ret"][-n:])
+    # The normalisers take in the newest batch
+    nets.stats_update(S.obs_stats, buf["s"][-n:])
+    nets.stats_update(S.G_stats, buf["G"][-n:])
     return {"tv": tv, "tv_target": eps / 2, "lr_actor": S.lr, "entropy": nets.entropy(net.log_std),
             "critic_loss": critic_loss / (cfg.epochs * cfg.minibatches),
             "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
-            "tv_per_N": sum(S.tv_hist), "tv_per_N_ppo": cfg.eps_ppo / 2,
-            **bound_terms(r, r_k, adv, w, np.repeat(np.arange(S.batches)[::-1], n), nu, eps)}
+            # eq. (37): B eps/2 per N samples against PPO's eps^PPO/2
+            "tv_sum_B": sum(S.tv_hist), "tv_sum_B_target": cfg.eps_ppo / 2,
+            **bound_terms(r, r_k, adv, M_nu, np.repeat(np.arange(S.batches)[::-1], n), nu, eps)}
+
+
+def learn(cfg, run):
+    """The paper's algorithm (cfg.algo: GePPO, or PPO as its special case M = 1, n = N)
+    on run.env with the Settings cfg, until the step budget or a Ctrl-C. S holds all a
+    checkpoint holds, so that a resume continues exactly. Returns (theta, phi)."""
+    env, n, M = run.env, cfg.n, cfg.M
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low, env.action_space.high
+    rng = np.random.default_rng(cfg.seed)
+    net = nets.actor_critic([obs_dim, *cfg.hidden_pi, act_dim], [obs_dim, *cfg.hidden_v, 1],
+                            nets.initial_std(low, high, cfg.std_mult), cfg.dtype, rng)
+    buf = buffer(M, n, obs_dim, act_dim)
+    S = SimpleNamespace(theta=net.theta, phi=net.phi, adam=net.opt, lr=cfg.lr_actor,
+                        batches=0,              # batches in the buffer: fewer than M in the first updates
+                        steps=0, update=0, tv_hist=[], episodes=0, o=None,
+                        ep={"ret": 0.0, "G": 0.0},      # the running episode's return and discounted return
+                        rng=rng, obs_stats=nets.stats_init(obs_dim), G_stats=nets.stats_init(),
+                        buf={x: v[n:] for x, v in buf.items()},     # the M - 1 batches the next update keeps
+                        env=env)
+    env.action_space.seed(int(rng.integers(2**31)))
+    S.o, _ = env.reset(seed=int(rng.integers(2**31)))
+    run.restore(S)                                 # a resume: S as the checkpoint left it
+    if S.steps == 0:
+        # Warm-up: one batch with the initial policy, only to start the normalisers (the
+        # authors' code discards one batch too; the paper has none); its steps count.
+        rollout(env, S, buf, n, net, cfg.gamma)
+        nets.stats_update(S.obs_stats, buf["s"][-n:])
+        nets.stats_update(S.G_stats, buf["G"][-n:])
+        S.steps = n
+        run.save(S)                                # so a run always has a checkpoint to resume from
+    act = lambda o: np.clip(nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o)), low, high)
+    run.open_log(S, act)                           # evaluations take the mean action, S.obs_stats as it is then
+    while run.going(S):                            # stop: the step budget, or a Ctrl-C
+        # Collect n new samples with pi_k; the oldest batch leaves the buffer
+        drop_oldest(buf, n)
+        finished = rollout(env, S, buf, n, net, cfg.gamma)
+        run.lap()
+        S.steps += n
+        S.batches = min(S.batches + 1, M)
+        diagnostics = update(cfg, S, net, buf, run.check_finite)
+        row = {"steps": S.steps, "update": S.update, "episodes": S.episodes,
+               "return_mean": np.mean(finished) if finished else "", **diagnostics}
+        run.log(row)
+        run.checkpoint(S)
+        run.print(row, finished)
+    run.finish(S)
+    return net.theta, net.phi
 
 
 def load_policy(run_dir):

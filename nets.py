@@ -1,5 +1,6 @@
 """Networks for GePPO in plain NumPy: a tanh MLP with its backward pass, a
-diagonal Gaussian policy, Adam, and running mean/variance normalisers.
+diagonal Gaussian policy, the actor-critic pair in one flat vector, Adam, and
+running mean/variance normalisers.
 
 Every network keeps its parameters in one flat vector theta; the layers are
 views into it (`views`). Adam, the global-norm clip and the checkpoint then
@@ -10,6 +11,7 @@ Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
 a single 1-D observation (the rollout's fast path).
 """
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -120,28 +122,30 @@ def initial_std(low, high, mult):
     return mult * np.where(np.isfinite(half), half, 1.0)
 
 
-def gaussian_logp(mu, log_std, a):
-    """log pi(a|s) = -1/2 |z|^2 - sum(log sigma) - d/2 log(2 pi), z = (a - mu) / sigma.
+def gaussian_logp(mean, log_std, a):
+    """log pi(a|s) = -1/2 |z|^2 - sum(log sigma) - d/2 log(2 pi), z = (a - mu(s)) / sigma,
+    for the mean actions mean = mu(s) (one row per sample).
 
     Returns log pi (one per row) and z, which gaussian_logp_backward needs.
     """
-    z = (a - mu) * np.exp(-log_std)
+    z = (a - mean) * np.exp(-log_std)
     return -0.5 * (z * z).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * a.shape[-1], z
 
 
 def gaussian_logp_backward(z, log_std, dlogp):
-    """Backward of gaussian_logp: dL/dmu and dL/dlog_std from dL/dlog pi.
+    """Backward of gaussian_logp: dL/dmean and dL/dlog_std from dL/dlog pi.
 
-    d log pi / d mu = z / sigma and d log pi / d log sigma = z^2 - 1.
+    d log pi / d mu(s) = z / sigma and d log pi / d log sigma = z^2 - 1.
     """
-    dmu = dlogp[:, None] * z * np.exp(-log_std)
-    return dmu, dlogp @ (z * z - 1.0)
+    dmean = dlogp[:, None] * z * np.exp(-log_std)
+    return dmean, dlogp @ (z * z - 1.0)
 
 
 def policy_logp(p, log_std, s, a):
-    """log pi_theta(a|s) for a batch, and the cache policy_backward needs."""
-    mu, h = mlp_forward(p, s)
-    logp, z = gaussian_logp(mu, log_std, a)
+    """log pi_theta(a|s) for a batch (p: the layers of the mean network), and the
+    cache policy_backward needs."""
+    mean, h = mlp_forward(p, s)
+    logp, z = gaussian_logp(mean, log_std, a)
     return logp, (h, z)
 
 
@@ -149,8 +153,8 @@ def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
     """Gradient of any loss written in terms of log pi, given dL/dlog pi per row:
     writes dL/dtheta of the mean network into g and of log std into g_log_std."""
     h, z = cache
-    dmu, g_log_std[...] = gaussian_logp_backward(z, log_std, dlogp)
-    mlp_backward(p, h, dmu, g, input_grad=False)
+    dmean, g_log_std[...] = gaussian_logp_backward(z, log_std, dlogp)
+    mlp_backward(p, h, dmean, g, input_grad=False)
 
 
 def policy_noise(log_std, xi):
@@ -168,6 +172,27 @@ def policy_noise(log_std, xi):
 def policy_mean(p, s):
     """The mean action mu(s): the deterministic policy used for evaluation."""
     return mlp_forward(p, s)[0]
+
+
+def actor_critic(sizes_pi, sizes_v, std0, dtype, rng):
+    """Separate policy-mean and value MLPs (Appendix D) in one flat vector of dtype:
+    theta (the policy: the mean network's layers, then log sigma) and phi (the value
+    network's), and one gradient vector laid out alike, so that one Adam call steps
+    both. That equals the authors' critic step followed by an actor step: the two
+    losses do not depend on each other's parameters and Adam is elementwise (up to
+    its epsilon, docs/departures.md). The fields are views into params and grad:
+    mean_net (the layers of mu(s)), log_std, critic (the layers of V(s)) and their
+    gradients; opt is Adam's state."""
+    theta = policy_init(sizes_pi, std0, rng)
+    params = np.concatenate([theta, value_init(sizes_v, rng)]).astype(dtype)
+    theta, phi = params[:theta.size], params[theta.size:]
+    grad = np.zeros_like(params)
+    *mean_net, log_std = views(theta, policy_shapes(sizes_pi))
+    *grad_mean_net, grad_log_std = views(grad[:theta.size], policy_shapes(sizes_pi))
+    return SimpleNamespace(params=params, grad=grad, theta=theta, phi=phi, mean_net=mean_net, log_std=log_std,
+                           critic=views(phi, layer_shapes(sizes_v)), grad_theta=grad[:theta.size],
+                           grad_mean_net=grad_mean_net, grad_log_std=grad_log_std,
+                           grad_critic=views(grad[theta.size:], layer_shapes(sizes_v)), opt=adam_init(params))
 
 
 def entropy(log_std):
@@ -273,13 +298,15 @@ def stats_update(st, x):
 
 
 def normalize(st, x, clip=10.0):
-    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser).
-    The authors divide by max(std, 1e-8) of the t - 1 variance: the same but for a
-    dimension that is constant or has seen only a few samples."""
+    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser;
+    Appendix D: a running mean and std; the clip at 10 is the authors' code's, not in
+    the paper). The authors divide by max(std, 1e-8) of the t - 1 variance: the same
+    but for a dimension that is constant or has seen only a few samples."""
     return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
 
 
-def scale(st, r, clip=10.0):
-    """r / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the
-    running std of the discounted return and does not centre."""
-    return np.clip(r / np.sqrt(st["var"] + 1e-8), -clip, clip)
+def scale(st, rew, clip=10.0):
+    """rew / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the
+    running std of the discounted return and does not centre (the authors' code;
+    Appendix D standardises only the observations)."""
+    return np.clip(rew / np.sqrt(st["var"] + 1e-8), -clip, clip)

@@ -72,7 +72,10 @@ def save_checkpoint(path, state, dir_fd=None):
 OPTIONAL_KEYS = ("gym_id", "settings")      # keys that checkpoints of earlier versions lack
 
 
-RENAMED = {"k": "batches", "buf_r": "buf_rew"}     # keys that checkpoints of earlier versions named so
+RENAMED = {"k": "batches", "buf_r": "buf_rew",     # keys that checkpoints of earlier versions named so
+           "obs_mean": "obs_stats_mean", "obs_var": "obs_stats_var", "obs_count": "obs_stats_count",
+           "ret_mean": "G_stats_mean", "ret_var": "G_stats_var", "ret_count": "G_stats_count", "buf_ret": "buf_G"}
+RENAMED_COLUMNS = {"tv_per_N": "tv_sum_B", "tv_per_N_ppo": "tv_sum_B_target"}   # progress.csv's, likewise
 
 
 def load_checkpoint(path, like=None, env_id=None):
@@ -127,8 +130,9 @@ def check_counters(st, path, n, M):
     """The checkpoint's counters must be ones a run can have reached."""
     ok = {"batches": 0 <= st["batches"] <= M, "update": st["update"] >= 0, "steps": st["steps"] >= n,
           "adam_t": st["adam_t"] >= 0, "episodes": st["episodes"] >= 0, "tv_hist": st["tv_hist"].ndim == 1,
-          "lr": st["lr"] > 0, "obs_count": st["obs_count"] >= 0, "ret_count": st["ret_count"] >= 0,
-          "obs_var": np.all(st["obs_var"] >= 0), "ret_var": np.all(st["ret_var"] >= 0)}
+          "lr": st["lr"] > 0, "obs_stats_count": st["obs_stats_count"] >= 0,
+          "G_stats_count": st["G_stats_count"] >= 0, "obs_stats_var": np.all(st["obs_stats_var"] >= 0),
+          "G_stats_var": np.all(st["G_stats_var"] >= 0)}
     bad = [key for key, good in ok.items() if not good]
     if bad:
         raise SystemExit(f"error: the checkpoint {path} holds '{bad[0]}' = {np.array2string(st[bad[0]], threshold=6)}, "
@@ -158,7 +162,7 @@ def died_before_checkpoint(out):
 COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
            "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
            "t_env", "t_policy", "t_update",
-           "tv_per_N", "tv_per_N_ppo", "tv_penalty", "surrogate_before", "surrogate_after", "ess"]
+           "tv_sum_B", "tv_sum_B_target", "tv_penalty", "surrogate_before", "surrogate_after", "ess"]
 
 
 TIME_COLUMNS = ("sps", "time", "t_env", "t_policy", "t_update")   # seconds: wall time, and this iteration's split
@@ -180,6 +184,7 @@ def read_progress(path, updates=None, fields=None):
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
+            reader.fieldnames = [RENAMED_COLUMNS.get(c, c) for c in reader.fieldnames or []]   # an earlier version's
             if fields is not None and reader.fieldnames != fields:
                 raise ValueError(f"its columns are not this run's ({len(reader.fieldnames or [])} of {len(fields)})")
             cut = None

@@ -23,8 +23,9 @@ QUANTITIES = {"theta": "policy parameters theta", "phi": "value parameters phi",
               "adam_v": "Adam's second moments", "lr": "policy learning rate", "tv_hist": "TV steps of the last updates",
               "ep_ret": "return of the episode under way",
               "ep_G": "discounted return of the episode under way", "o": "observation", "buf_a": "sampled actions",
-              "buf_logp": "log-probabilities of the sampled actions", "buf_ret": "discounted returns",
-              "obs_mean": "observation mean", "obs_var": "observation variance", "ret_var": "return scale"}
+              "buf_logp": "log-probabilities of the sampled actions", "buf_G": "discounted returns",
+              "obs_stats_mean": "observation mean", "obs_stats_var": "observation variance",
+              "G_stats_var": "return scale"}
 
 
 def check_finite(where, ckpt_path, **quantities):
@@ -116,8 +117,9 @@ def report(run_dir):
         f"TV step   median {np.median(tv):.4f} against the target eps/2 = {eps / 2:.4f} (eq. (27)); "
         f"inside [beta eps/2, eps/2] in {band.mean():.0%} of updates, above {np.mean(tv > eps / 2):.0%}, "
         f"below {np.mean(tv < cfg['beta'] * eps / 2):.0%}",
-        f"TV per N  median {np.median(col('tv_per_N')):.4f} against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} "
-        f"(eq. (37); (33), (35) for uniform weights)" if "tv_per_N" in rows[0] else "TV per N  not logged by this run",
+        f"TV per N  median {np.median(col('tv_sum_B')):.4f}, the sum of the last B TV steps (eq. (29)'s proxy), "
+        f"against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} (eq. (37); (33), (35) for uniform weights)"
+        if "tv_sum_B" in rows[0] else "TV per N  not logged by this run",
         f"ESS       mean {col('ess').mean():,.0f} samples = {col('ess').mean() / cfg['n']:.2f} n (eq. (36))"
         if "ess" in rows[0] else "ESS       not logged by this run",
         f"lr        {' -> '.join(f'{x:.2e}' for x in lr[q])} (at 0, 25, 50, 75, 100% of updates); "

@@ -36,7 +36,7 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
     assert f"return {np.mean(returns):.1f} +- {np.std(returns):.1f} over 2 episodes" in printed
     o = np.random.default_rng(0).standard_normal((2, 11)) * 3
     *p, log_std = nets.views(c["theta"].astype(np.float64), nets.policy_shapes([11, 64, 64, 3]))
-    mu = nets.policy_mean(p, np.clip((o - c["obs_mean"]) / np.sqrt(c["obs_var"] + 1e-8), -10, 10))
+    mu = nets.policy_mean(p, np.clip((o - c["obs_stats_mean"]) / np.sqrt(c["obs_stats_var"] + 1e-8), -10, 10))
     np.testing.assert_allclose(act(o), np.clip(mu, -1, 1), rtol=1e-6)
     np.testing.assert_allclose(act(o[0]), act(o)[0], rtol=1e-12)           # one observation, or a batch
     sample = act(o[0], deterministic=False, rng=np.random.default_rng(1))

@@ -1,5 +1,6 @@
 """cli.py: the flags and their checks, the per-env defaults, cli.train from
 Python, --evaluate and --video, and the messages for what a run cannot do."""
+import dataclasses
 import json
 import math
 import os
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 import cli
+import geppo
 import nets
 import plot
 import rundir
@@ -78,7 +80,7 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
         o, _ = env.reset(seed=10**9 + j)
         total, done = 0.0, False
         while not done:
-            s = np.clip((o - c["obs_mean"]) / np.sqrt(c["obs_var"] + 1e-8), -10, 10)
+            s = np.clip((o - c["obs_stats_mean"]) / np.sqrt(c["obs_stats_var"] + 1e-8), -10, 10)
             mu = np.tanh(np.tanh(s @ W1 + b1) @ W2 + b2) @ W3 + b3
             o, r, term, trunc, _ = env.step(np.clip(mu, -1, 1))
             total, done = total + r, term or trunc
@@ -290,3 +292,22 @@ def test_outputs_that_cannot_be_written_are_refused_with_a_message(tmp_path, cap
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path), "--table", "--no-plots", "--partial", "--md", "/proc/no/such.md"])
     assert "cannot write /proc/no/such.md" in capsys.readouterr().err
+
+
+def test_the_flags_are_geppo_settings_with_their_defaults_and_meanings():
+    """One list of the algorithm's settings and their defaults, geppo.Settings: each is a
+    flag (but the derived nu, M and adaptive_lr) whose help is the field's comment and
+    whose default is the field's (None where it depends on the algorithm or the env, and
+    configure then gives the field's for GePPO on HalfCheetah)."""
+    parser, args = cli.parse_args([])
+    actions = {a.dest: a for a in parser._actions}
+    for f in dataclasses.fields(geppo.Settings):
+        if f.name in cli.DERIVED:
+            assert f.name not in actions and f.default is None
+            continue
+        assert actions[f.name].help == cli.SETTING_HELP[f.name] and len(cli.SETTING_HELP[f.name]) > 10
+        assert actions[f.name].default == (None if f.name in cli.PER_TASK else f.default), f.name
+    cfg = vars(cli.configure(parser, args))
+    for f in dataclasses.fields(geppo.Settings):
+        if f.name not in cli.DERIVED and f.default is not None:     # eps: Lemma 4's unless given
+            assert cfg[f.name] == (list(f.default) if isinstance(f.default, tuple) else f.default), f.name

@@ -193,7 +193,7 @@ def test_dict_observations_are_flattened(tmp_path, count_env):
     import gymnasium as gym
     out = run(tmp_path, "dict", "--env", count_env, "--env-kwargs", '{"obs": "dict"}', "--total-steps", "768")
     c = load(out)
-    assert c["obs_mean"].shape == (5,) and c["dict_keys"].tolist() == ["a", "z"]
+    assert c["obs_stats_mean"].shape == (5,) and c["dict_keys"].tolist() == ["a", "z"]
     env = gym.make(count_env, obs="dict")                      # the env itself, not flattened: it gives dicts
     o, _ = env.reset(seed=0)
     flat = gym.spaces.flatten(env.observation_space, o)
@@ -216,7 +216,7 @@ def test_an_env_whose_position_cannot_be_saved_resumes_from_a_fresh_episode(tmp_
     assert "not bit-for-bit" in json.load(open(os.path.join(part, "config.json")))["resume_note"]
     c = load(part)
     assert not [k for k in c if k.startswith("env_")]
-    assert {"theta", "phi", "adam_m", "obs_mean", "obs_var", "ret_var", "rng", "buf_s", "ep_ret"} <= set(c)
+    assert {"theta", "phi", "adam_m", "obs_stats_mean", "obs_stats_var", "G_stats_var", "rng", "buf_s", "ep_ret"} <= set(c)
     child = [sys.executable, "geppo.py", "--resume", part, "--total-steps", "1536"]
     lost = subprocess.run(child, cwd=HERE, capture_output=True, text=True)       # without the module's directory
     assert lost.returncode != 0 and "PYTHONPATH" in lost.stderr, lost.stderr
@@ -250,7 +250,7 @@ def test_evaluate_caps_an_endless_episode_and_checks_the_checkpoint(tmp_path, co
     np.savez(ckpt, **{k: v for k, v in c.items() if k != "theta"})
     with pytest.raises(SystemExit, match="does not hold a policy \\(no 'theta'\\)"):
         cli.main(["--evaluate", out])
-    np.savez(ckpt, **{**c, "obs_mean": np.zeros(5), "obs_var": np.ones(5)})
+    np.savez(ckpt, **{**c, "obs_stats_mean": np.zeros(5), "obs_stats_var": np.ones(5)})
     with pytest.raises(SystemExit, match="does not hold a policy of config.json's hidden_pi"):
         cli.main(["--evaluate", out])
     hopper = run(tmp_path, "hopper", "--total-steps", "768")

@@ -308,7 +308,7 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
     assert len(ckpts) == 6 and len(log.steps) == 5 * n
     # batch j (0: the warm-up) is the newest n rows of the buffer saved at the end of iteration j
     rec = {x: np.concatenate([c[f"buf_{x}"][-n:] for c in ckpts[:5]])
-           for x in ("s", "s2", "a", "logp", "rew", "ret", "term", "done")}
+           for x in ("s", "s2", "a", "logp", "rew", "G", "term", "done")}
     sent = lambda x: np.array([step[x] for step in log.steps])
     assert (np.abs(rec["a"]) > 1).any()                  # samples outside the action space are stored as drawn
     np.testing.assert_array_equal(sent("a"), np.clip(rec["a"], -1, 1))
@@ -328,11 +328,11 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
         G = gamma * G + r
         ret.append(G)
         G = 0.0 if done else G
-    np.testing.assert_array_equal(rec["ret"], ret)
+    np.testing.assert_array_equal(rec["G"], ret)
     # batch j acted with the policy and statistics saved at the end of iteration j - 1 (the warm-up: initial ones)
     for j in range(5):
         rows = slice(j * n, (j + 1) * n)
-        stats = (ckpts[j - 1]["obs_mean"], ckpts[j - 1]["obs_var"]) if j else (np.zeros(3), np.ones(3))
+        stats = (ckpts[j - 1]["obs_stats_mean"], ckpts[j - 1]["obs_stats_var"]) if j else (np.zeros(3), np.ones(3))
         np.testing.assert_allclose(rec["logp"][rows], logp_under(ckpts[max(j - 1, 0)]["theta"], *stats,
                                                                  rec["s"][rows], rec["a"][rows]), rtol=1e-10)
 
@@ -386,7 +386,7 @@ def test_train_feeds_vtrace_the_truncated_ratio_and_the_losses_the_age_weights(t
         assert len(mbs) == epochs * mb and all(args["eps"] == cfg["eps"] for args in mbs)    # Lemma 4's eps, not PPO's
         w = geppo.age_weights(nu, k, n)
         for e in range(epochs):                      # one epoch's minibatches hold every sample once
-            np.testing.assert_allclose(np.sort(np.concatenate([x["w"] for x in mbs[e * mb:(e + 1) * mb]])),
+            np.testing.assert_allclose(np.sort(np.concatenate([x["M_nu"] for x in mbs[e * mb:(e + 1) * mb]])),
                                        np.sort(w), rtol=1e-6)
         # and each row's fields stay together through the shuffle: a sample is found by its advantage
         adv, logp_beh = calls[i][2][0], calls[i - 1][1]["logp_beh"]
@@ -397,7 +397,7 @@ def test_train_feeds_vtrace_the_truncated_ratio_and_the_losses_the_age_weights(t
             np.testing.assert_array_equal(x["adv"], adv[j])
             np.testing.assert_array_equal(x["r_k"], r_k[j])
             np.testing.assert_array_equal(x["logp_beh"], logp_beh[j])
-            np.testing.assert_allclose(x["w"], w[j], rtol=1e-6)
+            np.testing.assert_allclose(x["M_nu"], w[j], rtol=1e-6)
 
 
 def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(tmp_path, monkeypatch):
@@ -417,7 +417,7 @@ def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(t
         x, k = b["in"], min(u, M)
         age = np.repeat(np.arange(k)[::-1], n)                     # the buffer is oldest first
         np.testing.assert_array_equal(x["age"], age)
-        np.testing.assert_allclose(x["w"], k * nu[age] / nu[:k].sum(), rtol=1e-12)
+        np.testing.assert_allclose(x["M_nu"], k * nu[age] / nu[:k].sum(), rtol=1e-12)
         np.testing.assert_array_equal(x["adv"], vt[u - 1]["out"][0])
         np.testing.assert_array_equal(x["nu"], nu)
         assert x["eps"] == cfg["eps"]
@@ -425,7 +425,7 @@ def test_the_bound_audit_gets_ratios_against_the_behaviour_policy_and_the_ages(t
         # the checkpoint keeps the newest M - 1 batches
         before, after, m = ckpts[u - 1], ckpts[u], min(k, M - 1) * n
         s, a, logp_beh = (after[f"buf_{name}"][-m:] for name in ("s", "a", "logp"))
-        stats = before["obs_mean"], before["obs_var"]
+        stats = before["obs_stats_mean"], before["obs_stats_var"]
         np.testing.assert_allclose(x["r"][-m:], np.exp(logp_under(after["theta"], *stats, s, a) - logp_beh), rtol=1e-9)
         np.testing.assert_allclose(x["r_k"][-m:], np.exp(logp_under(before["theta"], *stats, s, a) - logp_beh),
                                    rtol=1e-9)
@@ -448,9 +448,9 @@ def test_vtrace_gets_the_scaled_rewards_the_values_and_both_kinds_of_ending(tmp_
     kinds = []
     for u, call in enumerate(vt, start=1):
         x, before, after, m = call["in"], ckpts[u - 1], ckpts[u], min(u, M - 1) * n
-        obs = {"mean": before["obs_mean"], "var": before["obs_var"]}
+        obs = {"mean": before["obs_stats_mean"], "var": before["obs_stats_var"]}
         critic = nets.views(before["phi"], nets.layer_shapes([after["buf_s"].shape[1], 64, 64, 1]))
-        np.testing.assert_allclose(x["rewards"][-m:], nets.scale({"var": before["ret_var"]}, after["buf_rew"][-m:]),
+        np.testing.assert_allclose(x["rewards"][-m:], nets.scale({"var": before["G_stats_var"]}, after["buf_rew"][-m:]),
                                    rtol=1e-12)
         np.testing.assert_allclose(x["values"][-m:], nets.value(critic, nets.normalize(obs, after["buf_s"][-m:])),
                                    rtol=1e-10)
@@ -482,7 +482,7 @@ def test_eval_return_is_the_mean_action_return_of_the_policy_and_statistics_of_t
     for row in evaluated:
         st = by_step[int(row["steps"])]
         *p, log_std = nets.views(st["theta"], nets.policy_shapes(dims))
-        act = agent.policy_act(p, log_std, {"mean": st["obs_mean"], "var": st["obs_var"]}, low, high)
+        act = agent.policy_act(p, log_std, {"mean": st["obs_stats_mean"], "var": st["obs_stats_var"]}, low, high)
         returns.append(envs.evaluate(env, act, 2, cfg["seed"] + 10**6 + int(row["update"]))[0])
         assert float(row["eval_return"]) == pytest.approx(returns[-1], rel=1e-5)
     assert len(set(returns)) == 3
@@ -548,7 +548,7 @@ def test_the_clip_sees_the_policy_gradient_and_the_critic_regresses_on_vtrace_ta
     assert len(vt) == 2 and len(critic) == len(actor) == len(clip) == len(adam) == 2 * per_update
     flat = lambda views: np.concatenate([v.ravel() for v in views])
     for c, p, g, o in zip(critic, actor, clip, adam):
-        policy_grad = flat([*p["after"]["grad_mu"], p["after"]["grad_log_std"]])
+        policy_grad = flat([*p["after"]["grad_mean_net"], p["after"]["grad_log_std"]])
         np.testing.assert_array_equal(g["in"]["grad"], policy_grad)
         assert g["in"]["max_norm"] == cfg["max_grad_norm"] and g["out"] == pytest.approx(np.linalg.norm(policy_grad))
         np.testing.assert_array_equal(o["in"]["grad"], np.concatenate([g["after"]["grad"], flat(c["after"]["g"])]))
@@ -563,7 +563,7 @@ def test_the_clip_sees_the_policy_gradient_and_the_critic_regresses_on_vtrace_ta
         for c, p in zip(critic[u * per_update:(u + 1) * per_update], actor[u * per_update:(u + 1) * per_update]):
             np.testing.assert_array_equal(c["in"]["target"], [target_of[x] for x in p["in"]["adv"].tolist()])
             np.testing.assert_array_equal(c["in"]["s"], p["in"]["s"])
-            np.testing.assert_array_equal(c["in"]["w"], p["in"]["w"])
+            np.testing.assert_array_equal(c["in"]["w"], p["in"]["M_nu"])
 
 
 def test_same_seed_gives_identical_runs(tmp_path):
@@ -571,7 +571,7 @@ def test_same_seed_gives_identical_runs(tmp_path):
     b = run(tmp_path, "b", "--total-steps", "1280", "--eval-every", "512")    # evaluation must not disturb training
     assert read_log(a) == [{**r, "eval_return": ""} for r in read_log(b)]
     ca, cb = load(a), load(b)
-    for key in ("theta", "phi", "adam_m", "obs_mean", "buf_s", "env_sim"):
+    for key in ("theta", "phi", "adam_m", "obs_stats_mean", "buf_s", "env_sim"):
         assert np.array_equal(ca[key], cb[key]), key
     c = run(tmp_path, "c", "--total-steps", "1280", "--seed", "4")
     assert not np.array_equal(load(c)["theta"], ca["theta"])

@@ -125,7 +125,8 @@ def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
     made = json.load(open(out / "config.json"))
     assert (made["versions"], made["blas"]) == (cfg["versions"], cfg["blas"]), "the run's process saw other ones"
     again = read_log(str(out))
-    shipped = [{k: v for k, v in r.items() if k not in rundir.TIME_COLUMNS} for r in shipped]
+    shipped = [{rundir.RENAMED_COLUMNS.get(k, k): v for k, v in r.items() if k not in rundir.TIME_COLUMNS}
+               for r in shipped]                      # under today's column names
     settings = lambda c: {k: v for k, v in c.items() if k not in rundir.NOT_SETTINGS and k != "total_steps"}
     changed = sorted(k for k in settings(cfg).keys() | settings(made).keys() if cfg.get(k) != made.get(k))
     where = f"{d.parent.name}/{d.name} (made at {cfg['code']['commit'][:7]})" + (

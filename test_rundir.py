@@ -19,17 +19,38 @@ import rundir
 from conftest import HERE, SMOKE, files_of, run, read_log, load
 
 
-def test_a_checkpoint_of_the_earlier_key_names_resumes_exactly(tmp_path):
-    """Checkpoints written before 'k' became 'batches', 'buf_r' 'buf_rew' and 'ep' the
-    pair ep_ret, ep_G, and before they carried their settings, resume as they did:
-    the same log and state as the whole run."""
-    whole = run(tmp_path, "whole", "--total-steps", "1536")
-    part = run(tmp_path, "part", "--total-steps", "1024")
-    c = dict(np.load(os.path.join(part, "checkpoint.npz")))
+def earlier_names(run_dir):
+    """Rewrite a run's checkpoint and log under the names of earlier versions: 'batches' as
+    'k', 'buf_rew' as 'buf_r', ep_ret and ep_G as the pair 'ep', the statistics obs_stats_*
+    and G_stats_* as obs_* and ret_*, buf_G as buf_ret, no settings key; the log's
+    tv_sum_B and tv_sum_B_target as tv_per_N and tv_per_N_ppo."""
+    path = os.path.join(run_dir, "checkpoint.npz")
+    c = dict(np.load(path))
     c["k"], c["buf_r"] = c.pop("batches"), c.pop("buf_rew")
     c["ep"] = np.array([c.pop("ep_ret"), c.pop("ep_G")])
+    old = {new: old for old, new in rundir.RENAMED.items() if old not in ("k", "buf_r")}
+    assert {"obs_stats_mean", "G_stats_var", "buf_G"} <= set(old) <= set(c)
+    c = {old.get(k, k): x for k, x in c.items()}
     del c["settings"]                                          # a key those checkpoints lack
-    np.savez(os.path.join(part, "checkpoint.npz")[:-4], **c)
+    np.savez(path[:-4], **c)
+    log = os.path.join(run_dir, "progress.csv")
+    text = open(log).read()
+    assert "tv_sum_B,tv_sum_B_target," in text
+    open(log, "w").write(text.replace("tv_sum_B,tv_sum_B_target,", "tv_per_N,tv_per_N_ppo,", 1))
+
+
+def test_a_run_of_the_earlier_names_resumes_exactly_reports_and_loads(tmp_path, capsys):
+    """A checkpoint and a log written under the names of earlier versions (earlier_names)
+    resume as they did, to the same log (under today's names) and state as the whole run;
+    --report and load_policy read them."""
+    whole = run(tmp_path, "whole", "--total-steps", "1536")
+    part = run(tmp_path, "part", "--total-steps", "1024")
+    act_now = geppo.load_policy(part)
+    earlier_names(part)
+    obs = np.random.default_rng(0).standard_normal(11)
+    np.testing.assert_array_equal(geppo.load_policy(part)(obs), act_now(obs))
+    cli.main(["--report", part])
+    assert "TV per N  median" in capsys.readouterr().out
     cli.main(["--resume", part, "--total-steps", "1536"])
     assert read_log(part) == read_log(whole)
     a, b = load(whole), load(part)
@@ -75,9 +96,9 @@ def test_smoke_run_writes_every_file(tmp_path, algo):
     assert int(c["steps"]) == 1536 and int(c["update"]) == 5
     lr = [float(r["lr_actor"]) for r in rows]
     assert (len(set(lr)) == 1) == (algo == "ppo")          # only the adaptive variants move the lr
-    tv, tv_per_N = (np.array([float(r[c]) for r in rows]) for c in ("tv", "tv_per_N"))
+    tv, tv_sum_B = (np.array([float(r[c]) for r in rows]) for c in ("tv", "tv_sum_B"))
     B = 2 if algo == "geppo" else 1                        # eqs. (33), (35): the TV of the last B updates
-    np.testing.assert_allclose(tv_per_N[1:], tv[1:] + (tv[:-1] if B == 2 else 0), rtol=1e-5)
+    np.testing.assert_allclose(tv_sum_B[1:], tv[1:] + (tv[:-1] if B == 2 else 0), rtol=1e-5)
 
 
 def test_a_resume_says_which_rows_it_drops_and_refuses_another_runs_log(tmp_path, capsys):
@@ -348,7 +369,7 @@ def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
         cli.main(["--evaluate", out])
 
 
-@pytest.mark.parametrize("key, value", [("lr", -1.0), ("obs_count", -5.0), ("ret_var", -1.0)])
+@pytest.mark.parametrize("key, value", [("lr", -1.0), ("obs_stats_count", -5.0), ("G_stats_var", -1.0)])
 def test_a_checkpoint_edited_to_impossible_values_does_not_resume(tmp_path, key, value):
     out = run(tmp_path, "c", "--total-steps", "768")
     path = os.path.join(out, "checkpoint.npz")

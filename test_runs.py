@@ -36,7 +36,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     assert set(cfg["resumes"][0]["code"]) == {"commit", "modified"}
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
-    for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_var", "ret_var", "lr", "rng", "buf_a", "env_sim", "ep_ret", "ep_G"):
+    for key in ("theta", "phi", "adam_m", "adam_v", "adam_t", "obs_stats_var", "G_stats_var", "lr", "rng", "buf_a", "env_sim", "ep_ret", "ep_G"):
         assert np.array_equal(cw[key], cp[key]), key
 
 
@@ -233,7 +233,8 @@ def test_report_summarises_a_run(tmp_path, capsys):
     ess = np.mean([float(r["ess"]) for r in rows])
     assert f"mean {ess:,.0f} samples" in lines[4]
     assert lines[0].startswith(f"Hopper-v4 geppo seed 3: 2,048 of 2,048 steps, {len(rows)} updates")
-    assert f"median {np.median([float(r['tv_per_N']) for r in rows]):.4f} against PPO's eps_PPO/2 = 0.1000" in lines[3]
+    assert f"median {np.median([float(r['tv_sum_B']) for r in rows]):.4f}, the sum of the last B TV steps" in lines[3]
+    assert "against PPO's eps_PPO/2 = 0.1000" in lines[3]
     lr = [float(r["lr_actor"]) for r in rows]
     assert lines[5].startswith(f"lr        {lr[0]:.2e} -> ") and f"{lr[-1]:.2e} (at 0, 25" in lines[5]
     assert f"min {min(lr):.2e}, max {max(lr):.2e}" in lines[5] and lr[-1] != lr[0]

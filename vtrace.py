@@ -1,6 +1,7 @@
 """V-trace advantages and value targets for GePPO (appendix D, eqs. (41)-(42)).
 
-With delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t) this computes
+With delta_t = rew_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t) (rew_t: the
+appendix's r(s_t, a_t); r is the probability ratio in geppo.py) this computes
     A_t     = sum_{j>=0} (gamma lam)^j (prod_{i=1..j} c_{t+i}) delta_{t+j}
               = delta_t + gamma lam c_{t+1} A_{t+1},   (eq. (42), lambda-averaged)
     V_hat_t = V(s_t) + c_t A_t,                      (eq. (41), lambda-averaged)
@@ -23,10 +24,10 @@ def vtrace_loop(rewards, values, next_values, terminated, ends, c, gamma, lam):
     """Eqs. (41)-(42) as the plain backward recursion, one sample at a time, on
     Python floats: the reading of the equations that `vtrace` is checked against
     (same arguments and results, float64), and the bench's baseline."""
-    r, v, nv, term, end, c = (np.asarray(x).tolist() for x in (rewards, values, next_values, terminated, ends, c))
-    T, adv, nxt = len(r), [0.0] * len(r), 0.0
+    rew, v, nv, term, end, c = (np.asarray(x).tolist() for x in (rewards, values, next_values, terminated, ends, c))
+    T, adv, nxt = len(rew), [0.0] * len(rew), 0.0
     for t in reversed(range(T)):
-        delta = r[t] + (0.0 if term[t] else gamma * nv[t]) - v[t]
+        delta = rew[t] + (0.0 if term[t] else gamma * nv[t]) - v[t]
         nxt = delta if end[t] or t == T - 1 else delta + gamma * lam * c[t + 1] * nxt     # A_t, eq. (42)
         adv[t] = nxt
     return np.array(adv), np.array(v) + np.array(c) * np.array(adv)                  # V_hat_t, eq. (41)
@@ -70,22 +71,24 @@ def vtrace(rewards, values, next_values, terminated, ends, c, gamma, lam):
     ends[t]: the recursion stops after t (termination, time-limit truncation, a
         cut at the end of the buffer); must hold wherever terminated does. The
         last element always acts as an end, whatever ends[-1] says.
-    c[t] = min(c_bar, pi_k(a_t|s_t) / pi_beh(a_t|s_t)), truncated by the caller:
-        a product of untruncated ratios along a trajectory of an old policy can
-        grow without bound and with it the variance; c_bar = 1 caps each factor,
-        at the cost of a bias toward the behaviour policy's values (Espeholt et al.).
+    c[t] = min(c_bar, pi_k(a_t|s_t) / pi_beh(a_t|s_t)), truncated by the caller.
+        In Espeholt et al. two truncations do two things: c_bar cuts the trace, so
+        that a product of ratios along an old policy's trajectory cannot grow without
+        bound (less variance, slower contraction), and rho_bar on the last ratio of
+        each term sets the fixed point, biased toward the behaviour policy's values.
+        Here one c_bar plays both roles (see the module docstring).
     """
     arrays = [np.asarray(a) for a in (rewards, values, next_values, c)]
     dt = np.result_type(*arrays, np.float32)
-    r, v, nv, c = (a.astype(dt, copy=False) for a in arrays)
+    rew, v, nv, c = (a.astype(dt, copy=False) for a in arrays)
     term = np.asarray(terminated, dtype=bool)
     end = np.asarray(ends, dtype=bool)
-    if any(a.ndim != 1 or a.shape != r.shape for a in (v, nv, c, term, end)):
+    if any(a.ndim != 1 or a.shape != rew.shape for a in (v, nv, c, term, end)):
         raise ValueError("vtrace: all inputs must be 1-D arrays of one length")
     if np.any(term & ~end):
         raise ValueError("vtrace: set ends[t] wherever terminated[t] is set")
     gamma, lam = dt.type(gamma), dt.type(lam)
-    adv = r + gamma * np.where(term, dt.type(0), nv) - v        # delta_t
+    adv = rew + gamma * np.where(term, dt.type(0), nv) - v      # delta_t
     g = np.where(end[:-1], dt.type(0), (gamma * lam) * c[1:])   # g_t, t < T-1
     _scan(adv, g)
     return adv, v + c * adv
