@@ -168,7 +168,8 @@ def check_settings(c):
         if not (isinstance(x, (int, float)) and not isinstance(x, bool) and low < x <= high and math.isfinite(x)):
             return (f"{name} must lie in (0, 1], got {x!r}" if high == 1 else
                     f"{name} must be positive and finite, got {x!r}")
-    checks = [("alpha", lambda x: 0 <= x < math.inf, ">= 0 and finite"), ("beta", lambda x: 0 <= x <= 1, "in [0, 1]"),
+    checks = [("alpha", lambda x: 0 <= x <= 1, "in [0, 1] (lr changes by the factor 1 + alpha an update; Table 2: 0.03)"),
+              ("beta", lambda x: 0 <= x <= 1, "in [0, 1]"),
               ("max_grad_norm", lambda x: x > 0, "positive (inf: no clip)"), ("prune", lambda x: 0 <= x < 1, "in [0, 1)")]
     for name, ok, what in checks:
         x = c[name]
@@ -199,14 +200,34 @@ def as_flag(problem):
     return "--" + name.replace("_", "-") + problem[len(name):]
 
 
+def not_applying(parser, args):
+    """The message that refuses the first setting given (off its default) where the run
+    would not use it, or None: one table of which settings apply to which algorithm and
+    weights, so that config.json never records a setting no run reads."""
+    ppo = args.algo != "geppo"
+    table = [(("weights", "M_max", "prune"), ppo, f"chooses GePPO's weights; --algo {args.algo} uses one policy (M = 1)"),
+             (("M_max", "prune"), not args.weights.startswith("optimal"),
+              f"shapes the weight programs of Theorems 4 and 5 (optimal-tv, optimal-ess); --weights {args.weights} "
+              "solves none"),
+             (("alpha", "beta"), args.algo == "ppo", "sets the adaptive learning rate, which --algo ppo does not use "
+              "(--algo ppo-adapt does)"),
+             (("B",), ppo and args.n is not None, f"sets PPO's batch N = B n only where --n is not given; "
+              f"--algo {args.algo} --n {args.n} does not use it")]
+    for names, unused, why in table:
+        for name in names:
+            if unused and getattr(args, name) != parser.get_default(name):
+                return f"--{name.replace('_', '-')} {why}"
+    return None
+
+
 def configure(parser, args):
     """Resolve the per-algorithm and per-env defaults and reject impossible
     settings with an argparse error that names the flag."""
     ppo, default = args.algo != "geppo", geppo.Settings
     env_name = args.env.split("-")[0]
-    given = [f for f in ("weights", "M_max", "prune") if getattr(args, f) != parser.get_default(f)]
-    if ppo and given:
-        parser.error(f"--{given[0].replace('_', '-')} chooses GePPO's weights; --algo {args.algo} uses one policy (M = 1)")
+    unused = not_applying(parser, args)
+    if unused:
+        parser.error(unused)
     if args.total_steps is None:
         args.total_steps = 1_000_000
     if args.n is None:      # PPO's N = B n, as the authors size it (2048 at the defaults)
