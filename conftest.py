@@ -1,6 +1,6 @@
 """What several test files share: the paths, small networks, whole runs of a
 few updates, a user's env module (count_env) and misbehaving envs (hostile),
-and fake runs for plot.py and sweep.py."""
+fake runs for plot.py and sweep.py, and the draws of a few seeds enumerated."""
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -8,6 +8,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
                                           # process and in child processes then compute alike
 import csv
 import inspect
+import itertools
 import json
 import sys
 import time
@@ -199,6 +200,21 @@ def make_fake_sweep(root):
     fake_run(root, "HalfCheetah-v4", "ppo", 0, [10] * 6, eps=0.2)
     fake_run(root, "HalfCheetah-v4", "ppo", 1, [10] * 6, eps=0.2)
     fake_run(root, "HalfCheetah-v4", "ppo-adapt", 0, [20] * 6, eps=0.2)
+
+
+def brute_force_draws(pairs, k, replace):
+    """Every equally likely draw of k seeds per side of every env, enumerated: without replacement
+    the k-subsets, with replacement the ordered k-tuples; the mean over envs of the improvement
+    of each combination, with its probability (all equal)."""
+    choose = (lambda x: list(itertools.product(x, repeat=k))) if replace else (lambda x: list(itertools.combinations(x, k)))
+    sides = [[np.mean(c) for c in choose(x)] for pair in pairs for x in pair]
+    values = []
+    for combo in itertools.product(*sides):
+        values.append(np.mean([100 * (combo[i] - combo[i + 1]) / abs(combo[i + 1]) for i in range(0, len(combo), 2)]))
+    return np.array(values)
+
+
+PAIRS = [([100.0, 112, 140, 150], [100.0, 96, 110, 124]), ([50.0, 60, 95, 70], [50.0, 56, 64, 45])]
 
 
 HOSTILE = '''

@@ -1,9 +1,8 @@
-"""plot.py: curves, the results tables, the bootstrap intervals, the seed filter,
-samples to reach PPO's final return, the robust statistics, the average read off
+"""plot.py: the results tables and their intervals, the seed filter, samples to
+reach PPO's final return, the robust statistics, the headline's average read off
 the authors' smoothed curves, five-seed experiments drawn against the paper's
 number, and the figures (which never need matplotlib for a table)."""
 import csv
-import itertools
 import json
 import os
 import subprocess
@@ -14,28 +13,9 @@ import pytest
 
 import plot
 import rundir
+import stats
 
-from conftest import HERE, run, NAN, fake_run, make_fake_sweep
-
-
-def test_binned_curve_by_hand():
-    # bins of 10,000: (0, 10000] (10000, 20000] (20000, 30000] (30000, 40000]
-    steps = [2048, 4096, 6144, 8192, 10000, 12288, 14336, 32768, 34816]
-    values = [NAN, 10, 20, NAN, 30, 40, NAN, 50, NAN]
-    # bin 0: mean(10, 20, 30) (10000 belongs to bin 0); bin 1: 40; bin 2 empty: 40 again; bin 3: 50
-    np.testing.assert_allclose(plot.binned_curve(steps, values), [20, 40, 40, 50])
-    np.testing.assert_allclose(plot.binned_curve(steps, values, total=20000), [20, 40])
-    np.testing.assert_allclose(plot.binned_curve(steps, values, total=60000), [20, 40, 40, 50, NAN, NAN])
-    np.testing.assert_allclose(plot.binned_curve(steps, values, bin_size=5000), [10, 25, 40, 40, 40, 40, 50])
-    # no value yet: NaN until the first one, then forward-filled
-    np.testing.assert_allclose(plot.binned_curve([5000, 15000, 25000, 45000], [NAN, NAN, 7, NAN]), [NAN, NAN, 7, 7, 7])
-    assert len(plot.binned_curve([], [])) == 0
-
-
-def test_smooth_is_a_trailing_mean():
-    np.testing.assert_allclose(plot.smooth(np.array([1.0, 2, 3, 4]), 2), [1, 1.5, 2.5, 3.5])
-    np.testing.assert_allclose(plot.smooth(np.array([1.0, 2, 3, 4]), 10), [1, 1.5, 2, 2.5])
-    np.testing.assert_allclose(plot.smooth(np.array([NAN, 2, 4]), 2), [NAN, 2, 3])
+from conftest import HERE, run, NAN, PAIRS, fake_run, make_fake_sweep, brute_force_draws
 
 
 def test_summarise_and_table_by_hand(tmp_path):
@@ -46,7 +26,7 @@ def test_summarise_and_table_by_hand(tmp_path):
     np.testing.assert_allclose(g["average"], [100, 200])           # the NaN row's bin forward-fills 100
     np.testing.assert_allclose(g["final"], [160, 260])            # the last bin: a quarter of 60,000 steps is under two
     assert g["minutes"] == pytest.approx(4.0)                       # median of 2 and 6
-    assert plot.mean_se(g["average"]) == pytest.approx((150, 50))   # std ddof=1 = 70.71, / sqrt(2)
+    assert stats.mean_se(g["average"]) == pytest.approx((150, 50))   # std ddof=1 = 70.71, / sqrt(2)
     assert s["improvement"]["Hopper-v4"] == pytest.approx({"ppo": 50.0, "ppo-adapt": 175.0})
     assert s["improvement"]["HalfCheetah-v4"] == pytest.approx({"ppo": 100.0, "ppo-adapt": 0.0})
     assert [(r["seed"], r["steps"]) for r in s["partial"]] == [(2, 30000)]
@@ -83,57 +63,6 @@ def test_tv_edges_and_peak_end_by_hand(tmp_path):
     assert "| Hopper-v4 | peak 210.0 at 0.06M; end 210.0 | peak 100.0 at 0.01M; end 100.0 |" in text
 
 
-def exact_bootstrap(g, b):
-    """Every equally likely bootstrap resample, enumerated: len(g)**len(g) ordered draws of GePPO's
-    seeds times len(b)**len(b) of the baseline's, and the improvement of each, sorted."""
-    return np.sort([round(100 * (np.mean(gs) - np.mean(bs)) / abs(np.mean(bs)), 9)
-                    for gs in itertools.product(g, repeat=len(g)) for bs in itertools.product(b, repeat=len(b))])
-
-
-def test_bootstrap_interval_by_enumeration():
-    # every seed alike: every resample is the point itself
-    assert plot.bootstrap_improvement([150.0] * 3, [100.0] * 4) == pytest.approx((50, 50))
-    # 2 and 2 seeds: the lowest improvement, both GePPO draws its worst seed and both PPO draws its best,
-    # has probability 1/4 x 1/4 = 6.25 % > 2.5 %, so it is the interval's lower end; the highest the upper
-    assert plot.bootstrap_improvement([100, 200], [50, 150]) == pytest.approx((100 * (100 / 150 - 1), 100 * (200 / 50 - 1)))
-    # 3 and 2 seeds: the 2.5 % and 97.5 % quantiles of the enumerated distribution
-    g, b = [100, 200, 400], [100, 300]
-    v = exact_bootstrap(g, b)
-    expect = []
-    for q in (0.025, 0.975):
-        x = v[np.searchsorted(np.arange(1, len(v) + 1) / len(v), q)]    # the first value whose CDF reaches q
-        below, upto = np.mean(v < x), np.mean(v <= x)
-        # far enough from q, against the 0.16 % sampling error of a CDF near 2.5 % with 10,000 resamples,
-        # that the resampled percentile lands on x
-        assert below < q - 0.01 and upto > q + 0.01
-        expect.append(x)
-    assert plot.bootstrap_improvement(g, b) == pytest.approx(expect)
-    # a negative baseline: (GePPO - base) / |base|, as the point estimate
-    assert plot.bootstrap_improvement([100, 200], [-100, -300]) == pytest.approx((100 * (1 + 100 / 300), 100 * (1 + 200 / 100)))
-    assert plot.bootstrap_improvement([1.0], [1.0, 2.0]) is None and plot.bootstrap_improvement([1.0, 2.0], [3.0]) is None
-    # the same resampling written out: a fresh Generator(0), GePPO's draws first, then the baseline's
-    # (five seeds each, as in results/: 5**5 x 5**5 resamples, so the percentiles fall between distinct values)
-    g = np.array([2571.4, 2965.4, 2746.0, 2511.9, 3118.8])
-    b = np.array([2735.9, 2401.3, 2545.9, 2525.1, 2428.0])
-    rng = np.random.default_rng(0)
-    gi, bi = rng.integers(0, 5, (10_000, 5)), rng.integers(0, 5, (10_000, 5))
-    imp = [100 * (g[gi[r]].mean() - b[bi[r]].mean()) / abs(b[bi[r]].mean()) for r in range(10_000)]
-    assert plot.bootstrap_improvement(g, b) == pytest.approx(tuple(np.percentile(imp, [2.5, 97.5])), rel=1e-12)
-    assert plot.bootstrap_improvement(g, b) == plot.bootstrap_improvement(g, b)      # reproducible call to call
-
-
-def test_bootstrap_interval_is_too_narrow_at_few_seeds_as_the_readme_says():
-    """The README's warning, measured: with equal algorithms (normal per-seed returns, sd
-    10 % of the mean) the 95 % percentile interval leaves 0 out in about a third of the
-    comparisons at two seeds a side, a fifth at three, a tenth at five and 7 % to 8 % at ten, not 5 %."""
-    rng = np.random.default_rng(0)
-    for k, (low, high) in {2: (0.27, 0.37), 3: (0.16, 0.25), 5: (0.08, 0.14), 10: (0.045, 0.1)}.items():
-        g, b = rng.normal(1000, 100, (2, 1000, k))
-        left_out = np.mean([not lo <= 0 <= hi for lo, hi in
-                            (plot.bootstrap_improvement(x, y, seed=i) for i, (x, y) in enumerate(zip(g, b)))])
-        assert low < left_out < high, (k, left_out)
-
-
 def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_path, capsys):
     root = str(tmp_path)
     make_fake_sweep(root)
@@ -142,7 +71,7 @@ def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_pa
     for seed, ret in enumerate([100, 300, 200]):                 # PPO +100 %; no PPO-Adapt on Ant
         fake_run(root, "Ant-v5", "ppo", seed, [ret] * 6, eps=0.2)
     s = plot.summarise(root)
-    assert s["interval"]["Hopper-v4"]["ppo"] == pytest.approx(plot.bootstrap_improvement([100, 200], [50, 150]))
+    assert s["interval"]["Hopper-v4"]["ppo"] == pytest.approx(stats.bootstrap_improvement([100, 200], [50, 150]))
     assert s["interval"]["HalfCheetah-v4"]["ppo-adapt"] is None            # one PPO-Adapt seed
     text = plot.table(s)
     lines = text.splitlines()
@@ -182,18 +111,7 @@ def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_pa
         plot.summarise(root, only=["Hopper-v4", "Walker2d-v4"])
 
 
-def test_plot_window_is_in_steps_and_whole_bins(tmp_path, capsys):
-    assert [plot.window_bins(w) for w in (204_800, 200_000, 29_999, 10_000, 1)] == [20, 20, 2, 1, 1]
-    runs = [plot.load_run(fake_run(str(tmp_path), "Hopper-v4", "geppo", seed, np.arange(30.0) + 10 * seed,
-                                   total=300_000)) for seed in (0, 1)]
-    x, m, h = plot.group_curve(runs, "curve", plot.WINDOW)
-    assert x[0] == 10_000 and x[-1] == 300_000
-    # bin 25 (steps 250,000 to 260,000): the mean of bins 6-25 of seed 0 (15.5) and of seed 1 (25.5);
-    # near the start, the bins there are (bin 3: the mean of 0-3)
-    assert m[25] == pytest.approx(20.5) and m[3] == pytest.approx(6.5)
-    np.testing.assert_allclose(h, 0.5 * np.std([10, 0], ddof=1) / np.sqrt(2))
-    np.testing.assert_allclose(plot.group_curve(runs, "curve", 10_000)[1], np.arange(30.0) + 5)   # unsmoothed
-    assert plot.group_curve(runs[:1], "curve", 10_000)[2] is None
+def test_plot_window_is_in_steps(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plot.main([str(tmp_path), "--no-plots", "--window", "10"])     # bins, as --window once took
     assert "--window is in environment steps" in capsys.readouterr().err
@@ -229,7 +147,7 @@ def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
     plot.plot(s, str(tmp_path), window=20000)
     (g,) = s["groups"].values()
     for name, what, targets in (("return", "curve", []), ("tv", "tv", [0.1, 0.05])):
-        x, m, _ = plot.group_curve(g["runs"], what, 20000)
+        x, m, _ = stats.group_curve(g["runs"], what, 20000)
         curve, *lines = drawn[str(tmp_path / f"Hopper-v4_{name}.png")]
         assert curve == (tuple(x), tuple(m)) and [y[0] for _, y in lines] == targets     # axhline: y twice
     assert drawn[str(tmp_path / "Hopper-v4_tv.png")][0][1][-1] == pytest.approx((0.05 + 0.06) / 2)
@@ -329,11 +247,8 @@ def test_plot_seed_filter_on_the_command_line_and_in_readme_blocks(tmp_path, cap
 
 
 def test_plot_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
-    """A window is never more than a quarter of the run (in whole bins, at least one), and the
-    headings and the text say the window used; full-length runs keep every default."""
-    assert [plot.run_window(50_000, t) for t in (1_000_000, 200_000, 100_000, 60_000, 20_000, 5_000)] == \
-        [50_000, 50_000, 20_000, 10_000, 10_000, 10_000]
-    assert [plot.run_window(plot.WINDOW, t) for t in (1_000_000, 819_200, 200_000)] == [204_800, 204_800, 50_000]
+    """The windows follow the run's length (stats.run_window), and the headings and the text say
+    the window used; full-length runs keep every default."""
     texts = {}
     for total in (20_000, 200_000, 1_000_000):
         root = str(tmp_path / str(total))
@@ -374,17 +289,6 @@ def test_plot_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
     """The mean over envs of GePPO's improvement, in average and final return, with the
     bootstrap interval of that mean (each env's and algorithm's seeds resampled independently),
     against an enumeration by hand."""
-    # one env: the same draws as bootstrap_improvement, so the same interval
-    g, b = [2571.4, 2965.4, 2746.0, 2511.9, 3118.8], [2735.9, 2401.3, 2545.9, 2525.1, 2428.0]
-    assert plot.bootstrap_mean_improvement([(g, b)]) == plot.bootstrap_improvement(g, b)
-    # two envs written out: a fresh Generator(0), draws in the order g1, b1, g2, b2
-    g2, b2 = [10.0, 30.0, 20.0], [10.0, 12.0]
-    rng = np.random.default_rng(0)
-    draws = [np.asarray(x)[rng.integers(0, len(x), (10_000, len(x)))].mean(1) for x in (g, b, g2, b2)]
-    mean = (100 * (draws[0] - draws[1]) / draws[1] + 100 * (draws[2] - draws[3]) / draws[3]) / 2
-    assert plot.bootstrap_mean_improvement([(g, b), (g2, b2)]) == pytest.approx(tuple(np.percentile(mean, [2.5, 97.5])),
-                                                                                rel=1e-12)
-    assert plot.bootstrap_mean_improvement([(g, b), ([1.0], b2)]) is None          # one seed: no interval
     root = str(tmp_path)
     # Hopper: GePPO [100, 200] against PPO [100, 100]: +50 %, a resample +0, +50 or +100 % with chance 1/4, 1/2, 1/4;
     # Walker2d: +0 % in every resample; Ant: +200 % in every resample
@@ -443,8 +347,8 @@ def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
             fake_run(root, env, "ppo", seed, [b] * 20, total=total, eps=0.2)
     fake_run(root, "Ant-v5", "geppo", 0, [1.0] * 20, total=total)                 # no PPO: left out
     s = plot.summarise(root, only=["Hopper-v4", "Walker2d-v4", "Swimmer-v4", "Ant-v5"])
-    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 101, 50_000) == 130_000
-    assert plot.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 100, 50_000) == 120_000    # reaching is >=
+    assert stats.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 101, 50_000) == 130_000
+    assert stats.reach_step(s["groups"]["Hopper-v4", "geppo"]["runs"], 100, 50_000) == 120_000    # reaching is >=
     heading, lines = plot.section(s, "reach")
     assert heading == "## Samples to reach PPO's final return (means over 50,000 steps)"
     assert lines[:6] == ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|",
@@ -467,13 +371,6 @@ def test_plot_samples_to_reach_ppo_final_return_by_hand(tmp_path):
 def test_plot_robust_statistics_by_hand(tmp_path):
     """IQM of min-max normalised scores and the probability of improvement (Agarwal et al.,
     2021), with stratified bootstrap intervals, against numbers by hand."""
-    rng = np.random.default_rng(1)
-    for n in range(1, 14):                                   # floor(n/4) cut from each end of the sorted values
-        x = rng.normal(size=(3, n))
-        np.testing.assert_allclose(plot.iqm(x, 1), np.sort(x, 1)[:, n // 4:n - n // 4].mean(1))
-    assert plot.iqm(np.array([5.0, 0, 1, 2, 3, 4, 100, -50])) == pytest.approx(2.5)     # mean of 1, 2, 3, 4
-    # pairs (1, 2), (1, 2), (2, 2), (2, 2), (3, 2), (3, 2): 0 + 0 + 1/2 + 1/2 + 1 + 1 over 6
-    assert plot.improvement_probability([1.0, 2, 3], [2.0, 2]) == pytest.approx(0.5)
     root = str(tmp_path / "hand")
     # Hopper's runs span 0 to 8: GePPO (4, 8) -> (0.5, 1), PPO (0, 4) -> (0, 0.5), PPO-Adapt (2, 6) -> (0.25, 0.75);
     # Walker2d's 10 to 50: GePPO (30, 50) -> (0.5, 1), PPO (10, 10) -> (0, 0), PPO-Adapt (50, 10) -> (1, 0)
@@ -483,7 +380,7 @@ def test_plot_robust_statistics_by_hand(tmp_path):
             for seed, v in enumerate(values):
                 fake_run(root, env, algo, seed, [v] * 6, eps=0.1 if algo == "geppo" else 0.2)
     s = plot.summarise(root)
-    z = plot.normalised_scores(s["groups"], ["Hopper-v4", "Walker2d-v4"], ["geppo", "ppo", "ppo-adapt"])
+    z = stats.normalised_scores(s["groups"], ["Hopper-v4", "Walker2d-v4"], ["geppo", "ppo", "ppo-adapt"])
     np.testing.assert_allclose(z["Walker2d-v4", "ppo-adapt"], [1, 0])
     np.testing.assert_allclose(z["Hopper-v4", "ppo-adapt"], [0.25, 0.75])
     heading, lines = plot.section(s, "robust")
@@ -527,7 +424,7 @@ def test_plot_robust_statistics_by_hand(tmp_path):
     fake_run(root, "Ant-v5", "geppo", 0, [3.0] * 6)
     fake_run(root, "Ant-v5", "ppo", 0, [3.0] * 6, eps=0.2)
     s = plot.summarise(root)
-    assert plot.normalised_scores(s["groups"], ["Ant-v5"], ["geppo", "ppo"])["Ant-v5", "ppo"].tolist() == [0.5]
+    assert stats.normalised_scores(s["groups"], ["Ant-v5"], ["geppo", "ppo"])["Ant-v5", "ppo"].tolist() == [0.5]
     lines = plot.section(s, "robust")[1]
     assert lines[2] == "| GePPO | 5 | 0.50 (a single seed: no interval) |  |" and "in the 3 envs" in lines[-1]
     assert plot.section(s, "robust")[0] in plot.table(s, extra=True)
@@ -558,7 +455,7 @@ def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypa
     runs = plot.summarise(str(tmp_path / "r20000"))["groups"]["Hopper-v4", "geppo"]["runs"]
     short, full = seen["r20000/Hopper-v4_return.png"], seen["r1000000/Hopper-v4_return.png"]
     assert short["title"] == "mean over seeds, $\\pm$1/2 SE, unsmoothed"
-    assert short["y"] == tuple(plot.group_curve(runs, "curve", 10_000)[1]) == (5.0, 6.0)
+    assert short["y"] == tuple(stats.group_curve(runs, "curve", 10_000)[1]) == (5.0, 6.0)
     assert full["title"] == "mean over seeds, $\\pm$1/2 SE, trailing mean over 200,000 steps"
     assert seen["w20000/Hopper-v4_return.png"]["title"].endswith("trailing mean over 30,000 steps")
     assert full["tick"] == "250k" and full["size"] >= (6.4, 4.4) and full["dpi"] >= 150
@@ -586,8 +483,8 @@ def test_plot_speaks_of_runs_without_a_finished_episode_and_of_a_bad_md_path(tmp
 
 
 # ----------------------------------------------------------------------------
-# The paper's number: the authors' smoothed curves, five-seed draws, the stratified bootstrap
-# by enumeration, the smoothing window in the figures
+# The paper's number: the headline's row read off the authors' smoothed curves, five-seed
+# draws against it, the smoothing window in the figures
 # ----------------------------------------------------------------------------
 def write_run(root, env, algo, seed, returns, n=10_000, total=None, hidden_pi=None):
     """A run directory as geppo.py writes it: one progress row per update of n steps, whose
@@ -608,39 +505,6 @@ def write_run(root, env, algo, seed, returns, n=10_000, total=None, hidden_pi=No
                        tv=0.01, time=i + 1)
             w.writerow(row)
     return d
-
-
-def authors_curve_reading(steps, returns, n, window, every=5_000):
-    """The authors' plot code at 1bfe1fe, transcribed (plot_utils.py, aggregate_sim, and
-    plot.py's x = np.arange(0, timesteps + 1, interval)), on a run's cumulative steps and per-update
-    returns, timesteps its last step; then the mean of the curve's readings."""
-    window = int(window / n)                                             # open_and_aggregate's window_batch
-    x = np.arange(0, steps[-1] + 1, every)
-    x_filter = np.argmax(np.expand_dims(steps, 1) >= np.expand_dims(x, 0), 0)
-    data_totsmooth = np.convolve(returns, np.ones(window), "full")[:-(window - 1)]
-    len_totsmooth = np.convolve(np.ones_like(returns), np.ones(window), "full")[:-(window - 1)]
-    return np.mean((data_totsmooth / len_totsmooth)[x_filter])
-
-
-def test_authors_average_reads_the_curve_the_authors_plot_code_draws():
-    # by hand: 2,048-step updates, a window of 4,096 steps = 2 updates; the NaN update (no episode ended) is
-    # left out of its windows: smoothed [10, 15, 20, 40, 45]; read at 0, 5,000 and 10,000 steps, the updates
-    # ending at 2,048, 6,144 and 10,240: (10 + 20 + 45) / 3
-    steps, returns = np.array([2048, 4096, 6144, 8192, 10240.0]), np.array([10, 20, np.nan, 40, 50.0])
-    assert plot.authors_average(steps, returns, 2048, window=4096) == pytest.approx(25)
-    # the authors' code transcribed, on GePPO's and PPO's batches and the default 204,800 steps: 200 and 100 updates
-    rng = np.random.default_rng(0)
-    for n in (1024, 2048):
-        steps = n * np.arange(2, 1_000_000 // n + 1.0)                   # the warm-up batch counted, as here
-        returns = np.cumsum(rng.normal(3, 10, len(steps)))
-        assert plot.authors_average(steps, returns, n) == pytest.approx(
-            authors_curve_reading(steps, returns, n, plot.WINDOW), rel=1e-12)
-        # and a plain loop: the mean of the last int(204,800 / n) updates up to the first that reaches each reading
-        k, readings = int(204_800 / n), []
-        for x in range(0, int(steps[-1]) + 1, 5_000):
-            j = int(np.flatnonzero(steps >= x)[0])
-            readings.append(returns[max(0, j - k + 1):j + 1].mean())
-        assert plot.authors_average(steps, returns, n) == pytest.approx(np.mean(readings), rel=1e-12)
 
 
 def test_headline_has_the_average_of_the_authors_smoothed_curves(tmp_path):
@@ -669,40 +533,6 @@ def test_headline_has_the_average_of_the_authors_smoothed_curves(tmp_path):
     # the rising curve: its trailing mean lags it, so it reads lower than the plain average of the bins
     assert np.mean(g) < 1.5 * rise.mean()
     assert "averaged over the trailing 204,800 steps (fewer at the start), read every 5,000 steps" in lines[-1]
-
-
-def brute_force_draws(pairs, k, replace):
-    """Every equally likely draw of k seeds per side of every env, enumerated: without replacement
-    the k-subsets, with replacement the ordered k-tuples; the mean over envs of the improvement
-    of each combination, with its probability (all equal)."""
-    choose = (lambda x: list(itertools.product(x, repeat=k))) if replace else (lambda x: list(itertools.combinations(x, k)))
-    sides = [[np.mean(c) for c in choose(x)] for pair in pairs for x in pair]
-    values = []
-    for combo in itertools.product(*sides):
-        values.append(np.mean([100 * (combo[i] - combo[i + 1]) / abs(combo[i + 1]) for i in range(0, len(combo), 2)]))
-    return np.array(values)
-
-
-PAIRS = [([100.0, 112, 140, 150], [100.0, 96, 110, 124]), ([50.0, 60, 95, 70], [50.0, 56, 64, 45])]
-
-
-def test_draw_means_are_draws_of_k_seeds_with_and_without_replacement():
-    """draw_means against every draw enumerated: the share that reaches a target and the
-    quantiles, to the Monte Carlo error of 100,000 draws, with replacement and without (which
-    differ here by far more than that error)."""
-    for replace in (False, True):
-        exact = brute_force_draws(PAIRS, 2, replace)
-        drawn = plot.draw_means(PAIRS, 2, 100_000, replace=replace)
-        assert drawn.shape == (100_000,) and set(np.round(drawn, 9)) <= set(np.round(exact, 9))   # only possible values
-        for target in (20.0, 31.0, 40.0):
-            assert np.mean(drawn >= target) == pytest.approx(np.mean(exact >= target), abs=0.006)
-        np.testing.assert_allclose(np.percentile(drawn, [10, 50, 90]), np.percentile(exact, [10, 50, 90]), atol=1.0)
-    without, with_ = brute_force_draws(PAIRS, 2, False), brute_force_draws(PAIRS, 2, True)
-    assert abs(np.mean(without >= 40) - np.mean(with_ >= 40)) > 0.04        # the two are told apart
-    # all of a side's seeds drawn without replacement: always the full means
-    full = plot.draw_means(PAIRS, 4, 1_000)
-    np.testing.assert_allclose(full, np.mean([100 * (np.mean(g) - np.mean(b)) / np.mean(b) for g, b in PAIRS]))
-    assert (plot.draw_means(PAIRS, 2, 1_000, seed=3) == plot.draw_means(PAIRS, 2, 1_000, seed=3)).all()
 
 
 def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
@@ -745,22 +575,6 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
     readme.write_text(f"<!-- plot.py {root} : draws -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "needs more than 5 seeds" in readme.read_text() and plot.readme_blocks(readme.read_text()) == readme.read_text()
-
-
-def test_stratified_bootstrap_of_the_mean_over_envs_by_enumeration():
-    """bootstrap_mean_improvement (scipy.stats.bootstrap, each side of each env resampled on its
-    own) against every equally likely resample enumerated: its ends are the exact 2.5 % and
-    97.5 % quantiles where those fall on values of the distribution held with some margin."""
-    pairs = [([100.0, 200], [50.0, 150]), ([10.0, 30], [10.0, 12])]     # 4 x 4 x 4 x 4 resamples, equally likely
-    sides = [[np.mean(c) for c in itertools.product(x, repeat=len(x))] for pair in pairs for x in pair]
-    v = np.sort([np.mean([100 * (c[i] - c[i + 1]) / c[i + 1] for i in (0, 2)]) for c in itertools.product(*sides)])
-    expect = []
-    for q in (0.025, 0.975):
-        x = v[np.searchsorted(np.arange(1, len(v) + 1) / len(v), q)]
-        # three standard errors (0.16 % at 10,000 resamples) from q on both sides, so the percentile lands on x
-        assert np.mean(v < x) < q - 0.005 and np.mean(v <= x) > q + 0.005
-        expect.append(x)
-    assert plot.bootstrap_mean_improvement(pairs) == pytest.approx(expect)
 
 
 def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
