@@ -1,6 +1,7 @@
 """What several test files share: the paths, small networks, whole runs of a
 few updates, a user's env module (count_env) and misbehaving envs (hostile),
-fake runs for plot.py and sweep.py, and the draws of a few seeds enumerated."""
+fake runs for tables.py, plot.py and sweep.py, and the draws of a few seeds
+enumerated."""
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -168,21 +169,38 @@ def count_env(tmp_path, monkeypatch):
 NAN = float("nan")
 
 
-def fake_run(root, env, algo, seed, returns, minutes=1.0, total=60000, eps=0.1):
-    """A run directory as geppo.py writes it: one progress row per 10,000 steps."""
-    d = os.path.join(root, "nested", f"{env}__{algo}__{seed}")
+def run_files(d, cfg, returns, tv, time):
+    """Run directory d as geppo.py writes it: config.json `cfg`, and progress.csv with one row
+    per update of cfg["n"] steps, whose return_mean is the next of `returns` (NaN: no episode
+    ended, an empty cell), its tv and time tv(i) and time(i) of the row's index i."""
     os.makedirs(d)
-    json.dump({"env": env, "algo": algo, "seed": seed, "n": 10000, "total_steps": total, "eps": eps,
-               "eps_ppo": 0.2}, open(os.path.join(d, "config.json"), "w"))
+    json.dump(cfg, open(os.path.join(d, "config.json"), "w"))
     with open(os.path.join(d, "progress.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=rundir.COLUMNS)
         w.writeheader()
         for i, ret in enumerate(returns):
             row = dict.fromkeys(rundir.COLUMNS, 0)
-            row.update(steps=10000 * (i + 1), update=i + 1, return_mean="" if np.isnan(ret) else ret, eval_return="",
-                       tv=0.01 * (i + 1), time=minutes * 60 * (i + 1) / len(returns))
+            row.update(steps=cfg["n"] * (i + 1), update=i + 1, return_mean="" if np.isnan(ret) else ret, eval_return="",
+                       tv=tv(i), time=time(i))
             w.writerow(row)
     return d
+
+
+def fake_run(root, env, algo, seed, returns, minutes=1.0, total=60000, eps=0.1):
+    """A run directory as geppo.py writes it: one progress row per 10,000 steps."""
+    cfg = {"env": env, "algo": algo, "seed": seed, "n": 10000, "total_steps": total, "eps": eps, "eps_ppo": 0.2}
+    return run_files(os.path.join(root, "nested", f"{env}__{algo}__{seed}"), cfg, returns,
+                     lambda i: 0.01 * (i + 1), lambda i: minutes * 60 * (i + 1) / len(returns))
+
+
+def write_run(root, env, algo, seed, returns, n=10_000, total=None, hidden_pi=None):
+    """A run directory as geppo.py writes it: one progress row per update of n steps, whose
+    return_mean is the next of `returns` (NaN: no episode ended, an empty cell)."""
+    cfg = {"env": env, "algo": algo, "seed": seed, "n": n, "total_steps": total or n * len(returns),
+           "eps": 0.1 if algo == "geppo" else 0.2, "eps_ppo": 0.2}
+    if hidden_pi:
+        cfg.update(hidden_pi=hidden_pi, hidden_v=[64, 64])
+    return run_files(os.path.join(root, f"{env}__{algo}__{seed}"), cfg, returns, lambda i: 0.01, lambda i: i + 1)
 
 
 def make_fake_sweep(root):

@@ -4,7 +4,7 @@ or not at all (write_atomic), the checkpoint, the progress.csv log, config.json
 made the run, and the lock that gives the directory one owner. What a run reads
 back is checked here, so that a damaged or foreign file stops with a message that
 names it, never a traceback from deep inside NumPy. runs.py's Run, the run as the
-training loop sees it, is built on these; plot.py and sweep.py read runs with them.
+training loop sees it, is built on these; tables.py and sweep.py read runs with them.
 """
 import csv
 import io
@@ -268,7 +268,7 @@ NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "co
 
 def rounded(x):
     """A setting with its floats to 12 significant digits, the one rule by which runs are
-    of one setting (plot.py groups them, sweep.py refuses another): an eps that Lemma 4
+    of one setting (tables.py groups them, sweep.py refuses another): an eps that Lemma 4
     set from an earlier version's nu differs from today's in its last digits."""
     if isinstance(x, float):
         return float(f"{x:.12g}")

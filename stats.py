@@ -1,8 +1,8 @@
 """The statistics: pure functions of arrays of returns (a run's logged steps and returns,
 its binned curves, per-seed values, and the run and group dicts of them that
-plot.summarise makes), from a run's binned curve to the bootstrap intervals; what each
-number means is in plot.py's docstring (plot.py --help). No file read, no text made and
-no figure drawn: plot.py does those.
+tables.summarise makes), from a run's binned curve to the bootstrap intervals; what each
+number means is in plot.py's docstring (plot.py --help). No file read and no text made
+(tables.py), no figure drawn (plot.py).
 """
 import inspect
 

@@ -126,7 +126,7 @@ def run_settings(p, env, algo, extra, made):
 
 def other_setting(out, settings):
     """The first flag's setting (run_settings) that the run in out was not started with,
-    as (flag, its value there, the value now), or None; floats are compared as plot.py
+    as (flag, its value there, the value now), or None; floats are compared as tables.py
     groups them (runs.rounded). Runs with a checkpoint or a logged update count: one
     with neither starts afresh anyway."""
     status = run_status(out)[0]

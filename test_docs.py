@@ -17,6 +17,7 @@ import geppo
 import nets
 import plot
 import runs
+import tables
 import vtrace
 import weights
 
@@ -169,7 +170,7 @@ def test_readme_results_are_the_shipped_logs():
     smoothed curves), then its five-seed headline and the wide policy's; docs/results.md has
     every table, the README's among them, the main experiment's at ten seeds and at five, and
     the five-seed experiments drawn from the ten against the paper's number."""
-    blocks = {page: plot.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
+    blocks = {page: tables.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
     kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
     envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
     five, ten = envs + " --seeds 0-4", envs + " --seeds 0-9"        # the main experiment's five and ten seeds
@@ -191,7 +192,7 @@ def test_readme_results_are_the_shipped_logs():
         for page in blocks:
             if blocks[page]:
                 text = read_doc(page)
-                assert plot.readme_blocks(text) == text, \
+                assert tables.readme_blocks(text) == text, \
                     f"{page}'s results differ from the logs: run python plot.py --readme {page}"
     finally:
         os.chdir(cwd)
@@ -224,7 +225,7 @@ def test_plot_readme_refills_blocks_and_leaves_the_file_whole_on_an_error(tmp_pa
     plot.main(["--readme", str(readme)])
     text = readme.read_text()
     assert "stale" not in text and "| env | GePPO |" in text and text.endswith("<!-- end -->\nmore\n")
-    assert plot.readme_blocks(text) == text
+    assert tables.readme_blocks(text) == text
     bad = text.replace(str(root), str(tmp_path / "gone"))
     readme.write_text(bad)
     with pytest.raises(SystemExit, match="is not a directory"):
@@ -246,7 +247,7 @@ def test_remade_runs_have_the_numbers_the_readme_reported_before():
             algo = {"GePPO": "geppo", "PPO": "ppo", "PPO-Adapt": "ppo-adapt"}[m.group(1)]
             for seed, value in re.findall(r"(\d+): (-?[\d.]+)", m.group(2)):
                 before[env, algo, int(seed)] = value
-    s = plot.summarise(os.path.join(HERE, "results", "runs"), seeds=range(5))    # seeds 5-9 came later
+    s = tables.summarise(os.path.join(HERE, "results", "runs"), seeds=range(5))    # seeds 5-9 came later
     now = {(env, algo, r["seed"]): f"{a:.1f}" for (env, algo), g in s["groups"].items()
            for r, a in zip(g["runs"], g["average"])}
     common = sorted(set(before) & set(now))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import cli
-import plot
 import rundir
 import sweep
+import tables
 
 from conftest import HERE, run, load, wait_for, ENV_MODULE
 
@@ -118,7 +118,7 @@ def test_tiny_sweep_end_to_end_then_skips(tmp_path):
         d = tmp_path / f"InvertedPendulum-v4__{algo}__0"
         assert sweep.run_status(str(d)) == ("done", 4096)
         assert "logging to" in (d / "stdout.txt").read_text()
-        assert plot.load_run(str(d))["finished"]
+        assert tables.load_run(str(d))["finished"]
     assert "of a run that stopped before its first checkpoint; starting afresh" in (died / "stdout.txt").read_text()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.count("] skip ") == 2 and "2 skipped" in out.stdout, out.stdout
@@ -176,7 +176,7 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", root, "--",
                     "--n", "256", "--minibatches", "4", "--epochs", "1", "--total-steps", "1024")
     assert lines[0].endswith(f"--resume {done} --total-steps 1024") and " new: " in lines[1]
-    assert plot.rounded is sweep.rounded                     # one rule: the runs plot.py groups, sweep.py resumes
+    assert tables.rounded is sweep.rounded                   # one rule: the runs tables.py groups, sweep.py resumes
     json.dump({**json.load(open(cfg_path)), "eps": 0.2 * (1 - 1e-9)}, open(cfg_path, "w"))     # not round-off
     with pytest.raises(SystemExit):
         sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--root", root, "--dry-run", "--",

@@ -1,0 +1,544 @@
+"""The results as text: the runs under a root read and summarised (load_run, summarise),
+the Markdown tables of a summary (section, table: plot.py --table) and the results blocks
+of README.md and docs/results.md that plot.py --readme refills (readme_blocks). The
+statistics are stats.py's, the figures and the command line plot.py's: no matplotlib.
+"""
+import csv
+import json
+import math
+import os
+import re
+import sys
+
+import numpy as np
+
+from geppo import ALGOS
+from rundir import upgrade_config, rounded, NOT_SETTINGS
+from stats import (BIN, WINDOW, RESAMPLES, LEVEL, EDGE, DEFAULT_WINDOWS, READ_EVERY, DRAWS, binned_curve,
+                   authors_average, window_bins, run_windows, group_curve, reach_step, improvement, bootstrap,
+                   bootstrap_improvement, bootstrap_mean_improvement, mean_se, iqm, improvement_probability,
+                   normalised_scores, draw_means)
+
+LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
+BASELINES = ("ppo", "ppo-adapt")
+KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
+EXTRA = ("headline", "draws", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
+PAPER_SEEDS = 5          # seeds per algorithm and task in the paper's experiments
+# GePPO's mean improvement over the paper's six tasks in average performance throughout training (its
+# Appendix E), by policy: Figure 4's 64-64 and Figure 6's 400-300
+PAPER_IMPROVEMENT = {(64, 64): {"ppo": 31.0, "ppo-adapt": 32.0}, (400, 300): {"ppo": 63.0, "ppo-adapt": 34.0}}
+
+
+def load_run(d):
+    """A run directory's config.json and progress.csv, or an error naming the directory."""
+    count = lambda x, least: isinstance(x, int) and not isinstance(x, bool) and x >= least
+    positive = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+    checks = {"env": lambda x: isinstance(x, str), "algo": lambda x: isinstance(x, str), "seed": lambda x: count(x, 0),
+              "n": lambda x: count(x, 1), "total_steps": lambda x: count(x, 1), "eps": positive}
+    try:
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        if not isinstance(cfg, dict):
+            raise ValueError("config.json is not an object")
+        for k, ok in {**checks, **({"eps_ppo": positive} if "eps_ppo" in cfg else {})}.items():
+            if not ok(cfg.get(k)):
+                raise ValueError(f"config.json's '{k}' is " + (f"{cfg[k]!r}" if k in cfg else "missing"))
+        with open(os.path.join(d, "progress.csv")) as f:
+            rows = list(csv.DictReader(f))
+        if rows and None in rows[-1].values():      # a last line cut short by a crash: not yet logged
+            rows.pop()
+        col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+        steps = col["steps"]
+        if not (np.isfinite(steps).all() and (steps == np.round(steps)).all() and (np.diff(steps) > 0).all()
+                and steps.max(initial=0) < 1e15):
+            raise ValueError("progress.csv's steps are not increasing whole numbers")
+        minutes = float(rows[-1]["time"]) / 60 if rows else np.nan
+        curve, tv = binned_curve(col["steps"], col["return_mean"]), binned_curve(col["steps"], col["tv"])
+    except (OSError, ValueError, KeyError, TypeError, csv.Error) as e:
+        raise SystemExit(f"error: {d} is not a run geppo.py wrote ({type(e).__name__}: {e}); "
+                         "move it out from under the root, or plot a root that holds runs only")
+    upgrade_config(cfg)
+    steps = int(col["steps"][-1]) if rows else 0
+    settings = {k: json.dumps(rounded(v), sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
+    return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
+            "total": cfg["total_steps"], "n": cfg["n"], "finished": steps + cfg["n"] > cfg["total_steps"],
+            "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
+            "minutes": minutes, "curve": curve, "tv": tv,
+            "updates": (col["steps"], col["return_mean"])}      # per update: its steps and its batch's return
+
+
+def parse_seeds(tokens):
+    """The seeds that --seeds names, sorted: each token a seed (7) or an inclusive range (0-4),
+    so `--seeds 0-4` is seeds 0, 1, 2, 3 and 4 and `--seeds 0 2 5-9` eight seeds."""
+    seeds = set()
+    for t in tokens:
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", t)
+        if not m or (m.group(2) and int(m.group(2)) < int(m.group(1))):
+            raise SystemExit(f"error: --seeds {' '.join(tokens)}: '{t}' is neither a seed nor a range "
+                             "low-high of seeds (give e.g. --seeds 0-4, or --seeds 0 2 5-9)")
+        seeds.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return sorted(seeds)
+
+
+def seeds_text(seeds):
+    """Seeds as --seeds would name them, runs of consecutive seeds as ranges: [0, 1, 2, 3, 4, 7] -> '0-4 7'."""
+    out, seeds = [], sorted(seeds)
+    for i, x in enumerate(seeds):
+        if i and x == seeds[i - 1] + 1:
+            out[-1][1] = x
+        else:
+            out.append([x, x])
+    return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
+
+
+def summarise(root, partial=False, only=None, seeds=None):
+    """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
+    GePPO's relative improvement in average return throughout training over each baseline and
+    its bootstrap interval. only: a list of envs to keep, in the order to table them (default
+    every env under root, sorted); an env in it with no run under root is an error. seeds: the
+    seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
+    more seeds are added beside them; a seed with no run is no error (each row says how many
+    seeds it has), but seeds none of which has a run are."""
+    if not os.path.isdir(root):
+        raise SystemExit(f"error: {root} is not a directory")
+    runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    if seeds is not None:
+        kept = [r for r in runs if r["seed"] in seeds]
+        if runs and not kept:
+            raise SystemExit(f"error: no runs of seeds {seeds_text(seeds)} under {root} "
+                             f"(seeds there: {seeds_text({r['seed'] for r in runs})})")
+        runs = kept
+    if only:
+        missing = [e for e in only if e not in {r["env"] for r in runs}]
+        if missing:
+            found = ", ".join(sorted({r["env"] for r in runs})) or "none"
+            of = f" (seeds {seeds_text(seeds)})" if seeds is not None else ""
+            raise SystemExit(f"error: no runs of {', '.join(missing)}{of} under {root} (envs there: {found})")
+        runs = [r for r in runs if r["env"] in only]
+    env_rank = (lambda e: only.index(e)) if only else (lambda e: 0)
+    order = lambda r: (env_rank(r["env"]), r["env"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 9,
+                       r["algo"], r["seed"])
+    runs.sort(key=order)
+    groups = {}
+    for r in runs:
+        if r["steps"] and (r["finished"] or partial) and not np.isfinite(r["curve"]).any():
+            print(f"note: {r['dir']} logs no finished episode, so it has no return to table or plot; left out",
+                  file=sys.stderr)
+        elif r["steps"] and (r["finished"] or partial):
+            groups.setdefault((r["env"], r["algo"]), []).append(r)
+    for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
+        group_seeds = [r["seed"] for r in rs]
+        differ = sorted(k for k in set().union(*(r["settings"] for r in rs))
+                        if len({r["settings"].get(k) for r in rs}) > 1)
+        if len(set(group_seeds)) < len(group_seeds) or differ:
+            dirs = ", ".join(r["dir"] for r in rs)
+            raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
+                             f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
+                             + "); plot runs of different settings under separate roots")
+    # one set of windows for the whole table, from the shortest run in it (its total_steps, so a
+    # partial run included with --partial does not shorten them)
+    w = run_windows(min((r["total"] for rs in groups.values() for r in rs), default=None))
+    table = {key: {"runs": rs, "average": [np.nanmean(r["curve"]) for r in rs],
+                   "authors": [authors_average(*r["updates"], r["n"], w["trend"]) for r in rs],
+                   "final": [np.nanmean(r["curve"][-window_bins(w["final"]):]) for r in rs],
+                   "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
+    imp, interval = {}, {}
+    for env in envs(table):
+        for base in BASELINES:
+            if (env, "geppo") in table and (env, base) in table:
+                g, b = table[env, "geppo"]["average"], table[env, base]["average"]
+                imp.setdefault(env, {})[base] = improvement(g, b)
+                interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
+    return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
+            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w}
+
+
+def envs(groups):
+    return list(dict.fromkeys(e for e, _ in groups))
+
+
+def env_runs(groups, env):
+    """Every run of env, of any algorithm."""
+    return [r for (e, _), g in groups.items() if e == env for r in g["runs"]]
+
+
+def is_ant(env):
+    return env.startswith("Ant-")
+
+
+def fmt(x):
+    m, se = mean_se(x)
+    return f"{m:.1f} +- {se:.1f}" if se is not None else f"{m:.1f} (n=1)"
+
+
+def fmt_interval(ci):
+    return f"[{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "(one seed: no interval)"
+
+
+def mean_improvements(s, base, keep=lambda env: True):
+    v = [imp[base] for env, imp in s["improvement"].items() if base in imp and keep(env)]
+    return (float(np.mean(v)), len(v)) if v else (None, 0)
+
+
+def tv_edges(runs, edge=EDGE):
+    """'early -> late': the mean TV step per update (eq. (27)) over the first and the last `edge`
+    steps of training (whole bins), mean over seeds: does the step hold or grow?"""
+    k = max(edge // BIN, 1)
+    early, late = (np.mean([np.nanmean(r["tv"][sl]) for r in runs]) for sl in (slice(0, k), slice(-k, None)))
+    return f"{early:.4f} -> {late:.4f}"
+
+
+def peak_end(runs, window=WINDOW):
+    """'peak P at S; end E' of the mean-over-seeds return curve smoothed as in the figures (a
+    trailing mean over `window` steps): end below peak is a return that declined in training."""
+    x, m, _ = group_curve(runs, "curve", window)
+    i = int(np.nanargmax(m))
+    return f"peak {m[i]:.1f} at {x[i] / 1e6:.2f}M; end {m[-1]:.1f}"
+
+
+def algorithms(groups):
+    return sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
+
+
+def label(algo):
+    return LOOK.get(algo, (algo,))[0]
+
+
+def section(s, kind):
+    """One section of table(): its heading and its lines, for README block `kind` (KINDS)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    algos = algorithms(groups)
+    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
+    ants = [e for e in names if is_ant(e)]
+    out = []
+    if kind == "average":
+        out += ["| env | seeds | " + " | ".join(label(a) for a in algos)
+                + "".join(f" | GePPO vs {label(b)}" for b in bases) + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
+        uneven = False
+        for env in names:
+            n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
+            uneven |= len(set(n)) > 1
+            cells = [env, str(n[0]) if len(set(n)) == 1 else " / ".join(map(str, n))]
+            cells += [fmt(groups[env, a]["average"]) if (env, a) in groups else "" for a in algos]
+            for b in bases:
+                v = s["improvement"].get(env, {})
+                cells.append(f"{v[b]:+.1f} % {fmt_interval(s['interval'][env][b])}" if b in v else "")
+            out.append("| " + " | ".join(cells) + " |")
+        means = [("mean over envs", lambda env: True)]
+        if ants and len(ants) < len(names):
+            means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
+        for name, keep in means:
+            if bases:
+                vals = [mean_improvements(s, b, keep) for b in bases]
+                out.append(f"| **{name}** | |" + " |" * len(algos)
+                           + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
+        out.append("")
+        if uneven:
+            out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
+        for base in bases:
+            m, k = mean_improvements(s, base)
+            if k:
+                line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
+                m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
+                if ants and k2:
+                    line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
+                out.append(line)
+        return "## Average return throughout training", out
+    if kind == "final":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
+                                                for a in algos) + " |")
+        return f"## Final return (last {w['final']:,} steps)", out
+    if kind == "tv":
+        out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " |",
+                "|---" * (3 + len(algos)) + "|"]
+        for env in names:
+            runs = env_runs(groups, env)
+            geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
+            out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
+                       + " | ".join(tv_edges(groups[env, a]["runs"], w["edge"]) if (env, a) in groups else ""
+                                    for a in algos) + " |")
+        return f"## TV step per update (first and last {w['edge']:,} steps)", out
+    if kind == "trend":
+        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+        for env in names:
+            out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"], w["trend"]) if (env, a) in groups
+                                                else "" for a in algos) + " |")
+        return "## Peak and end of the smoothed return", out
+    if kind == "headline":
+        return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
+    if kind == "draws":
+        return f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws(s)
+    if kind == "reach":
+        return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
+    if kind == "robust":
+        return "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust(s)
+    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+
+
+def robust(s):
+    """Robust statistics of the average return throughout training (Agarwal et al., NeurIPS
+    2021, "Deep RL at the edge of the statistical precipice"), over the envs with runs of every
+    algorithm tabled: per algorithm the IQM (iqm) of all its runs' normalised scores
+    (normalised_scores; all envs x seeds), and GePPO's probability of improvement over each
+    other algorithm X, the mean over envs of improvement_probability(GePPO_e, X_e). Each with a
+    95 % stratified bootstrap interval (bootstrap: each env's and algorithm's seeds resampled
+    independently, rliable's stratified bootstrap), none if a stratum has a single seed."""
+    groups, algos = s["groups"], algorithms(s["groups"])
+    names = [e for e in envs(groups) if all((e, a) in groups for a in algos)]
+    if not names:
+        return ["No env has runs of every algorithm."]
+    z = normalised_scores(groups, names, algos)
+    interval = lambda strata, statistic: (bootstrap(strata, statistic) if min(map(len, strata)) > 1 else None)
+    show = lambda v, ci: f"{v:.2f} " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "(a single seed: no interval)")
+    out = ["| algorithm | runs | IQM | P(GePPO > algorithm) |", "|---|---|---|---|"]
+    for a in algos:
+        strata = [z[e, a] for e in names]
+        cells = [label(a), str(sum(map(len, strata))),
+                 show(iqm(np.concatenate(strata)), interval(strata, lambda d: iqm(np.concatenate(d, 1), 1)))]
+        if a != "geppo" and "geppo" in algos:
+            pairs = [x for e in names for x in (z[e, "geppo"], z[e, a])]
+            p = lambda d: np.mean([improvement_probability(d[i], d[i + 1]) for i in range(0, len(d), 2)], 0)
+            cells.append(show(float(p(pairs)), interval(pairs, p)))
+        else:
+            cells.append("")
+        out.append("| " + " | ".join(cells) + " |")
+    out += ["", f"Score: a run's average return throughout training, min-max normalised per env over that env's runs "
+            f"of {', '.join(map(label, algos))} (0: its lowest run, 1: its highest), in the {len(names)} "
+            f"env{'s' * (len(names) != 1)} with runs of each. IQM: the interquartile mean, the mean of the middle half "
+            "of an algorithm's scores over all envs and seeds. P(GePPO > X): per env the share of (GePPO run, X run) "
+            "pairs in which GePPO's is the higher, ties counting one half, mean over envs. In brackets the "
+            f"{100 * LEVEL:g} % stratified bootstrap interval: {RESAMPLES:,} resamples, each env's and algorithm's "
+            "seeds drawn independently (percentile interval). After Agarwal et al. (NeurIPS 2021)."]
+    return out
+
+
+def reach(s):
+    """Per env, PPO's final return (the mean over its seeds of the final table's return, the
+    last w["final"] steps) and the samples GePPO needs to reach it: reach_step with the same
+    window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the measure of
+    the paper's main-text claim of 15 % to 77 % fewer samples than PPO to reach PPO's final
+    performance); then the range of that share over the envs where GePPO reaches it."""
+    groups, w = s["groups"], s["windows"]
+    names = [e for e in envs(groups) if (e, "geppo") in groups and (e, "ppo") in groups]
+    if not names:
+        return ["No env has runs of GePPO and of PPO."]
+    out = ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|"]
+    saved, totals = [], set()
+    for env in names:
+        ppo = groups[env, "ppo"]
+        total = min(r["total"] for r in ppo["runs"])
+        totals.add(total)
+        step = reach_step(groups[env, "geppo"]["runs"], np.mean(ppo["final"]), w["final"])
+        if step is not None:
+            saved.append(100 * (1 - step / total))
+        out.append(f"| {env} | {fmt(ppo['final'])} | " + (f"{step:,} | {saved[-1]:.1f} % |" if step is not None
+                                                         else "not reached | |"))
+    k = len(saved)
+    reached = f"({k} of {len(names)} env{'s' * (len(names) != 1)} reach{'es' * (k == 1)} it)"
+    spread = f"**{min(saved):.1f} % to {max(saved):.1f} %** " if k > 1 else f"**{saved[0]:.1f} %** " if k else ""
+    out.append(f"| **range over envs** | | | {spread}{reached} |")
+    run = f"{totals.pop():,} steps" if len(totals) == 1 else "steps (its total_steps)"
+    out += ["", f"PPO's final return: the mean over its seeds of the return of its last {w['final']:,} steps. GePPO "
+            "reaches it at the first step (to the 10,000-step bin) where the mean over its seeds of the return, "
+            f"smoothed by a trailing mean over the same {w['final']:,} steps, is at least that; samples saved: "
+            f"1 - that step / PPO's {run}."]
+    return out
+
+
+def headline(s):
+    """The headline: GePPO's improvement over each baseline averaged over envs, (1/E) sum_e
+    improvement(GePPO_e, base_e), in average return throughout training (the average table's
+    mean rows, the same numbers), in the same read off the authors' smoothed curves
+    (authors_average; over every env) and in final return, over every env and without Ant,
+    each with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
+    algorithm's seeds resampled independently)."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    if not bases:
+        return ["No env has runs of GePPO and of a baseline: no improvement to average."]
+    ants = [e for e in names if is_ant(e)]
+    keeps = [("", lambda env: True)]
+    if ants and len(ants) < len(names):
+        keeps.append((f", without {', '.join(ants)}", lambda env: not is_ant(env)))
+    out = ["| mean over envs | " + " | ".join(f"GePPO vs {label(b)}" for b in bases) + " |",
+           "|---" * (1 + len(bases)) + "|"]
+    for metric, name, rows in (("average", "average return throughout training", keeps[:1]),
+                               ("authors", "average return throughout training, the authors' smoothed curves",
+                                keeps[:1]),
+                               ("average", "average return throughout training", keeps[1:]),
+                               ("final", f"final return (last {w['final']:,} steps)", keeps)):
+        for suffix, keep in rows:
+            cells = []
+            for b in bases:
+                pairs = [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
+                         if keep(e) and (e, "geppo") in groups and (e, b) in groups]
+                if not pairs:
+                    cells.append("")
+                    continue
+                ci = bootstrap_mean_improvement(pairs)
+                m = float(np.mean([improvement(g, x) for g, x in pairs]))
+                cells.append(f"{m:+.1f} % " + (fmt_interval(ci) if ci else "(a side with one seed: no interval)")
+                             + f" ({len(pairs)} env{'s' * (len(pairs) != 1)})")
+            out.append(f"| {name}{suffix} | " + " | ".join(cells) + " |")
+    out += ["", f"In brackets the {100 * LEVEL:g} % bootstrap interval of the mean over envs: {RESAMPLES:,} "
+            "resamples, each env's and algorithm's seeds drawn independently (percentile interval). Average "
+            "return throughout training: the mean of a run's 10,000-step bins; the authors' smoothed curves: "
+            f"its return per update averaged over the trailing {w['trend']:,} steps (fewer at the start), read "
+            f"every {READ_EVERY:,} steps and averaged, as the authors' plot code draws the paper's figures "
+            "(plot_utils.py)."]
+    return out
+
+
+def draws(s, k=PAPER_SEEDS, count=DRAWS):
+    """Experiments of the paper's k seeds, drawn from more: per baseline, `count` draws of GePPO's
+    mean improvement over envs in average return throughout training and in the same read off
+    the authors' smoothed curves (the headline's first two rows), each from k of every (env,
+    algorithm)'s seeds (draw_means), drawn without replacement (k distinct runs, as an
+    experiment has) and, apart, with replacement; against the paper's mean improvement for the
+    runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and the middle 95 % of
+    the draws of the first. So it says how often this code, run as the paper ran it, would have
+    given the paper's number."""
+    groups, names = s["groups"], envs(s["groups"])
+    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    if not bases:
+        return ["No env has runs of GePPO and of a baseline: no improvement to draw."]
+    pairs = lambda b, metric: [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
+                               if (e, "geppo") in groups and (e, b) in groups]
+    sizes = sorted({len(x) for b in bases for pair in pairs(b, "average") for x in pair})
+    if sizes[0] <= k:
+        return [f"Drawing {k} seeds (the paper's count) needs more than {k} seeds of every algorithm in every env; "
+                f"the fewest here are {sizes[0]}."]
+    policies = {tuple(r["hidden_pi"]) for g in groups.values() for r in g["runs"]}
+    policy = policies.pop() if len(policies) == 1 else None
+    paper = PAPER_IMPROVEMENT.get(policy)
+    seeds = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]} to {sizes[-1]}"
+    row = lambda name, cell: f"| {name} | " + " | ".join(cell(b) for b in bases) + " |"
+    hows = ((False, "without replacement"), (True, "with replacement"))
+    means = {(metric, replace): {b: draw_means(pairs(b, metric), k, count, replace=replace) for b in bases}
+             for metric in ("average", "authors") for replace, _ in hows}
+    out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"GePPO vs {label(b)}"),
+           "|---" * (1 + len(bases)) + "|"]
+    if paper:
+        out.append(row("the paper's mean improvement over its six tasks", lambda b: f"{paper[b]:+.0f} %"))
+        for metric, of in (("average", ""), ("authors", ", the authors' smoothed curves")):
+            for replace, how in hows:
+                out.append(row(f"draws that reach it{of}: {how}",
+                               lambda b: f"{100 * np.mean(means[metric, replace][b] >= paper[b]):.1f} %"))
+    for replace, how in hows:
+        out.append(row(f"middle {100 * LEVEL:g} % of the draws' means: {how}", lambda b: "{:+.1f} % to {:+.1f} %".format(
+            *np.percentile(means["average", replace][b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
+    E = len(pairs(bases[0], "average"))
+    out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
+            f"and computes GePPO's mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
+            "training and read off the authors' smoothed curves (the headline's first two rows): the result of a "
+            f"{k}-seed experiment made with this code. Drawn without replacement, {k} distinct runs as in an "
+            f"experiment, the draws share runs and spread less than independent {k}-seed experiments would (a "
+            f"standard deviation about {np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); "
+            f"drawn with replacement, about {np.sqrt((sizes[0] - 1) / sizes[0]):.2f}"
+            + (": the first share understates their chance of reaching the paper's number, the second is nearer "
+               f"it. A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
+               f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."
+               if paper else ". The paper reports no mean improvement for this policy.")]
+    return out
+
+
+def markdown(lines):
+    """Lines joined, blank lines never more than one in a row."""
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(lines))
+
+
+def table(s, title=None, extra=False):
+    """The Markdown results of a summarise() result: the main table (average return throughout
+    training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
+    improvement over envs with and without Ant), the final-return table, the TV step at the
+    start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
+    per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
+    s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
+    sections of EXTRA (the headline with its interval, five-seed draws, samples to reach PPO's
+    final return, robust statistics), which are left out by default so that the tables made
+    before them (results/*.md) stay as they were."""
+    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    k = window_bins(w["final"])
+    cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
+    out = [f"# {title or 'Results: ' + s['root']}", "",
+           "Average return throughout training: mean over all 10,000-step bins of the training return (the paper's "
+           f"metric); final return: mean of the last {f'{k} bins' if k > 1 else 'bin'} ({w['final']:,} steps); "
+           "mean +- standard error over seeds. "
+           "GePPO vs a baseline: (GePPO - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
+           f"bootstrap interval over seeds ({RESAMPLES:,} resamples of each algorithm's seeds, drawn independently; "
+           "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
+           f"and the last {w['edge']:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
+           f"return curve smoothed as in the figures (a trailing mean over {w['trend']:,} steps, in whole bins), its "
+           "highest value, where, and its last."
+           + (f" These windows are cut to a quarter of the shortest run ({w['length']:,} steps), in whole bins "
+              f"(at least one); full-length runs get {DEFAULT_WINDOWS['final']:,}, {DEFAULT_WINDOWS['edge']:,} and "
+              f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
+           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), ""]
+    for kind in KINDS + EXTRA * extra:
+        heading, lines = section(s, kind)
+        out += [heading, ""] + lines + [""]
+    out += ["## Per env and seed", ""]
+    for env in names:
+        out += [f"### {env}", "", "| algorithm | seeds | steps reached | average return | final return | "
+                "per seed: average return | wall time, median (minutes) |", "|---|---|---|---|---|---|---|"]
+        for (e, algo), g in groups.items():
+            if e == env:
+                st = sorted({r["steps"] for r in g["runs"]})
+                steps = f"{st[0]:,}" + (f" - {st[-1]:,}" if len(st) > 1 else "")
+                n_partial = sum(not r["finished"] for r in g["runs"])
+                steps += f" ({n_partial} partial)" if n_partial else ""
+                seeds = ", ".join(f"{r['seed']}: {a:.1f}" for r, a in zip(g["runs"], g["average"]))
+                minutes = f"{g['minutes']:.{1 if g['minutes'] >= 10 else 2}f}"
+                out.append(f"| {label(algo)} | {len(g['runs'])} | {steps} | {fmt(g['average'])} | "
+                           f"{fmt(g['final'])} | {seeds} | {minutes} |")
+        out.append("")
+        for base, v in s["improvement"].get(env, {}).items():
+            n_g, n_b = len(groups[env, "geppo"]["runs"]), len(groups[env, base]["runs"])
+            ci = s["interval"][env][base]
+            out += [f"GePPO over {label(base)}: {v:+.1f} % in average return throughout training "
+                    f"((GePPO - {label(base)}) / |{label(base)}|); "
+                    + (f"95 % bootstrap interval over seeds {fmt_interval(ci)} %" if ci else "no bootstrap interval")
+                    + f" ({n_g} and {n_b} seeds)", ""]
+    if s["partial"]:
+        out += [f"Partial runs ({'included' if s['partial_included'] else 'left out; --partial includes them'}):"]
+        out += [f"- {r['env']} {r['algo']} seed {r['seed']}: {r['steps']:,} of {r['total']:,} steps ({r['dir']})"
+                for r in s["partial"]]
+    return markdown(out).rstrip("\n") + "\n"
+
+
+README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
+                         r"(.*?)(<!-- end -->)", re.S)
+
+
+def block_options(text):
+    """The --envs and --seeds of a README block's command, as {"envs": [...] or None, "seeds": [...] or None}."""
+    options, flag = {"envs": None, "seeds": None}, None
+    for token in text.split():
+        if token.startswith("--"):
+            flag = token[2:]
+            if options[flag] is not None:
+                raise SystemExit(f"error: a README block gives {token} twice: <!-- plot.py ...{text} : ... -->")
+            options[flag] = []
+        else:
+            options[flag].append(token)
+    if options["seeds"] is not None:
+        options["seeds"] = parse_seeds(options["seeds"])
+    return options
+
+
+def readme_blocks(text):
+    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
+    ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
+    envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
+    the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of
+    the same runs (ROOT, --envs and --seeds) share one summarise()."""
+    summaries = {}
+    def fill(m):
+        options = block_options(m.group(3))
+        key = (m.group(2), tuple(options["envs"] or ()), tuple(options["seeds"] or ()))
+        if key not in summaries:
+            summaries[key] = summarise(m.group(2), only=options["envs"], seeds=options["seeds"])
+        _, lines = section(summaries[key], m.group(4))
+        return m.group(1) + markdown(lines).strip("\n") + "\n" + m.group(6)
+    return README_BLOCK.sub(fill, text)
