@@ -3,7 +3,7 @@ and load_policy (a saved run's agent, in your own code). NumPy only; Gymnasium
 is needed only for a checkpoint of an early version, which lacks the action
 bounds (envs.evaluate gives an agent's mean-action return on an env).
 
-    act = agent.load_policy("runs/RUN_DIR")       # or geppo.load_policy, the same function
+    act = agent.load_policy("runs/RUN_DIR")
     obs, reward, terminated, truncated, _ = env.step(act(obs))
 """
 import json
@@ -63,7 +63,7 @@ def load_policy(run_dir, ckpt=None):
     """The agent saved in run_dir as act(obs, deterministic=True, rng=None) (see
     policy_act), for your own code: NumPy alone, no Gymnasium and no env made.
 
-        act = geppo.load_policy("runs/RUN_DIR")     # agent.load_policy, the same
+        act = agent.load_policy("runs/RUN_DIR")
         obs, _ = env.reset()
         obs, reward, terminated, truncated, _ = env.step(act(obs))
 

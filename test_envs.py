@@ -13,9 +13,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import agent
 import cli
 import envs
-import geppo
 import runs
 
 from conftest import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN
@@ -198,7 +198,7 @@ def test_dict_observations_are_flattened(tmp_path, count_env):
     o, _ = env.reset(seed=0)
     flat = gym.spaces.flatten(env.observation_space, o)
     np.testing.assert_array_equal(flat, np.concatenate([o["a"].ravel(), [o["z"]]]))
-    act = geppo.load_policy(out)
+    act = agent.load_policy(out)
     np.testing.assert_array_equal(act(o), act(flat))
     assert not np.array_equal(act(o), act(flat + 1))
 

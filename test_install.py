@@ -204,7 +204,7 @@ def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
     circles = sorted(m for m in graph if m in reach(m, set()))
     assert circles == [], f"modules on an import circle: {circles} ({ {m: sorted(graph[m]) for m in circles} })"
     assert local_imports(os.path.join(HERE, "geppo.py"), top_level_only=True) == {"nets", "vtrace"}
-    assert graph["geppo"] <= {"nets", "vtrace", "agent"}     # agent: geppo.load_policy, when called
+    assert graph["geppo"] == {"nets", "vtrace"}            # the script's hand-over to cli.py is no import
     for low in ("nets", "vtrace", "weights"):
         assert graph[low] == set(), f"{low}.py is at the bottom and imports {graph[low]}"
     assert not any("geppo" in graph[m] for m in ("envs", "runs", "agent"))

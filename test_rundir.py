@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import pytest
 
+import agent
 import cli
 import geppo
 import rundir
@@ -45,10 +46,10 @@ def test_a_run_of_the_earlier_names_resumes_exactly_reports_and_loads(tmp_path, 
     --report and load_policy read them."""
     whole = run(tmp_path, "whole", "--total-steps", "1536")
     part = run(tmp_path, "part", "--total-steps", "1024")
-    act_now = geppo.load_policy(part)
+    act_now = agent.load_policy(part)
     earlier_names(part)
     obs = np.random.default_rng(0).standard_normal(11)
-    np.testing.assert_array_equal(geppo.load_policy(part)(obs), act_now(obs))
+    np.testing.assert_array_equal(agent.load_policy(part)(obs), act_now(obs))
     cli.main(["--report", part])
     assert "TV per N  median" in capsys.readouterr().out
     cli.main(["--resume", part, "--total-steps", "1536"])
@@ -297,7 +298,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     for text in ("[1, 2]", "3", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
         open(cfg_path, "w").write(text)
         with pytest.raises(ValueError, match="config.json is unreadable"):
-            geppo.load_policy(out)
+            agent.load_policy(out)
     open(cfg_path, "w").write(good_cfg)
     log = os.path.join(out, "progress.csv")
     text = open(log).read()
