@@ -3,19 +3,18 @@
 
     python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults (cli.py: every flag)
     run_dir = cli.train(env="Hopper-v4", total_steps=200_000, seed=0)     # the same from Python
-    act = geppo.load_policy(run_dir)                   # the trained agent, NumPy only: action = act(obs)
+    act = agent.load_policy(run_dir)                   # the trained agent, NumPy only: action = act(obs)
 
-This file is the paper's algorithm alone, each function after what it uses: the
-settings (Table 2), the objective and its bounds, the buffer, then `rollout`,
-`update` and `learn`, the algorithm as one loop, whose steps are named in this
-code's order (the appendix has no algorithm listing). Equation numbers are the
-appendix's; where the authors' code, the paper and common practice differ, the
-comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
-(PPO's r_t(theta)), r_k the same at pi_k, the policy before the update, and `rew`
-the appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats
-and G_stats are the running statistics of the observations and of the discounted
-return G (the reward scale). The program around it (envs.py, runs.py, cli.py,
-agent.py) imports this file, never the other way.
+The paper's algorithm alone, each function after what it uses: the settings, the
+objective and its bounds, the buffer, then `rollout`, `update` and `learn`, the one
+loop, whose steps are named in this code's order (the appendix lists none). Equation
+numbers are the appendix's; where the authors' code, the paper and common practice
+differ, the comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
+(PPO's r_t(theta)) and r_k the same at pi_k, the policy before the update; rew is the
+appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
+G_stats are the running statistics of the observations and of the discounted return
+G. This file imports only nets.py and vtrace.py; cli.py, the program, imports it, and
+`python geppo.py` hands over to cli.py.
 """
 import math
 import os
@@ -36,15 +35,17 @@ ALGOS = ("geppo", "ppo", "ppo-adapt")
 
 
 # ----------------------------------------------------------------------------
-# The settings: Table 2's values (Appendix D), each with its symbol and meaning
+# The settings: the paper's defaults, each with its symbol and meaning
 # ----------------------------------------------------------------------------
 @dataclass
 class Settings:
-    """Every setting the algorithm reads, Table 2's value its default. cli.py makes a flag of
-    each (lr_actor: --lr-actor, the comment its help) and cli.train takes them by name;
-    cli.configure sets the derived ones (nu, M, eps, adaptive_lr) and Ant's and Humanoid's."""
+    """Every setting the algorithm reads. The defaults are Table 2's where it has one, else
+    Appendix D's text (B = 2, Theorem 5's weights, 64-64 networks) or the authors' code
+    (M_max, prune, max_grad_norm). cli.py makes a flag of each but the derived nu, M and
+    adaptive_lr (lr_actor: --lr-actor, the comment its help); cli.configure sets those,
+    eps (Lemma 4), PPO's n and Ant's and Humanoid's lr_actor and std_mult."""
     algo: str = "geppo"          # geppo; ppo (GePPO with M = 1, n = N = 2048, eps 0.2); ppo-adapt (PPO + adaptive lr)
-    seed: int = 0                # seeds env, init, sampling and shuffling through one numpy Generator
+    seed: int = 0                # seeds env, init, sampling, shuffling (one numpy Generator; evaluations: seed + 10^6 + update)
     n: int = 1024                # new samples per update: n for GePPO (1024); for PPO its batch N = B * 1024 (2048)
     B: int = 2                   # B = N / n: PPO's batch N in B GePPO batches (Theorems 2-5); sets nu and PPO's N
     weights: str = "optimal-ess"  # policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)
@@ -76,7 +77,8 @@ class Settings:
 # ----------------------------------------------------------------------------
 def ratio(logp, logp_beh):
     """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
-    float32 (which overflows past 88) gives a huge but finite ratio."""
+    float32 (which overflows past 88) gives a huge but finite ratio (the authors' code
+    has no cap; a sane run never reaches it)."""
     return np.exp(np.minimum(logp - logp_beh, 80.0))
 
 
@@ -133,10 +135,10 @@ def tv_step(r, r_k, M_nu):
 
 
 def adapt_lr(lr, tv, eps, alpha, beta):
-    """The adaptive learning rate, once per update (the authors' rule): keep the
-    TV step of Lemma 3, eq. (27), inside [beta eps/2, eps/2] by dividing lr by
-    1 + alpha when the step was above eps/2 and multiplying it by 1 + alpha when
-    the step was below beta eps/2."""
+    """The paper's adaptive learning rate (main text; Table 2's alpha, beta), once an update
+    as in the authors' code: it keeps the TV step of Lemma 3, eq. (27), inside [beta eps/2,
+    eps/2], dividing lr by 1 + alpha after a step above eps/2 and multiplying it by 1 + alpha
+    after one below beta eps/2."""
     if tv > eps / 2:
         return lr / (1 + alpha)
     if tv < beta * eps / 2:
@@ -145,7 +147,8 @@ def adapt_lr(lr, tv, eps, alpha, beta):
 
 
 def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
-    """The quantities of the paper's bounds on the buffer, after an update.
+    """The terms of the paper's bounds on the buffer after an update (eqs. (23), (25),
+    (36)), and two diagnostics (clip_frac, approx_kl).
 
     r = pi / pi_{k-i} (the updated policy), r_k = pi_k / pi_{k-i}, adv the V-trace
     advantage, M_nu = M nu_i per sample, age = i per sample (the ages present: 0..batches-1).
@@ -154,8 +157,9 @@ def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
       surrogate_before/after  eq. (23)'s first term E_{i~nu} E[(pi / pi_{k-i}) A] at pi = pi_k and after,
                   without its factor 1/(1 - gamma) (a constant that only scales it: 200 at gamma 0.995)
       ess         eq. (36), in samples: (sum M_nu)^2 / sum M_nu^2 = n / sum nu_i^2 on a full buffer
-      clip_frac_i the fraction of age-i samples at or beyond the clip, |r - r_k| >= eps
-      approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted
+      clip_frac_i the fraction of age-i samples at or beyond the clip, |r - r_k| >= eps (the authors count > eps)
+      approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted on the
+                  buffer (the authors log the exact Gaussian KL on the buffer's states, unweighted)
     """
     batches = int(age.max()) + 1
     nu_present = nu[:batches] / nu[:batches].sum()      # the warm-up rule: nu cut to the ages present
@@ -189,10 +193,11 @@ def buffer(M, n, obs_dim, act_dim):
       rew         the reward, the appendix's r(s, a)
       G           the episode's discounted return so far, which the reward scale's statistics take
       term, done  the episode truly ended (no V(s2)) / it ended or a time limit cut it
-    While fewer than M batches exist (the first M - 1 updates), only the last ones hold
-    data. Each iteration moves every row n up (drop_oldest), and rollout writes the new
-    batch into the last n rows. A checkpoint saves the last (M - 1) n rows: what the next
-    update keeps."""
+    While fewer than M batches exist (the first M - 1 updates), an update uses only the last
+    S.batches of them; the rows above may still hold the warm-up batch, never used. Each
+    iteration moves every row n up (drop_oldest), and rollout writes the new batch into the
+    last n rows. A checkpoint saves the last (M - 1) n rows, every batch the next update
+    can keep."""
     rows = M * n
     return {"s": np.zeros((rows, obs_dim)), "s2": np.zeros((rows, obs_dim)), "a": np.zeros((rows, act_dim)),
             "logp": np.zeros(rows), "rew": np.zeros(rows), "G": np.zeros(rows),
@@ -209,7 +214,8 @@ def present(buf, size, S, dtype):
     """The last `size` rows (the batches present) as the networks see them now, normalised
     with the current statistics (docs/departures.md) in the networks' dtype, and where
     V-trace's pieces end: at every episode end, and at the last row, whose episode goes on
-    past what was collected, so its target bootstraps from V(s2) as at a time limit."""
+    past what was collected, so its target bootstraps from V(s2) as at a time limit (the
+    authors reset the env at every batch and so cut the pieces at every batch's end)."""
     D = {x: v[-size:] for x, v in buf.items()}
     s, s2 = nets.normalize(S.obs_stats, D["s"]).astype(dtype), nets.normalize(S.obs_stats, D["s2"]).astype(dtype)
     rew = nets.scale(S.G_stats, D["rew"]).astype(dtype)
@@ -223,8 +229,9 @@ def present(buf, size, S, dtype):
 # ----------------------------------------------------------------------------
 def rollout(env, S, buf, n, net, gamma):
     """Collect n steps with the current policy into the last n rows of buf (raw
-    inputs, unclipped actions); episodes continue across calls. Returns the
-    undiscounted returns of the episodes that finished."""
+    inputs, unclipped actions); episodes continue across calls (the authors reset the
+    env at every batch: docs/departures.md). Returns the undiscounted returns of the
+    episodes that finished."""
     low, high, start = env.action_space.low, env.action_space.high, len(buf["a"]) - n
     # the batch's sampling noise, drawn at once: sigma xi and log pi(a|s) of every action
     noise, buf["logp"][-n:] = nets.policy_noise(net.log_std, S.rng.standard_normal((n, len(net.log_std)),
@@ -296,8 +303,9 @@ def update(cfg, S, net, buf, check_finite):
     tv = tv_step(r, r_k, M_nu)
     if cfg.adaptive_lr:
         S.lr = adapt_lr(S.lr, tv, eps, cfg.alpha, cfg.beta)
-    # the TV steps of the last N = B n samples (B GePPO updates, one PPO update): their
-    # sum bounds the TV moved over them by the triangle inequality, eq. (29)'s proxy
+    # the TV steps of the last N = B n samples (B GePPO updates, one PPO update): their sum
+    # is the measured counterpart of eq. (37)'s B eps/2, a proxy for the TV moved over them
+    # in the spirit of eq. (29) (not a bound: each step is measured on its own buffer)
     S.tv_hist = (S.tv_hist + [tv])[-(cfg.B if cfg.algo == "geppo" else 1):]
 
     # The normalisers take in the newest batch
@@ -306,7 +314,8 @@ def update(cfg, S, net, buf, check_finite):
     return {"tv": tv, "tv_target": eps / 2, "lr_actor": S.lr, "entropy": nets.entropy(net.log_std),
             "critic_loss": critic_loss / (cfg.epochs * cfg.minibatches),
             "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
-            # eq. (37): B eps/2 per N samples against PPO's eps^PPO/2
+            # against PPO's eps^PPO/2 per N samples, which eq. (37)'s B eps/2 equals under Theorems 3
+            # and 5's weights and exceeds under Theorems 2 and 4's (by 2B/(B+1) and 1.41 at B = 2)
             "tv_sum_B": sum(S.tv_hist), "tv_sum_B_target": cfg.eps_ppo / 2,
             **bound_terms(r, r_k, adv, M_nu, np.repeat(np.arange(S.batches)[::-1], n), nu, eps)}
 
@@ -343,7 +352,7 @@ def learn(cfg, run):
     act = lambda o: np.clip(nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o)), low, high)
     run.open_log(S, act)                           # evaluations take the mean action, S.obs_stats as it is then
     while run.going(S):                            # stop: the step budget, or a Ctrl-C
-        # Collect n new samples with pi_k; the oldest batch leaves the buffer
+        # The oldest batch leaves the buffer; collect n new samples with pi_k
         drop_oldest(buf, n)
         finished = rollout(env, S, buf, n, net, cfg.gamma)
         run.lap()
@@ -357,12 +366,6 @@ def learn(cfg, run):
         run.print(row, finished)
     run.finish(S)
     return net.theta, net.phi
-
-
-def load_policy(run_dir):
-    """The agent saved in run_dir as act(obs) -> action, NumPy only (agent.load_policy)."""
-    import agent
-    return agent.load_policy(run_dir)
 
 
 if __name__ == "__main__":      # python geppo.py ...: the program is the command line, cli.py, which imports this file

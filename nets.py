@@ -2,10 +2,10 @@
 diagonal Gaussian policy, the actor-critic pair in one flat vector, Adam, and
 running mean/variance normalisers.
 
-Every network keeps its parameters in one flat vector theta; the layers are
-views into it (`views`). Adam, the global-norm clip and the checkpoint then
-each work on a single array, and updating theta in place
-updates every layer. Gradients live in a flat vector of the same layout.
+Every network keeps its parameters in one flat vector; the layers are views
+into it (`views`). Adam, the global-norm clip and the checkpoint then each work
+on a single array, and updating the vector in place updates every layer (theta
+is the policy's vector and phi the value network's, as in geppo.py). Gradients live in a flat vector of the same layout.
 
 Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
 a single 1-D observation (the rollout's fast path).
@@ -50,14 +50,14 @@ def orthogonal(shape, gain, rng):
 
 
 def mlp_init(sizes, out_gain, rng):
-    """Flat theta of a tanh MLP: orthogonal weights, gain sqrt(2) for hidden
+    """The flat vector of a tanh MLP: orthogonal weights, gain sqrt(2) for hidden
     layers and out_gain for the last (0.01 policy mean, 1.0 value), zero biases."""
     shapes = layer_shapes(sizes)
-    theta = np.zeros(sum(int(np.prod(s)) for s in shapes))
-    Ws = views(theta, shapes)[::2]
+    flat = np.zeros(sum(int(np.prod(s)) for s in shapes))
+    Ws = views(flat, shapes)[::2]
     for l, W in enumerate(Ws):
         W[...] = orthogonal(W.shape, out_gain if l == len(Ws) - 1 else np.sqrt(2.0), rng)
-    return theta
+    return flat
 
 
 # ----------------------------------------------------------------------------
@@ -94,7 +94,8 @@ def mlp_backward(p, h, dy, g, input_grad=True):
         if l == 0:
             return dz @ p[0].T if input_grad else None
         W = p[2 * l]
-        # one output (the value head): dz W^T is an outer product, broadcast (same numbers, faster)
+        # one output column (the value head, or a 1-D action's mean): dz W^T is an outer product,
+        # broadcast (same numbers, faster)
         dz = dz * W[:, 0] if W.shape[1] == 1 else dz @ W.T
         d = h[l] * h[l]
         dz *= np.subtract(1.0, d, out=d)        # 1 - h^2 in one temporary, not two
@@ -158,7 +159,7 @@ def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
 
 
 def policy_noise(log_std, xi):
-    """For standard normal noise xi (one row per action), the offsets sigma * xi
+    """For standard normal noise xi (one row per step, one column per action dimension), the offsets sigma * xi
     of the actions a = mu(s) + sigma * xi, and their log pi(a|s) = log N(xi; 0, I) - sum(log sigma).
 
     Neither depends on s, so the rollout computes a whole batch's before it sees
@@ -204,7 +205,7 @@ def entropy(log_std):
 # Value network: an MLP with one output
 # ----------------------------------------------------------------------------
 def value_init(sizes, rng):
-    """Value theta: sizes ends in 1; output gain 1.0."""
+    """The value network's flat vector phi: sizes ends in 1; output gain 1.0."""
     return mlp_init(sizes, 1.0, rng)
 
 
@@ -225,17 +226,18 @@ def value_loss(p, s, target, w, g):
 # ----------------------------------------------------------------------------
 # Adam and the global-norm gradient clip
 # ----------------------------------------------------------------------------
-def adam_init(theta):
+def adam_init(params):
     """Adam state: first and second moment estimates, the step count, and room
     for adam_step's intermediate results (so that a step allocates nothing)."""
-    return {"m": np.zeros_like(theta), "v": np.zeros_like(theta), "t": 0,
-            "_work": np.empty_like(theta)}          # _: scratch space, not state (a checkpoint leaves it out)
+    return {"m": np.zeros_like(params), "v": np.zeros_like(params), "t": 0,
+            "_work": np.empty_like(params)}          # _: scratch space, not state (a checkpoint leaves it out)
 
 
-def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
-    """One Adam step (Kingma and Ba, 2015, Algorithm 1), theta updated in place:
+def adam_step(params, grad, state, lr, b1=0.9, b2=0.999, eps_adam=1e-8):
+    """One Adam step (Kingma and Ba, 2015, Algorithm 1), params updated in place:
     m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g^2,
-    theta -= lr * m_hat / (sqrt(v_hat) + eps), m_hat = m / (1 - b1^t), v_hat = v / (1 - b2^t).
+    params -= lr * m_hat / (sqrt(v_hat) + eps_adam), m_hat = m / (1 - b1^t), v_hat = v / (1 - b2^t)
+    (the authors' Keras Adam adds its epsilon 1e-7 before the bias correction: docs/departures.md).
     lr may change between calls (the adaptive learning rate): a number, or one
     rate per consecutive group of parameters as ((size, rate), ...), e.g. the
     policy's and the critic's parts of one vector. Every operation writes into m,
@@ -250,17 +252,17 @@ def adam_step(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-8):
     # lr m_hat / (sqrt(v_hat) + eps), the corrections folded into scalars (Kingma and Ba, Section 2)
     c2 = math.sqrt(1.0 - b2 ** t)
     step = np.sqrt(v, out=work)
-    step += eps * c2
+    step += eps_adam * c2
     np.divide(m, step, out=step)
     if np.ndim(lr) == 0:
         step *= lr * c2 / (1.0 - b1 ** t)
-    else:       # each group's scale in theta's precision, as one rate per parameter would give it
-        f, i = theta.dtype.type, 0
+    else:       # each group's scale in params' precision, as one rate per parameter would give it
+        f, i = params.dtype.type, 0
         for size, rate in lr:
             step[i:i + size] *= f(rate) * f(c2) / f(1.0 - b1 ** t)
             i += size
-        assert i == theta.size, "the groups of lr do not cover theta"
-    theta -= step
+        assert i == params.size, "the groups of lr do not cover params"
+    params -= step
 
 
 def clip_grad_norm(grad, max_norm):
@@ -282,8 +284,8 @@ def stats_init(shape=()):
 
 def stats_update(st, x):
     """Merge the rows of x into the running mean and variance (Chan, Golub and
-    LeVeque, 1979): with delta = mean_x - mean and N = count + n,
-    mean += delta n / N, var = (var count + var_x n + delta^2 count n / N) / N.
+    LeVeque, 1979): with delta = mean_x - mean and total = count + n,
+    mean += delta n / total, var = (var count + var_x n + delta^2 count n / total) / total.
     Exact for any split of the data into chunks."""
     n = x.shape[0]
     if n == 0:
@@ -300,13 +302,15 @@ def stats_update(st, x):
 def normalize(st, x, clip=10.0):
     """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser;
     Appendix D: a running mean and std; the clip at 10 is the authors' code's, not in
-    the paper). The authors divide by max(std, 1e-8) of the t - 1 variance: the same
-    but for a dimension that is constant or has seen only a few samples."""
+    the paper). The authors divide by max(std, 1e-8) of the unbiased (t - 1) variance, in
+    float32: close to this (the variances differ by t/(t - 1), under 0.1 % after the
+    first batch), far apart only for a dimension that is constant or barely seen."""
     return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
 
 
 def scale(st, rew, clip=10.0):
-    """rew / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the
-    running std of the discounted return and does not centre (the authors' code;
-    Appendix D standardises only the observations)."""
+    """rew / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the running
+    std of the forward discounted return G_t = gamma G_{t-1} + rew_t of every step, and
+    does not centre (the authors' code scales so, with the backward reward-to-go of
+    complete episodes: docs/departures.md; Appendix D standardises only observations)."""
     return np.clip(rew / np.sqrt(st["var"] + 1e-8), -clip, clip)

@@ -524,7 +524,7 @@ def test_adam_gets_the_adaptive_rate_of_the_last_update_and_the_critic_its_own(t
     for u, t in enumerate(tv):
         for call in adam[u * per_update:(u + 1) * per_update]:
             (size_theta, eta), (size_phi, lr_critic) = call["in"]["lr"]
-            assert eta == lrs[u] and lr_critic == cfg["lr_critic"] and size_theta + size_phi == call["in"]["theta"].size
+            assert eta == lrs[u] and lr_critic == cfg["lr_critic"] and size_theta + size_phi == call["in"]["params"].size
         lrs.append(geppo.adapt_lr(lrs[u], t, cfg["eps"], cfg["alpha"], cfg["beta"]))
         assert float(log[u]["lr_actor"]) == pytest.approx(lrs[-1], rel=1e-5)
     other = 0.2 if algo == "geppo" else 0.1                   # the other algorithm's eps would act otherwise here

@@ -88,7 +88,7 @@ def test_adam_groups_are_separate_adam_steps():
         nets.adam_step(parts[0], g[:4], st_parts[0], r1)
         nets.adam_step(parts[1], g[4:], st_parts[1], r2)
         np.testing.assert_allclose(theta, np.concatenate(parts), rtol=1e-14)
-    with pytest.raises(AssertionError, match="do not cover theta"):
+    with pytest.raises(AssertionError, match="do not cover params"):
         nets.adam_step(theta, gs[0], st, ((4, 0.1), (2, 0.1)))
 
 

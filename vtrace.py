@@ -43,7 +43,8 @@ def _scan(x, g):
     sum as the loop, in tree order: exact up to rounding. Once g[:T-k] is all
     0, every later pass adds exact zeros, so stopping then is exact. Safe: with
     gamma lam c_bar <= 1 each product lies in [0, 1] and can only underflow to
-    0, dropping terms below 1e-308 |delta|; nothing is divided. Two g buffers
+    0, dropping terms below the dtype's smallest normal times |delta| (1e-38 in float32,
+    1e-308 in float64); nothing is divided. Two g buffers
     and one scratch array avoid temporaries and overlapping writes.
     """
     T = x.shape[0]
@@ -95,6 +96,6 @@ def vtrace(rewards, values, next_values, terminated, ends, c, gamma, lam):
 
 
 def gae(rewards, values, next_values, terminated, ends, gamma, lam):
-    """GAE and the TD(lambda) return: vtrace with every c = 1 (same arguments)."""
+    """GAE and the TD(lambda) return: vtrace with every c = 1 (vtrace's arguments without c)."""
     ones = np.ones(np.shape(rewards), np.asarray(values).dtype)
     return vtrace(rewards, values, next_values, terminated, ends, ones, gamma, lam)

@@ -57,7 +57,8 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     authors do, weights below `prune` are set to 0 and the rest renormalised
     (a weight at `prune`, to the solver's tolerance TOL, is kept; the authors'
     `weights > 0.01` drops it, a case no default meets),
-    so a pruned nu may miss its program's constraint by about the pruned mass:
+    so a pruned nu may miss its program's constraint by about the pruned mass times how
+    far the pruned ages lie from E[i+1]:
     eq. (39) for "tv", and for "ess" eq. (40)'s sum nu_i (i+1) = B and with it
     eq. (37)'s TV target (B = 6, M_max = 20: E[i+1] = 5.93; none at B = 2). Index i
     is the age of a batch, so the array is cut after its last kept weight and
@@ -80,7 +81,8 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     c, ones = np.arange(1.0, M_max + 1), np.ones(M_max)
     x0 = np.pad(uniform_weights(need), (0, M_max - need))  # Theorem 3 / Theorem 2: feasible
     # SLSQP's ftol: Theorem 5 at 1e-12 cycles without end once M_max is past ~60
-    # (1e-10 already gives the exact [0.4, 0.3, 0.2, 0.1]); Theorem 4 needs 1e-12.
+    # (1e-10 already gives [0.4, 0.3, 0.2, 0.1] to 1e-15, which the rounding below makes
+    # exact); Theorem 4 needs 1e-12.
     ftol = 1e-10 if ess else 1e-12
     if ess:
         fun, jac = (lambda nu: nu @ nu), (lambda nu: 2 * nu)
@@ -93,7 +95,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         fun, jac = (lambda nu: s * (nu @ c)), (lambda nu: s * c)
         con = {"type": "ineq", "fun": lambda nu: 1.0 / B - nu @ nu, "jac": lambda nu: -2 * nu}
     simplex = {"type": "eq", "fun": lambda nu: nu.sum() - 1, "jac": lambda nu: ones}
-    from scipy import optimize           # here, so that geppo.load_policy needs NumPy alone
+    from scipy import optimize           # here, so that agent.load_policy needs NumPy alone
     res = optimize.minimize(fun, x0, jac=jac, method="SLSQP", bounds=[(0, None)] * M_max,
                             constraints=[con, simplex], options={"ftol": ftol, "maxiter": 1000})
     if not res.success:
@@ -106,7 +108,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
                            f"its constraints by {violation:.3g}: {res.message}")
     # Only weights below prune go. The solver's weights are good to TOL, so one within TOL
     # of the threshold is taken to be at it and kept (B = 2, prune 0.1: SLSQP's 0.1 is
-    # 0.0999999999999994); below TOL a weight is round-off and goes at any prune.
+    # 0.0999999999999995); below TOL a weight is round-off and goes at any prune.
     nu = np.where(nu < max(prune - TOL, TOL), 0.0, nu)
     if not nu.any():
         raise ValueError(f"prune={prune} removes every weight (largest is {res.x.max():.4f}); lower prune")
@@ -132,7 +134,8 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
 
 
 def clip_epsilon(eps_ppo, nu):
-    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], PPO's worst-case penalty per update.
+    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], so that the worst-case penalty
+    per update equals PPO's.
     Why smaller: a sample of age i was drawn i updates ago, so by the end of this update
     the policy is up to i + 1 steps of eps_GePPO / 2 in TV from the policy that drew it
     (eq. (29)); dividing eps by the mean age + 1 keeps Theorem 1's penalty at PPO's
