@@ -117,9 +117,10 @@ def report(run_dir):
         f"TV step   median {np.median(tv):.4f} against the target eps/2 = {eps / 2:.4f} (eq. (27)); "
         f"inside [beta eps/2, eps/2] in {band.mean():.0%} of updates, above {np.mean(tv > eps / 2):.0%}, "
         f"below {np.mean(tv < cfg['beta'] * eps / 2):.0%}",
-        f"TV per N  median {np.median(col('tv_sum_B')):.4f}, the sum of the last B TV steps (eq. (29)'s proxy), "
-        f"against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} (eq. (37); (33), (35) for uniform weights)"
-        if "tv_sum_B" in rows[0] else "TV per N  not logged by this run",
+        f"TV last B median {np.median(col('tv_sum_B')):.4f}, the sum of the last B TV steps "
+        f"(eq. (29)'s proxy, not a bound), against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} "
+        f"(eq. (37); (33), (35) for uniform weights)"
+        if "tv_sum_B" in rows[0] else "TV last B not logged by this run",
         f"ESS       mean {col('ess').mean():,.0f} samples = {col('ess').mean() / cfg['n']:.2f} n (eq. (36))"
         if "ess" in rows[0] else "ESS       not logged by this run",
         f"lr        {' -> '.join(f'{x:.2e}' for x in lr[q])} (at 0, 25, 50, 75, 100% of updates); "
