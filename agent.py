@@ -6,14 +6,13 @@ bounds (envs.evaluate gives an agent's mean-action return on an env).
     act = agent.load_policy("runs/RUN_DIR")
     obs, reward, terminated, truncated, _ = env.step(act(obs))
 """
-import json
 import os
 
 import numpy as np
 
 import nets
 from envs import make_env
-from rundir import load_checkpoint, upgrade_config
+from rundir import config_object, load_checkpoint, upgrade_config
 
 
 def policy_act(mean_net, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
@@ -75,13 +74,13 @@ def load_policy(run_dir, ckpt=None):
     ckpt: the checkpoint's arrays, when the caller has read them already. A run_dir
     without a run is a FileNotFoundError, a damaged or foreign one a ValueError."""
     try:
-        cfg = upgrade_config(json.load(open(os.path.join(run_dir, "config.json"))))
+        cfg = upgrade_config(config_object(os.path.join(run_dir, "config.json")))
         hidden = cfg.get("hidden_pi")
         if not (isinstance(hidden, list) and hidden and all(isinstance(h, int) and h > 0 for h in hidden)):
             raise ValueError(f"its hidden_pi is {hidden!r}")
     except FileNotFoundError:
         raise FileNotFoundError(f"{run_dir}/config.json does not exist; give the directory of a run started by geppo.py")
-    except (OSError, ValueError, AttributeError, TypeError) as e:
+    except (OSError, ValueError) as e:
         raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
     try:
         st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz"), env_id=str(cfg.get("env"))) if ckpt is None \

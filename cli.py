@@ -31,7 +31,7 @@ import weights
 from agent import load_policy
 from envs import EVAL_CAP, CheckedEnv, check_renders, env_failure, evaluate, make_env, time_limit
 from geppo import ALGOS
-from rundir import load_checkpoint, lock_run_dir, try_lock, upgrade_config
+from rundir import config_object, load_checkpoint, lock_run_dir, try_lock, upgrade_config
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
@@ -47,10 +47,7 @@ def read_config(parser, run_dir):
     hand or by another program stops here, with the key named, not deep in a run."""
     path = os.path.join(run_dir, "config.json")
     try:
-        with open(path) as f:
-            c = json.load(f)
-        if not isinstance(c, dict):
-            raise ValueError("not a JSON object")
+        c = config_object(path)
     except (OSError, ValueError) as e:
         parser.error(f"{path} is unreadable ({e}); give the directory of a run started by geppo.py")
     upgrade_config(c)

@@ -140,6 +140,27 @@ def check_counters(st, path, n, M):
                          "it was damaged: start a new run, or restore a copy")
 
 
+def config_object(path):
+    """The JSON object of the config.json at path; a ValueError saying why it is not one
+    (not JSON, or JSON of another type: another program's file)."""
+    with open(path) as f:
+        c = json.load(f)
+    if not isinstance(c, dict):
+        raise ValueError(f"JSON of a {type(c).__name__}, not an object")
+    return c
+
+
+RUN_KEYS = {"env", "algo", "nu", "command"}      # what makes a config.json one geppo.py could have written
+
+
+def is_run_config(path):
+    """Whether path holds a config.json geppo.py could have written: a JSON object with a run's keys."""
+    try:
+        return RUN_KEYS <= set(config_object(path))
+    except (OSError, ValueError):
+        return False
+
+
 def died_before_checkpoint(out):
     """True when out holds what a run that stopped before its first checkpoint leaves:
     a config.json geppo.py wrote for this directory and never resumed, perhaps a
@@ -147,10 +168,10 @@ def died_before_checkpoint(out):
     so starting there afresh loses nothing; anything else in doubt is False."""
     log = os.path.join(out, "progress.csv")
     try:
-        cfg = json.load(open(os.path.join(out, "config.json")))
+        cfg = config_object(os.path.join(out, "config.json"))
         recorded = os.path.normpath(str(cfg.get("out")))     # as given: relative to the directory it was given in
         here = os.path.realpath(out)
-        ours = (isinstance(cfg, dict) and {"env", "algo", "nu", "command"} <= set(cfg) and "resumes" not in cfg
+        ours = (RUN_KEYS <= set(cfg) and "resumes" not in cfg
                 and (here == os.path.realpath(recorded) if os.path.isabs(recorded) else
                      not recorded.startswith("..") and (here + os.sep).endswith(os.sep + recorded + os.sep)))
         return (ours and not os.path.exists(os.path.join(out, "checkpoint.npz"))

@@ -14,7 +14,7 @@ import numpy as np
 
 from envs import CheckedEnv, dict_layout, env_failure, env_state_saveable, evaluate, make_env, set_rng_state
 from rundir import (RUN_FILES, blas_kernels, check_counters, code_version, columns, command_line,
-                    died_before_checkpoint, load_checkpoint, lock_run_dir, open_log, package_versions, read_progress,
+                    died_before_checkpoint, is_run_config, load_checkpoint, lock_run_dir, open_log, package_versions, read_progress,
                     run_name, run_settings, save_checkpoint, write_config)
 
 
@@ -433,6 +433,9 @@ def new_run_dir(parser, cfg, argv):
             present = []
         if "checkpoint.npz" in present:
             parser.error(f"--out {out} holds a run already: continue it with --resume {out}, or choose another --out")
+        if "config.json" in present and not is_run_config(os.path.join(out, "config.json")):
+            parser.error(f"--out {out} holds another program's config.json (not a run's settings); choose another "
+                         "--out, or move it away first")
         if present:      # a finished run's logs, or a run whose checkpoint is gone: never overwritten
             parser.error(f"--out {out} holds {' and '.join(present)} of another run; choose another --out, "
                          "or move those files away first")

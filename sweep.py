@@ -40,7 +40,7 @@ import numpy as np
 from geppo import ALGOS
 from cli import CLI_ONLY, parse_args, configure
 from envs import make_env
-from rundir import rounded, try_lock, run_name, upgrade_config, died_before_checkpoint, NOT_SETTINGS
+from rundir import rounded, try_lock, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -133,9 +133,9 @@ def other_setting(out, settings):
     if status == "new":
         return None
     try:
-        cfg = upgrade_config(json.load(open(os.path.join(out, "config.json"))))
-    except (OSError, ValueError, AttributeError, TypeError):
-        return None               # unreadable or missing: run_status and geppo.py --resume name the damage
+        cfg = upgrade_config(config_object(os.path.join(out, "config.json")))
+    except (OSError, ValueError):
+        return None               # unreadable, missing or no object: run_status and geppo.py --resume name it
     for k, v in settings.items():
         if k in cfg and rounded(cfg[k]) != rounded(v):
             return "--" + k.replace("_", "-"), cfg[k], v

@@ -142,13 +142,15 @@ def test_out_never_overwrites_a_directory_with_any_run_file(tmp_path, capsys):
             cli.main(SMOKE + ["--out", out, "--total-steps", "4096"])
         assert f"holds {' and '.join(keep)} of another run" in capsys.readouterr().err
         assert files_of(out) == before
-    for foreign in ({"name": "my app's settings"}, {**json.loads(saved["config.json"]), "resumes": [{"steps": 512}]}):
+    for foreign, message in (({"name": "my app's settings"}, "holds another program's config.json"),
+                             ({**json.loads(saved["config.json"]), "resumes": [{"steps": 512}]},
+                              "holds config.json of another run")):
         for f in os.listdir(out):                            # not a run's, or a resumed run's: its checkpoint existed
             os.remove(os.path.join(out, f))
         open(os.path.join(out, "config.json"), "w").write(json.dumps(foreign))
         with pytest.raises(SystemExit):
             cli.main(SMOKE + ["--out", out, "--total-steps", "4096"])
-        assert "holds config.json of another run" in capsys.readouterr().err
+        assert message in capsys.readouterr().err
         assert json.load(open(os.path.join(out, "config.json"))) == foreign
     open(tmp_path / "afile", "w").write("x")
     with pytest.raises(SystemExit):
@@ -379,3 +381,17 @@ def test_a_checkpoint_edited_to_impossible_values_does_not_resume(tmp_path, key,
     np.savez(path[:-4], **c)
     with pytest.raises(SystemExit, match=f"holds '{key}' = .*which no run reaches"):
         cli.main(["--resume", out, "--total-steps", "1024"])
+
+
+@pytest.mark.parametrize("text", ["[]", '"text"', "null", "42"])
+def test_out_refuses_a_config_json_of_another_program(tmp_path, capsys, text):
+    """A config.json that is JSON but no object is no run's: --out says so and leaves it."""
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "config.json").write_text(text)
+    with pytest.raises(SystemExit):
+        cli.main(SMOKE + ["--out", str(out)])
+    err = capsys.readouterr().err
+    assert f"--out {out} holds another program's config.json (not a run's settings); choose another --out" in err
+    assert os.listdir(out) == ["config.json"] and (out / "config.json").read_text() == text
+    assert rundir.died_before_checkpoint(str(out)) is False

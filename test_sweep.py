@@ -275,3 +275,17 @@ def test_a_sweeps_lock_is_held_while_its_run_is_alive_even_when_the_sweep_is_gon
     while not free() and time.time() < deadline + 120:
         time.sleep(0.1)
     assert free() and int(load(str(d))["steps"]) == 2560          # freed when the run had finished
+
+
+@pytest.mark.parametrize("text", ["[]", '"text"', "null", "42"])
+def test_a_sweep_leaves_a_config_json_of_another_program_alone(tmp_path, capsys, text):
+    """Under a sweep's root, a config.json that is JSON but no object is a foreign
+    directory, said in the skip line, before any run starts."""
+    d = tmp_path / "Pendulum-v1__ppo__0"
+    d.mkdir()
+    (d / "config.json").write_text(text)
+    lines = dry_run(capsys, "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path))
+    assert lines == [f"[0] skip {d}: it holds a config.json that geppo.py did not leave there for a run of this "
+                     "directory that died before its first checkpoint (written by hand, or for another directory, "
+                     "or resumed); move the directory away to run it again"]
+    assert sweep.run_status(str(d)) == ("foreign", 0)
