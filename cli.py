@@ -29,7 +29,7 @@ import numpy as np
 import geppo
 import weights
 from agent import load_policy
-from envs import EVAL_CAP, CheckedEnv, check_renders, env_failure, evaluate, make_env, time_limit
+from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, time_limit
 from geppo import ALGOS
 from rundir import config_object, load_checkpoint, lock_run_dir, try_lock, upgrade_config
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
@@ -329,15 +329,14 @@ def evaluate_run(parser, args):
     if ckpt["obs_stats_mean"].size != env.observation_space.shape[0]:
         parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_stats_mean'].size}, and "
                      f"{cfg.env} gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
-    frames, every, progress = None, 1, None
+    checked, frames, every, progress = CheckedEnv(env, cfg.env, evaluation=True), None, 1, None
     if args.video:
-        check_renders(env, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))
+        check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
         limit = time_limit(env)
         progress = video_progress(args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every))
-    mean, std, capped = evaluate(CheckedEnv(env, cfg.env, evaluation=True), act, args.episodes, 10**9, frames, every,
-                                 lambda e: env_failure(cfg.env, e), progress)
+    mean, std, capped = evaluate(checked, act, args.episodes, 10**9, frames, every, progress)
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
           + (f"; the env has no time limit, and {capped} of them stopped at {EVAL_CAP:,} steps" if capped else ""))
@@ -437,17 +436,19 @@ def run(argv=None):
         sys.exit(130 if Interrupt.stopped_early else 0)     # a stopped run is not a finished one
     except FloatingPointError as e:
         sys.exit(f"error: {e}")
-    except MemoryError as e:
-        sys.exit(f"error: out of memory ({e}); lower --n, --B or the network sizes")
-    except OSError as e:          # a full disk, a file size limit, a directory made read-only under the run
+    except (MemoryError, OSError, KeyboardInterrupt) as e:
         d = Interrupt.run_dir
-        sys.exit(f"error: cannot write {e.filename or 'a file of the run'}: {e.strerror or e}"
-                 + (f"; the last checkpoint is whole: free space or fix the permissions, then continue with "
-                    f"python geppo.py --resume {d}" if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else ""))
-    except KeyboardInterrupt:
-        d = Interrupt.run_dir
-        sys.exit(f"aborted; continue with: python geppo.py --resume {d}"
-                 if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else "aborted")
+        resume = geppo_command("--resume", d) if d and os.path.exists(os.path.join(d, "checkpoint.npz")) else None
+        if isinstance(e, MemoryError):            # outside the env (the env's own is its failure, named)
+            sys.exit(f"error: out of memory{f' ({e})' if str(e) else ''}; " + (
+                f"free memory (stop other processes), then continue with {resume}; a resume keeps the run's --n, "
+                "--B and network sizes, so to lower them start a new run" if resume else
+                "lower --n, --B or the network sizes"))
+        if isinstance(e, OSError):      # a full disk, a file size limit, a directory made read-only under the run
+            sys.exit(f"error: cannot write {e.filename or 'a file of the run'}: {e.strerror or e}"
+                     + (f"; the last checkpoint is whole: free space or fix the permissions, then continue with "
+                        f"{resume}" if resume else ""))
+        sys.exit(f"aborted; continue with: {resume}" if resume else "aborted")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,6 @@ import rundir
 
 HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, README.md and docs/
 
-HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, README.md and docs/
-
 
 SIZES = [5, 7, 6, 3]     # a small net keeps the check fast and still has two hidden layers
 
@@ -236,6 +234,7 @@ PAIRS = [([100.0, 112, 140, 150], [100.0, 96, 110, 124]), ([50.0, 60, 95, 70], [
 
 
 HOSTILE = '''
+import os
 import sys
 import gymnasium as gym
 import numpy as np
@@ -249,28 +248,42 @@ class Drift(gym.Env):
     action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def __init__(self, alias=False, nan_reward_after_seed=None, exit_at=None, reset_shape=None, width=2.0,
-                 actions=2):
+                 actions=2, odd=None, odd_at=None, width_var=None):
         self.alias, self.nan_seed, self.exit_at, self.reset_shape = alias, nan_reward_after_seed, exit_at, reset_shape
+        self.odd, self.odd_at = odd, odd_at          # a way to misbehave (see step, reset, close), and its step
+        width = float(os.environ.get(width_var, width)) if width_var else width     # bounds read from outside
         self.action_space = gym.spaces.Box(-width / 2, width / 2, (actions,), np.float32)
-        self.steps, self.poisoned = 0, False
+        self.steps, self.resets, self.poisoned = 0, 0, False
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self.state = self.np_random.normal(size=3)
         self.t, self.poisoned = 0, self.nan_seed is not None and seed is not None and (   # evaluations' seeds
             self.nan_seed <= seed < self.nan_seed + 1000 or 10**9 <= seed < 10**9 + 1000)
+        self.resets += 1
         if self.reset_shape:
             return np.zeros(self.reset_shape), {}
+        if self.odd == "reset_values" and self.resets > 1:
+            return self.state.copy(), {}, 1          # three values, after a first reset of two
         return (self.state if self.alias else self.state.copy()), {}
+
+    def close(self):
+        if self.odd == "close":
+            raise RuntimeError("the viewer was never opened")
 
     def step(self, action):
         self.steps, self.t = self.steps + 1, self.t + 1
         if self.steps == self.exit_at:
             sys.exit(3)
+        if self.steps == self.odd_at and self.odd in ("GeneratorExit", "MemoryError", "KeyboardInterrupt"):
+            raise {"GeneratorExit": GeneratorExit, "MemoryError": MemoryError,
+                   "KeyboardInterrupt": KeyboardInterrupt}[self.odd]()
         a = np.resize(np.asarray(action, float), 2)
         self.state += 0.1 * np.array([a[0], a[1], 1.0])        # in place: an alias sees it
         reward = float("nan") if self.poisoned else float(self.state[0] - 0.1 * a @ a)
         o = self.state if self.alias else self.state.copy()
+        if self.odd == "step_values" and self.steps == self.odd_at:
+            return o, reward, self.t >= 50, {}         # the four values of the old Gym API
         return o, reward, False, self.t >= 50, {}
 
 

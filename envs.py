@@ -4,7 +4,8 @@ steps it, checked (CheckedEnv); the env's saved position, for an exact resume;
 the camera that films it; evaluating a policy on it; and the env's failures
 named. A misbehaving env stops with a message that names the env, the step and
 what to do, never a traceback from deep inside the env or NumPy. Nothing here
-knows of run directories (runs.py) or of the algorithm (geppo.py).
+knows of run directories (runs.py) or of the algorithm (geppo.py): how to go on
+after a failure is the run's to say.
 """
 import difflib
 import json
@@ -54,17 +55,6 @@ def set_rng_state(bit_generator, text, key):
                          "it was damaged: start a new run, or restore a copy")
 
 
-def env_failure(env_id, e, step=None, ckpt_path=None, out=None):
-    """The error for an exception raised by the env (or by an observation or reward of
-    the wrong shape or type), in place of a traceback from inside the env or NumPy:
-    where it happened, and how to go on from the last checkpoint."""
-    where = " in an evaluation episode" if step is None else f" at environment step {step:,}"
-    go_on = (f"the last good checkpoint is {ckpt_path}: fix the env, then continue with python geppo.py --resume {out}"
-             if ckpt_path and os.path.exists(ckpt_path) else "fix the env, then run the command again")
-    return SystemExit(f"error: {env_id} failed{where}: {type(e).__name__}: {e} (env.step must return an observation "
-                      f"of its observation_space's shape and a number as reward); {go_on}")
-
-
 def make_env(env_id, env_kwargs=None, render_mode=None):
     """gym.make(env_id, **env_kwargs) with errors that say what to do, and the spaces
     GePPO here handles: a 1-D Box action space; observations in a 1-D Box, or a Dict
@@ -107,16 +97,16 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         except Exception:
             tracked = None          # an env that takes no camera at make time: its own view
         if tracked is not None:
-            env.close()
+            discard(env)
             env = tracked
     act, obs = env.action_space, env.observation_space
     if not (isinstance(act, spaces.Box) and len(act.shape) == 1 and act.shape[0] > 0):
-        env.close()
+        discard(env)
         raise SystemExit(f"error: '{env_id}' has the action space {act}; GePPO here needs continuous (Box) actions "
                          "in one vector, a 1-D Box of at least one action (its policy is a Gaussian over that vector)")
     width = np.asarray(act.high, np.float64) - np.asarray(act.low, np.float64)
     if not np.all(width >= 1e-6):     # the initial std is half the width: log-probabilities would overflow
-        env.close()
+        discard(env)
         raise SystemExit(f"error: '{env_id}' has action bounds of width {width.min():g} (low {act.low}, high "
                          f"{act.high}); GePPO's Gaussian starts with a std of half the width, and bounds narrower "
                          "than 1e-6 overflow its log-probabilities: rescale the env's actions, e.g. with "
@@ -125,11 +115,19 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
     if isinstance(obs, spaces.Dict) and all(isinstance(s, spaces.Box) and not image(s) for s in obs.values()):
         return gym.wrappers.FlattenObservation(env)
     if not (isinstance(obs, spaces.Box) and len(obs.shape) == 1):
-        env.close()
+        discard(env)
         raise SystemExit(f"error: '{env_id}' has the observation space {obs}; GePPO here needs observations in one "
                          "vector, a 1-D Box, or a Dict of Boxes, which it flattens: its networks are MLPs, with no "
                          "convolutions for images, so wrap the env to give a vector first")
     return env
+
+
+def discard(env):
+    """Close an env that make_env refuses or replaces: its own error on closing must not hide why."""
+    try:
+        env.close()
+    except Exception:
+        pass
 
 
 # namespaces of ids that a module of another name registers when imported, and what installs it
@@ -189,12 +187,13 @@ def tracking_camera(env):
 
 def check_renders(env, env_id, command):
     """Stop, saying what to set, unless env.render() gives an image; MuJoCo without a
-    display has no OpenGL context unless MUJOCO_GL names a headless one."""
+    display has no OpenGL context unless MUJOCO_GL names a headless one. env: a
+    CheckedEnv (its reset checked) or any env; render() is guarded here, with that advice."""
     import gc
     env.reset(seed=0)
     hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
     try:          # a renderer that failed half-made fails again in its __del__: its own error is said below
-        frame = env.render()
+        frame = (env.env if isinstance(env, CheckedEnv) else env).render()
     except Exception as e:
         frame = f"{type(e).__name__}: {e}"
     finally:
@@ -292,22 +291,31 @@ def set_env_state(env, st):
 FLOATS = (float, int, np.float64, np.float32)     # rewards checked in the fast path
 
 
-class CheckedEnv:
-    """An env that the training loop steps like any other, with what it returns
-    checked: an observation of the space's shape (a single entry would broadcast
-    into the buffer unseen), a number as reward, finite values (before they reach
-    the normalisers, the update or a checkpoint). The observation is returned as a
-    float64 copy, so that an env returning one array it keeps changing cannot
-    rewrite what the buffer holds. The env's own errors become messages that name
-    the env, the step and the checkpoint to go on from. It counts the run's
-    environment steps (`steps`; a resume sets it) and sums the seconds spent inside
-    the env (`seconds`, the log's t_env). Everything else is the env's own."""
+# what Gymnasium's API has each call of the env return, for the failure's message
+RETURNS = {"reset": (2, "env.reset must return (observation, info)"),
+           "step": (5, "env.step must return (observation, reward, terminated, truncated, info), an observation of "
+                       "its observation_space's shape and a number as reward")}
 
-    def __init__(self, env, env_id, ckpt_path=None, out=None, evaluation=False):
-        self.env, self.env_id, self.ckpt_path, self.out = env, env_id, ckpt_path, out
+
+class CheckedEnv:
+    """An env that the training loop steps like any other, with every call into it
+    guarded (call: reset, step, close, render) and what it returns checked: the number
+    of values, an observation of the space's shape (a single entry would broadcast into
+    the buffer unseen), a number as reward, finite values (before they reach the
+    normalisers, the update or a checkpoint). The observation is returned as a float64
+    copy, so that an env returning one array it keeps changing cannot rewrite what the
+    buffer holds. Whatever the env raises (a Ctrl-C aside) becomes a message that names
+    the env, the step and what was wrong, ending in go_on(): how to go on, which the run
+    supplies (the checkpoint, the command that resumes). It counts the run's environment
+    steps (`steps`; a resume sets it) and sums the seconds spent inside the env
+    (`seconds`, the log's t_env). Everything else is the env's own."""
+
+    def __init__(self, env, env_id, go_on=None, evaluation=False):
+        self.env, self.env_id, self.evaluation = env, env_id, evaluation     # evaluation: no step numbers
+        self.go_on = go_on or (lambda: "fix the env, then run the command again")
         self.shape = env.observation_space.shape
         self.ones = np.ones(self.shape)
-        self.steps, self.seconds, self.evaluation = 0, 0.0, evaluation     # evaluation: no step numbers
+        self.steps, self.seconds = 0, 0.0
         self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
 
     def __getattr__(self, name):
@@ -315,13 +323,13 @@ class CheckedEnv:
 
     def reset(self, **kwargs):
         step = max(self.steps, 1)
-        o, info = self.call(self.env.reset, step, **kwargs)
+        o, info = self.call("reset", step, **kwargs)
         after = "observation of the reset after it" if self.steps else "observation of the first reset, before"
-        return self.checked(o, "observation of a reset", after, step), info
+        return self.checked(o, "observation of a reset", after, step, "reset"), info
 
     def step(self, action):
         t = time.perf_counter()
-        o, rew, term, trunc, info = self.call(self.env.step, self.steps + 1, action)
+        o, rew, term, trunc, info = self.call("step", self.steps + 1, action)
         self.seconds += time.perf_counter() - t
         self.steps += 1
         try:
@@ -335,21 +343,42 @@ class CheckedEnv:
             self.nonfinite("reward", self.steps, rew)
         return self.checked(o, "observation", "observation", self.steps), rew, term, trunc, info
 
-    def call(self, f, step, *args, **kwargs):
+    def close(self):
+        self.call("close")
+
+    def render(self):
+        return self.call("render")
+
+    def call(self, name, step=None, *args, **kwargs):
+        """The env's own method `name`, the one way into the env: anything it raises is the
+        env's failure, named (a KeyboardInterrupt stays a Ctrl-C), and what it returns is
+        counted as Gymnasium's API has it."""
         try:
-            return f(*args, **kwargs)
-        except MemoryError:
+            out = getattr(self.env, name)(*args, **kwargs)
+        except KeyboardInterrupt:
             raise
-        except Exception as e:           # the env's own error, or the wrong number of values returned
-            raise self.failure(e, step) from e
         except SystemExit as e:          # sys.exit in the env would end the run without a word
-            raise self.failure(RuntimeError(f"the env called sys.exit({e.code!r})"), step) from e
+            raise self.failure(RuntimeError(f"the env called sys.exit({e.code!r})"), step, name, own=True) from e
+        except BaseException as e:       # the env's own error, a MemoryError inside it, a GeneratorExit
+            raise self.failure(e, step, name, own=True) from e
+        count = RETURNS.get(name, (None,))[0]
+        if count and not (isinstance(out, (tuple, list)) and len(out) == count):
+            raise self.failure(TypeError(f"env.{name}() returned " + (f"{len(out)} values" if isinstance(
+                out, (tuple, list)) else f"a {type(out).__name__}") + f", where Gymnasium's API has {count}"), step, name)
+        return out
 
-    def failure(self, e, step=None):
-        step = None if self.evaluation else self.steps if step is None else step
-        return env_failure(self.env_id, e, step, self.ckpt_path, self.out)
+    def failure(self, e, step=None, name="step", own=False):
+        """The SystemExit that names the env, where (step, evaluation, or close() and render()),
+        what was wrong and how to go on; own: an error the env's code raised, else one of
+        what it returned (then what its API must return is said)."""
+        where = (f" in {name}()" if name not in RETURNS else " in an evaluation episode" if self.evaluation
+                 else f" at environment step {self.steps if step is None else step:,}")
+        hint = ("the memory ran out inside the env: free memory, e.g. by stopping other processes"
+                if isinstance(e, MemoryError) else None if own else RETURNS.get(name, (None, None))[1])
+        return SystemExit(f"error: {self.env_id} failed{where}: {type(e).__name__}: {e}".rstrip(": ")
+                          + (f" ({hint})" if hint else "") + f"; {self.go_on()}")
 
-    def checked(self, o, what, finite_what, step):
+    def checked(self, o, what, finite_what, step, name="step"):
         try:
             x = np.asarray(o)
             if x.shape != self.shape:
@@ -358,7 +387,7 @@ class CheckedEnv:
                 raise TypeError(f"an {what} of dtype {x.dtype}, where its observation_space has real numbers")
             o = np.array(x, dtype=np.float64)    # a copy; exact for float32 and integer observations
         except (TypeError, ValueError, OverflowError) as e:    # a ragged list among them
-            raise self.failure(e, step) from e
+            raise self.failure(e, step, name) from e
         # the sum is finite only if every entry is (a NaN or inf carries through), and is quick;
         # one that overflowed from finite entries is told apart by the entries themselves
         if not math.isfinite(o.dot(self.ones)) and not np.isfinite(o).all():
@@ -368,13 +397,9 @@ class CheckedEnv:
     def nonfinite(self, what, step, x):
         if self.evaluation:
             raise FloatingPointError(f"{self.env_id} returned a non-finite {what} in an evaluation episode: {x}; "
-                                     "its return would be meaningless (check the env)" +
-                                     (f"; the last good checkpoint is {self.ckpt_path}" if self.ckpt_path else ""))
-        saved = bool(self.ckpt_path) and os.path.exists(self.ckpt_path)
-        raise FloatingPointError(
-            f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; GePPO cannot learn "
-            "from it (check the env) " + (f"and the last good checkpoint is {self.ckpt_path}" if saved else
-                                          "and no checkpoint was written"))
+                                     f"its return would be meaningless (check the env); {self.go_on()}")
+        raise FloatingPointError(f"{self.env_id} returned a non-finite {what} at environment step {step:,}: {x}; "
+                                 f"GePPO cannot learn from it (check the env); {self.go_on()}")
 
     def get_state(self):
         return get_env_state(self.env) if self.saveable else {}
@@ -383,19 +408,19 @@ class CheckedEnv:
         set_env_state(self.env, st)
 
 
-
 EVAL_CAP = 1000     # steps of an evaluation episode on an env without a time limit (MuJoCo's own is 1000)
 
 
-def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None, progress=None):
+def evaluate(env, act, episodes, seed, frames=None, frame_every=1, progress=None):
     """Mean and std of the undiscounted return of act(o) (policy_act's mean action),
     each episode reset with its own seed so evaluations never touch the training stream,
     and how many episodes were cut at EVAL_CAP steps (only on an env without a time limit).
     With a list `frames`, every frame_every-th image of env.render() is appended to it,
-    and progress(len(frames)) called after each (a video's console line).
-    failure(e): the error to raise when the env raises e (default: env_failure's)."""
+    and progress(len(frames)) called after each (a video's console line). An env that is
+    not a CheckedEnv is stepped through one, so that its failures are named alike."""
+    if not isinstance(env, CheckedEnv):
+        env = CheckedEnv(env, env.spec.id if env.spec else type(env.unwrapped).__name__, evaluation=True)
     returns, cap, capped = [], math.inf if time_limit(env) else EVAL_CAP, 0
-    failure = failure or (lambda e: env_failure(env.spec.id if env.spec else type(env.unwrapped).__name__, e))
     for j in range(episodes):
         o, _ = env.reset(seed=seed + j)
         total, done, t = 0.0, False, 0
@@ -404,13 +429,8 @@ def evaluate(env, act, episodes, seed, frames=None, frame_every=1, failure=None,
                 frames.append(env.render())
                 if progress:
                     progress(len(frames))
-            try:
-                o, r, term, trunc, _ = env.step(act(o))
-                total, t = total + float(r), t + 1
-            except (MemoryError, FloatingPointError):      # FloatingPointError: a CheckedEnv's, said already
-                raise
-            except Exception as e:
-                raise failure(e) from e
+            o, r, term, trunc, _ = env.step(act(o))
+            total, t = total + float(r), t + 1
             done = term or trunc
         returns.append(total)
         capped += not done

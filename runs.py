@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from envs import CheckedEnv, dict_layout, env_failure, env_state_saveable, evaluate, make_env, set_rng_state
+from envs import CheckedEnv, dict_layout, evaluate, make_env, set_rng_state
 from rundir import (RUN_FILES, blas_kernels, check_counters, code_version, columns, command_line,
                     died_before_checkpoint, is_run_config, load_checkpoint, lock_run_dir, open_log, package_versions, read_progress,
                     run_name, run_settings, save_checkpoint, write_config)
@@ -231,13 +231,21 @@ class Run:
         self.cfg, self.out, self.resume, self.dir_fd = cfg, out, resume, lock     # lock: the directory's descriptor
         self.ckpt = os.path.join(out, "checkpoint.npz")
         env = make_env(cfg.env, cfg.env_kwargs)
-        self.env = CheckedEnv(env, cfg.env, self.ckpt, out)
+        self.env = CheckedEnv(env, cfg.env, self.go_on)
         # the env's position is saved only when config.json says so: a resume must find what the run saved
         self.env.saveable = self.env.saveable and getattr(cfg, "resume_exact", True)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
                       **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
         self.settings = run_settings(cfg)
+
+    def go_on(self):
+        """How to go on after the env failed, for its messages: from the last good checkpoint,
+        with the command that resumes it, or from the start."""
+        if os.path.exists(self.ckpt):
+            return (f"the last good checkpoint is {self.ckpt}: fix the env, then continue with "
+                    f"{geppo_command('--resume', self.out)}")
+        return "no checkpoint was written: fix the env, then run the command again"
 
     def __enter__(self):
         import threading
@@ -260,7 +268,7 @@ class Run:
         for env in (self.env, self.eval_env):
             try:
                 env is None or env.close()
-            except Exception:             # an env that fails to close must not hide why the run ended
+            except (Exception, SystemExit):   # an env that fails to close must not hide why the run ended
                 pass
 
     def restore(self, S):
@@ -313,7 +321,7 @@ class Run:
         """progress.csv, going on from S's update; act: the policy the evaluations run."""
         cfg = self.cfg
         self.act, self.start_update, self.last_ckpt, self.last_print = act, S.update, S.steps, 0.0
-        self.eval_env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env, self.ckpt, self.out,
+        self.eval_env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env, self.go_on,
                                    evaluation=True) if cfg.eval_every else None
         self.logf, self.write, rows = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
                                                {"steps": S.steps, "episodes": S.episodes,
@@ -346,9 +354,8 @@ class Run:
         cfg, steps, n = self.cfg, row["steps"], self.cfg.n
         t_update = time.time() - self.t_iter - self.t_rollout
         due = cfg.eval_every and steps // cfg.eval_every > (steps - n) // cfg.eval_every
-        row["eval_return"] = evaluate(self.eval_env, self.act, cfg.episodes, cfg.seed + 10**6 + row["update"],
-                                      failure=lambda e: env_failure(cfg.env, e, None, self.ckpt, self.out)
-                                      )[0] if due else ""
+        row["eval_return"] = evaluate(self.eval_env, self.act, cfg.episodes,
+                                      cfg.seed + 10**6 + row["update"])[0] if due else ""
         now = time.time()
         row.update(sps=n / (now - self.t_iter), time=self.wall0 + now - self.t0, t_env=self.env.seconds,
                    t_policy=self.t_rollout - self.env.seconds, t_update=t_update)
@@ -402,18 +409,17 @@ class Run:
 
 def new_run_dir(parser, cfg, argv):
     """The directory of a new run, checked, locked and holding its config.json: cfg.out,
-    or runs/ENV__ALGO__SEED__TIME. The env is made and stepped once first, so that an
-    unknown env or one that cannot step fails before anything is written. Returns the
+    or runs/ENV__ALGO__SEED__TIME. The env is made, reset, stepped and closed once first
+    (checked: a CheckedEnv), so that an unknown env or one that cannot step fails before
+    anything is written. Returns the
     directory and its lock (a descriptor: closing it releases the directory).
     parser.error(message) reports a problem (and does not return)."""
-    env = make_env(cfg.env, cfg.env_kwargs)
-    try:
-        env.reset(seed=0)
-        env.step(env.action_space.sample())
-    except Exception as e:
-        parser.error(f"{cfg.env} fails on its first step: {type(e).__name__}: {e}")
+    env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env,
+                     lambda: "nothing was written: fix the env or its --env-kwargs, then run the command again")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
     check_memory(parser, cfg, env.observation_space.shape[0], env.action_space.shape[0])
-    cfg.resume_exact = env_state_saveable(env)
+    cfg.resume_exact = env.saveable
     env.close()
     out = cfg.out or os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
     if os.path.exists(out) and not os.path.isdir(out):
@@ -432,7 +438,8 @@ def new_run_dir(parser, cfg, argv):
                 os.remove(os.path.join(out, f))
             present = []
         if "checkpoint.npz" in present:
-            parser.error(f"--out {out} holds a run already: continue it with --resume {out}, or choose another --out")
+            parser.error(f"--out {out} holds a run already: continue it with {geppo_command('--resume', out)}, "
+                         "or choose another --out")
         if "config.json" in present and not is_run_config(os.path.join(out, "config.json")):
             parser.error(f"--out {out} holds another program's config.json (not a run's settings); choose another "
                          "--out, or move it away first")

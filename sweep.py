@@ -39,8 +39,9 @@ import numpy as np
 
 from geppo import ALGOS
 from cli import CLI_ONLY, parse_args, configure
-from envs import make_env
+from envs import CheckedEnv, make_env
 from rundir import rounded, try_lock, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
+from runs import geppo_command
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
@@ -117,7 +118,7 @@ def run_settings(p, env, algo, extra, made):
     key = (env, json.dumps(settings["env_kwargs"]))
     if key not in made:
         try:
-            make_env(env, settings["env_kwargs"]).close()
+            CheckedEnv(make_env(env, settings["env_kwargs"]), env).close()
         except SystemExit as e:
             p.error(f"the runs of {env} {algo}: {str(e.code).removeprefix('error: ')}")
         made.add(key)
@@ -211,8 +212,8 @@ def main(argv=None):
                                "directory that died before its first checkpoint (written by hand, or for "
                                "another directory, or resumed); move the directory away to run it again"}
             if status in skip or args.dry_run:
-                print(f"[{i}] skip {out}: {skip[status]}" if status in skip else f"[{i}] {status}: {' '.join(cmd)}",
-                      flush=True)
+                print(f"[{i}] skip {out}: {skip[status]}" if status in skip else
+                      f"[{i}] {status}: {geppo_command(*cmd[2:])}", flush=True)
                 results[i] = "skipped" if status == "done" or args.dry_run else "left"
                 lock and lock.close()
                 continue
@@ -222,7 +223,7 @@ def main(argv=None):
                 lock.close()
                 continue
             log = open(os.path.join(out, "stdout.txt"), "a")
-            print(f"\n$ {' '.join(cmd)}", file=log, flush=True)
+            print(f"\n$ {geppo_command(*cmd[2:])}", file=log, flush=True)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                     pass_fds=(lock.fileno(),) if fcntl else (),     # the child keeps the lock
                                     env=dict(os.environ, OMP_NUM_THREADS="1"))   # new session: Ctrl-C comes via us

@@ -42,7 +42,8 @@ class Poisoned(gym.Wrapper):
         return o, r, term, trunc, info
 
 
-@pytest.mark.parametrize("at, what", [(100, "observation"), (700, "reward"), (900, "observation"), (600, "reset")])
+@pytest.mark.parametrize("at, what", [(1, "reward"), (100, "observation"), (700, "reward"), (900, "observation"),
+                                      (600, "reset")])
 def test_a_non_finite_env_output_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monkeypatch, at, what):
     """An env that returns NaN or inf once: the run stops naming the env, the step and
     the quantity, before it reaches the normalisers; any checkpoint left is finite."""
@@ -57,7 +58,9 @@ def test_a_non_finite_env_output_stops_the_run_and_no_checkpoint_holds_it(tmp_pa
     else:
         assert f"Hopper-v4 returned a non-finite {what} at environment step {at}:" in str(e.value)
     ckpt = os.path.join(out, "checkpoint.npz")
-    if at <= 256:                                            # in the warm-up: no checkpoint was ever written
+    if at == 1:                                              # the step that checks the env, before anything is written
+        assert "nothing was written" in str(e.value) and not os.path.exists(out)
+    elif at <= 256:                                          # in the warm-up: no checkpoint was ever written
         assert "no checkpoint was written" in str(e.value) and not os.path.exists(ckpt)
     else:
         assert f"the last good checkpoint is {ckpt}" in str(e.value)
@@ -82,7 +85,7 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
             cli.main(SMOKE + argv + ["--env-kwargs", kwargs, "--out", out])
         assert f"error: {count_env} failed {cause}" in str(e.value.code)
         assert str(e.value.code).endswith(f"the last good checkpoint is {out}/checkpoint.npz: fix the env, then "
-                                          f"continue with python geppo.py --resume {out}")
+                                          f"continue with {runs.geppo_command('--resume', out)}")
         assert load(out)["steps"] == 512 and len(read_log(out)) == 1       # what came before is whole
     out = str(tmp_path / "warm")
     command = SMOKE + argv + ["--env-kwargs", '{"fail_at": 100}', "--out", out]
@@ -106,7 +109,7 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
         cli.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_seed": 1000005}', "--eval-every", "512",
                             "--total-steps", "1536", "--checkpoint-every", "256", "--out", str(tmp_path / "ev")])
     assert f"error: {count_env} failed in an evaluation episode: RuntimeError" in str(e.value.code)
-    assert f"then continue with python geppo.py --resume {tmp_path / 'ev'}" in str(e.value.code)
+    assert f"then continue with {runs.geppo_command('--resume', str(tmp_path / 'ev'))}" in str(e.value.code)
 
 
 def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, capsys):
@@ -436,3 +439,72 @@ def test_each_known_warning_of_making_an_env_is_printed_once_a_run(tmp_path):
     assert [line for line in proc.stderr.splitlines() if line.strip()
             and "is out of date" not in line and "settotalmass" not in line and "logger.deprecation(" not in line] == []
     assert proc.stdout.startswith("geppo on HalfCheetah-v4")
+
+
+@pytest.mark.parametrize("odd, at, message", [
+    ("reset_values", None, "at environment step 50: TypeError: env.reset() returned 3 values, where Gymnasium's API "
+                           "has 2"),
+    ("step_values", 600, "at environment step 600: TypeError: env.step() returned 4 values, where Gymnasium's API "
+                         "has 5")])
+def test_an_env_returning_the_wrong_number_of_values_is_named(tmp_path, hostile, odd, at, message):
+    """reset() or step() returning more or fewer values than Gymnasium's API, at any
+    call and not only the first: the env, the step and the count are named, never a
+    'too many values to unpack' from inside the checked env."""
+    out = str(tmp_path / "odd")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", hostile[0], "--env-kwargs", json.dumps({"odd": odd, "odd_at": at}), *HOSTILE_RUN,
+                  "--total-steps", "1024", "--out", out])
+    assert f"error: {hostile[0]} failed {message}" in str(e.value.code)
+    assert str(e.value.code).endswith(runs.geppo_command("--resume", out) if at else "run the command again")
+
+
+def test_an_env_whose_close_fails_is_named_before_anything_is_written(tmp_path, hostile, capsys):
+    """An env whose close() raises, met where the env is first made and stepped (a run,
+    a sweep's check of its settings): a message naming the env and close(), not a traceback."""
+    out = str(tmp_path / "c")
+    kwargs = ["--env-kwargs", '{"odd": "close"}']
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", hostile[0], *kwargs, *HOSTILE_RUN, "--out", out])
+    assert f"error: {hostile[0]} failed in close(): RuntimeError: the viewer was never opened" in str(e.value.code)
+    assert not os.path.exists(out)
+    import sweep
+    with pytest.raises(SystemExit):
+        sweep.main(["--envs", hostile[0], "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path), "--dry-run",
+                    "--", *kwargs])
+    assert f"the runs of {hostile[0]} ppo: {hostile[0]} failed in close()" in capsys.readouterr().err
+
+
+def test_any_exception_from_the_env_is_named_and_a_ctrl_c_keeps_its_meaning(tmp_path, hostile):
+    """A BaseException that is neither an Exception nor SystemExit (GeneratorExit) from
+    step() is the env's failure, named; a KeyboardInterrupt is a Ctrl-C wherever it
+    comes from: the run aborts, with the command that resumes it."""
+    out = str(tmp_path / "g")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"odd": "GeneratorExit", "odd_at": 600}', *HOSTILE_RUN,
+                  "--total-steps", "1024", "--out", out])
+    assert f"error: {hostile[0]} failed at environment step 600: GeneratorExit" in str(e.value.code)
+    out = str(tmp_path / "k")
+    with pytest.raises(SystemExit) as e:
+        cli.run(["--env", hostile[0], "--env-kwargs", '{"odd": "KeyboardInterrupt", "odd_at": 600}', *HOSTILE_RUN,
+                 "--total-steps", "1024", "--out", out])
+    assert e.value.code == "aborted; continue with: " + runs.geppo_command("--resume", out)
+
+
+def test_an_env_out_of_memory_is_named_with_the_step_and_what_a_resume_can_do(tmp_path, hostile, monkeypatch):
+    """A MemoryError inside the env names the env and the step, and the command that
+    resumes; out of memory outside the env, a resume is told to free memory: it cannot
+    change --n, --B or the network sizes, which are the run's."""
+    out = str(tmp_path / "m")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", hostile[0], "--env-kwargs", '{"odd": "MemoryError", "odd_at": 600}', *HOSTILE_RUN,
+                  "--total-steps", "1024", "--out", out])
+    message = str(e.value.code)
+    assert f"error: {hostile[0]} failed at environment step 600: MemoryError" in message and "--n" not in message
+    assert message.endswith("continue with " + runs.geppo_command("--resume", out))
+    monkeypatch.setattr(geppo, "update", lambda *a: (_ for _ in ()).throw(MemoryError()))
+    with pytest.raises(SystemExit) as e:
+        cli.run(["--resume", out])
+    message = str(e.value.code)
+    assert message.startswith("error: out of memory") and "lower --n" not in message
+    assert "a resume keeps the run's --n, --B and network sizes" in message
+    assert "continue with " + runs.geppo_command("--resume", out) in message

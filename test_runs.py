@@ -118,7 +118,8 @@ def test_second_ctrl_c_aborts_at_once_and_leaves_the_last_checkpoint(tmp_path):
     time.sleep(0.3)
     proc.send_signal(signal.SIGINT)                          # the second: abort now
     stdout, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and f"aborted; continue with: python geppo.py --resume {out}" in stdout, stdout
+    said = [line for line in stdout.splitlines() if line.startswith("aborted; continue with: ")]
+    assert proc.returncode == 1 and len(said) == 1 and shlex.split(said[0])[-2:] == ["--resume", out], stdout
     assert "saving a checkpoint" in stdout                   # the first Ctrl-C was heard
     c = load(out)
     assert int(c["update"]) == 0 and int(c["steps"]) == 256 and read_log(out) == []
@@ -318,3 +319,23 @@ def test_ppo_resumes_an_env_whose_position_cannot_be_saved(tmp_path, count_env):
     out = run(tmp_path, "ppo", "--env", count_env, "--algo", "ppo", "--n", "256", "--total-steps", "512")
     cli.main(["--resume", out, "--total-steps", "768"])
     assert int(load(out)["steps"]) == 768 and json.load(open(os.path.join(out, "config.json")))["inexact_resumes"]
+
+
+def test_every_command_a_message_prints_is_quoted(tmp_path, count_env, monkeypatch):
+    """The 'continue with' of an env failure, of a second Ctrl-C and of a full disk is
+    geppo_command's, as the summary's is: quoted (a run directory with a space), naming
+    this Python, so that it runs as pasted."""
+    base = tmp_path / "sp ace"
+    out = str(base / "env")
+    with pytest.raises(SystemExit) as e:
+        cli.main(SMOKE + ["--env", count_env, "--env-kwargs", '{"fail_at": 600}', "--total-steps", "1024", "--out", out])
+    resume = runs.geppo_command("--resume", out)
+    assert shlex.split(resume)[-2:] == ["--resume", out] and str(e.value.code).endswith(f"continue with {resume}")
+    for name, fail in (("abort", KeyboardInterrupt()), ("full", OSError(28, "No space left on device"))):
+        out = str(base / name)
+        monkeypatch.setattr(geppo, "update", lambda *a, fail=fail: (_ for _ in ()).throw(fail))
+        with pytest.raises(SystemExit) as e:
+            cli.run(SMOKE + ["--total-steps", "1024", "--out", out])
+        monkeypatch.undo()
+        assert str(e.value.code).endswith(f"continue with: {runs.geppo_command('--resume', out)}" if name == "abort"
+                                          else f"continue with {runs.geppo_command('--resume', out)}"), name
