@@ -12,7 +12,7 @@ import numpy as np
 
 import nets
 from envs import make_env
-from rundir import config_object, load_checkpoint, upgrade_config
+from rundir import check_identity, config_object, load_checkpoint, upgrade_config
 
 
 def policy_act(mean_net, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):
@@ -71,8 +71,9 @@ def load_policy(run_dir, ckpt=None):
     the dict itself, or the vector FlattenObservation makes of it). The network's sizes
     come from the checkpoint and config.json's hidden_pi. A checkpoint from before the
     bounds were saved in it (act_low, act_high) has them read from the env instead.
-    ckpt: the checkpoint's arrays, when the caller has read them already. A run_dir
-    without a run is a FileNotFoundError, a damaged or foreign one a ValueError."""
+    ckpt: the checkpoint's arrays, when the caller has read and checked them already. A
+    run_dir without a run is a FileNotFoundError, a damaged or foreign one (a checkpoint
+    of another run among them: rundir.check_identity) a ValueError."""
     try:
         cfg = upgrade_config(config_object(os.path.join(run_dir, "config.json")))
         hidden = cfg.get("hidden_pi")
@@ -83,8 +84,10 @@ def load_policy(run_dir, ckpt=None):
     except (OSError, ValueError) as e:
         raise ValueError(f"{run_dir}/config.json is unreadable ({e}); give the directory of a run started by geppo.py")
     try:
-        st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz"), env_id=str(cfg.get("env"))) if ckpt is None \
-            else ckpt
+        st = ckpt
+        if st is None:
+            st = load_checkpoint(os.path.join(run_dir, "checkpoint.npz"))
+            check_identity(run_dir, cfg, st)         # the run config.json describes, as a resume checks it
     except SystemExit as e:           # load_checkpoint speaks to the command line; a library call raises
         missing = not os.path.exists(os.path.join(run_dir, "checkpoint.npz"))
         raise (FileNotFoundError if missing else ValueError)(str(e).removeprefix("error: ")) from None

@@ -29,9 +29,10 @@ import numpy as np
 import geppo
 import weights
 from agent import load_policy
-from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, time_limit
+from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
-from rundir import config_object, load_checkpoint, lock_run_dir, try_lock, upgrade_config
+from rundir import (check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, try_lock,
+                    upgrade_config)
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
@@ -320,15 +321,15 @@ def evaluate_run(parser, args):
             parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its "
                          "warm-up batch, and its first checkpoint comes at the end of it: wait, then try again")
         os.close(fd)
-    ckpt = load_checkpoint(ckpt_path, like={"steps": 0}, env_id=cfg.env)
+    ckpt = load_checkpoint(ckpt_path, like={"steps": 0})
+    check_identity(args.evaluate, cfg, ckpt)
     try:
         act = load_policy(args.evaluate, ckpt)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
+    say_import(cfg.env, os.path.join(args.evaluate, "config.json"))
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
-    if ckpt["obs_stats_mean"].size != env.observation_space.shape[0]:
-        parser.error(f"the agent in {args.evaluate} takes observations of size {ckpt['obs_stats_mean'].size}, and "
-                     f"{cfg.env} gives {env.observation_space.shape[0]}: config.json and checkpoint.npz belong to different runs")
+    check_spaces(ckpt, spaces_record(env), args.evaluate, cfg.env)
     checked, frames, every, progress = CheckedEnv(env, cfg.env, evaluation=True), None, 1, None
     if args.video:
         check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))

@@ -130,6 +130,31 @@ def discard(env):
         pass
 
 
+def say_import(env_id, source):
+    """Before an env of someone else's run directory is made: say, on the console, which
+    Python module its id (module:EnvId) imports, and so runs, and where that module is
+    (for a top-level name, found without running it)."""
+    module = env_id.rpartition(":")[0]
+    if not module:
+        return
+    import importlib.util
+    try:
+        spec = importlib.util.find_spec(module) if "." not in module else None
+    except (ImportError, ValueError):
+        spec = None
+    where = f" ({spec.origin})" if spec is not None and spec.origin else ""
+    print(f"note: {source} names the env {env_id}: making it imports the Python module {module}{where}, "
+          "which runs its code", flush=True)
+
+
+def spaces_record(env):
+    """The observation and action spaces of env as a run's checkpoint records them (part
+    of what a run is: rundir.check_spaces compares them on a resume and an evaluation)."""
+    box = lambda s: {"shape": list(s.shape), "dtype": str(s.dtype), "low": np.asarray(s.low, float).tolist(),
+                     "high": np.asarray(s.high, float).tolist()}
+    return {"observation": box(env.observation_space), "action": box(env.action_space)}
+
+
 # namespaces of ids that a module of another name registers when imported, and what installs it
 NAMESPACE_MODULES = {"dm_control": ("shimmy", "shimmy[dm-control]")}
 

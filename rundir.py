@@ -78,11 +78,14 @@ RENAMED = {"k": "batches", "buf_r": "buf_rew",     # keys that checkpoints of ea
 RENAMED_COLUMNS = {"tv_per_N": "tv_sum_B", "tv_per_N_ppo": "tv_sum_B_target"}   # progress.csv's, likewise
 
 
-def load_checkpoint(path, like=None, env_id=None):
+# what a checkpoint must hold for its counters and identity to be checked before the env is made
+COUNTERS = ("batches", "update", "steps", "adam_t", "episodes", "tv_hist", "lr", "obs_stats_count", "G_stats_count",
+            "obs_stats_var", "G_stats_var")
+
+
+def load_checkpoint(path, like=None):
     """The arrays of a checkpoint.npz. With `like` (what this run's flat_state
-    holds), every key must be there with its shape, or the error names the first that is not.
-    With env_id (config.json's env), the agent must have been trained on it: another
-    version of the same task has the same shapes and would otherwise pass."""
+    holds), every key must be there with its shape (check_like)."""
     if not os.path.exists(path):
         d = os.path.dirname(path)
         raise SystemExit(f"error: no checkpoint at {path}: " + (
@@ -109,21 +112,92 @@ def load_checkpoint(path, like=None, env_id=None):
             st[new] = st.pop(old)
     if "ep" in st and np.shape(st["ep"]) == (2,):
         st["ep_ret"], st["ep_G"] = st.pop("ep")
-    for key, x in (like or {}).items():      # tv_hist holds up to B values, so its length varies
-        if key in OPTIONAL_KEYS and key not in st:
-            continue
-        if key not in st or (key != "tv_hist" and np.shape(st[key]) != np.shape(x)):
-            found = f"has shape {np.shape(st[key])}, not {np.shape(x)}" if key in st else "is missing"
-            raise SystemExit(f"error: the checkpoint {path} does not match this run's config.json ('{key}' {found}); "
-                             "it belongs to another run or another version of geppo.py")
-    if env_id is not None and str(st.get("gym_id", env_id)) != env_id:
-        raise SystemExit(f"error: the agent in {path} was trained on {st['gym_id']}, but config.json says {env_id}; "
-                         "restore config.json, or start a new run")
+    check_like(st, like or {}, path)
     bad = [k for k, x in st.items() if x.dtype.kind == "f" and not np.all(np.isfinite(x)) and not k.startswith("act_")]
     if bad:
         raise SystemExit(f"error: the checkpoint {path} holds non-finite values ('{bad[0]}'), so no run can continue "
                          "from it; start a new run, or restore a copy")
     return st
+
+
+def check_like(st, like, path):
+    """Every key of like in the checkpoint st with its shape (None: any shape; tv_hist holds
+    up to B values, so its length varies), or the error names the first that is not."""
+    for key, x in like.items():
+        if key in OPTIONAL_KEYS and key not in st:
+            continue
+        if key not in st or (x is not None and key != "tv_hist" and np.shape(st[key]) != np.shape(x)):
+            found = f"has shape {np.shape(st[key])}, not {np.shape(x)}" if key in st else "is missing"
+            raise SystemExit(f"error: the checkpoint {path} does not match this run's config.json ('{key}' {found}); "
+                             "it belongs to another run or another version of geppo.py")
+
+
+def check_identity(run_dir, cfg, st):
+    """The checkpoint st must be of the run that config.json (cfg, a dict or namespace)
+    describes: the settings it was made with (run_settings: the env, the seed and every
+    other but what a resume may change) are config.json's, or, for a checkpoint of an
+    earlier version, its env (gym_id). When they differ, the file blamed is the one that
+    disagrees with the other two: progress.csv's row of the checkpoint's update sides with
+    the checkpoint (config.json was changed) or not (the checkpoint is another run's)."""
+    ckpt, cfg_path = os.path.join(run_dir, "checkpoint.npz"), os.path.join(run_dir, "config.json")
+    now = json.loads(run_settings(cfg))
+    made = json.loads(str(st["settings"])) if "settings" in st else {"env": str(st["gym_id"])} if "gym_id" in st else {}
+    changed = [k for k in ({**made, **now} if "settings" in st else made)
+               if made.get(k, "absent") != now.get(k, "absent")]
+    if not changed:
+        return
+    k = changed[0]
+    was, says = (json.dumps(d.get(k, "absent")) for d in (made, now))
+    update = int(st["update"]) if "update" in st else 0
+    try:
+        rows = read_progress(os.path.join(run_dir, "progress.csv"), update) if update else []
+    except SystemExit:                    # missing, damaged or short: it cannot tell
+        rows = []
+    differ = log_differs(rows[-1], st) if rows else None
+    if differ is None:
+        raise SystemExit(f"error: {cfg_path} says {k} = {says}, and {ckpt} was made with {was}: the two are of "
+                         "different runs, and progress.csv has no row of the checkpoint's update to tell which is "
+                         "this one's; restore the one that was replaced from a copy, or start a new run")
+    if differ:
+        raise SystemExit(f"error: {ckpt} is of another run: it was made with {k} = {was}, where {cfg_path} says "
+                         f"{says}, and progress.csv disagrees with it too (at update {update} the log has "
+                         f"{differ} in the checkpoint); restore this run's checkpoint.npz from a copy, or start a "
+                         "new run")
+    raise SystemExit(f"error: {cfg_path} says {k} = {says}, but the run was made with {was} (checkpoint.npz and "
+                     "progress.csv agree): config.json was changed since, and a resume goes on with the run's own "
+                     "settings, changing --total-steps only; restore config.json, or start a new run")
+
+
+def log_differs(row, st):
+    """How a progress.csv row of the checkpoint st's update differs from what st knows of
+    it (steps, episodes, the TV step), as text: '' when they agree."""
+    known = {"steps": int(st["steps"]), "episodes": int(st["episodes"]),
+             "tv": float(st["tv_hist"][-1]) if np.size(st["tv_hist"]) else ""}
+    return ", ".join(f"{k} {row[k]} against {log_value(v)}" for k, v in known.items() if row[k] != str(log_value(v)))
+
+
+def check_spaces(st, now, run_dir, env_id):
+    """The env's spaces now (envs.spaces_record) must be those the run was made with: its
+    checkpoint's record, or for a checkpoint of an earlier version what it holds of them
+    (the observation's size, the action bounds). An env that reads its bounds from outside
+    its kwargs (the environment, a file) would otherwise go on as another run."""
+    made = json.loads(str(st["spaces"])) if "spaces" in st else {
+        "observation": {"shape": list(np.shape(st["obs_stats_mean"]))} if "obs_stats_mean" in st else {},
+        "action": {"low": st["act_low"].tolist(), "high": st["act_high"].tolist()} if "act_low" in st else {}}
+    for which in ("observation", "action"):
+        was, has = made.get(which, {}), now[which]
+        if any(json.dumps(has.get(k)) != json.dumps(v) for k, v in was.items()):
+            raise SystemExit(f"error: {env_id} has the {which} space {box_text(has)}, and the run in {run_dir} was "
+                             f"made with {box_text(was)} (its checkpoint records it): the env changed since (its code, "
+                             "or what it reads its spaces from, such as the environment or a file); restore the env "
+                             "as the run had it, or start a new run")
+
+
+def box_text(space):
+    """A space of envs.spaces_record (all of it or a part) as Gymnasium prints a Box."""
+    text = {"low": lambda x: str(x[0]) if len(set(x)) == 1 else str(x), "shape": lambda x: str(tuple(x)), "dtype": str}
+    text["high"] = text["low"]
+    return "Box(" + ", ".join(text[k](space[k]) for k in ("low", "high", "shape", "dtype") if k in space) + ")"
 
 
 def check_counters(st, path, n, M):
@@ -235,24 +309,32 @@ def read_progress(path, updates=None, fields=None):
     return rows
 
 
+def check_log(path, st, fields):
+    """The rows of progress.csv that a resume from the checkpoint st keeps, checked: those
+    of updates 1..u (st's update), whole and in order (read_progress), the last showing
+    what st knows of it (steps, episodes, TV step)."""
+    update = int(st["update"])
+    rows = read_progress(path, update, fields) if update else []
+    differ = log_differs(rows[-1], st) if rows else ""
+    if differ:
+        raise SystemExit(f"error: {path} and the checkpoint are of different runs: at update {update} the log has "
+                         f"{differ} in the checkpoint; restore this run's progress.csv from a copy, or start a new "
+                         "run")
+    return rows
+
+
 def log_value(x):
     """A value as progress.csv holds it: floats to 6 significant digits."""
     return f"{x:.6g}" if isinstance(x, (float, np.floating)) else x
 
 
-def open_log(path, fields, update, last=None, dir_fd=None):
-    """progress.csv, opened to append one row per update after `update` (the
-    checkpoint's; `last`: what the checkpoint knows of that update's row, which the
-    log must show): rows logged after the checkpoint are dropped, and said so, as the
-    run logs those updates anew; the kept rows are written aside and renamed, never
-    lost. Returns the file, a function that writes and flushes one row, and the rows kept."""
-    rows = read_progress(path, update, fields) if update else []
-    differ = [f"{k} {rows[-1][k]} against {log_value(v)}" for k, v in (last or {}).items()
-              if rows and rows[-1][k] != str(log_value(v))]
-    if differ:
-        raise SystemExit(f"error: {path} and the checkpoint are of different runs: at update {update} the log has "
-                         f"{', '.join(differ)} in the checkpoint; restore this run's progress.csv from a copy, or "
-                         "start a new run")
+def open_log(path, fields, rows, dir_fd=None):
+    """progress.csv, opened to append one row per update after the rows kept (check_log's,
+    those up to the checkpoint's update; none for a new run): rows logged after them are
+    dropped, and said so, as the run logs those updates anew; the kept rows are written
+    aside and renamed, never lost. Returns the file and a function that writes and
+    flushes one row."""
+    update = len(rows)
     later = sum(1 for _ in open(path, "rb")) - 1 - update if update else 0
     if later > 0:
         print(f"note: {path} goes on from the checkpoint's update {update}; the {later} row{'s' * (later > 1)} "
@@ -269,7 +351,7 @@ def open_log(path, fields, update, last=None, dir_fd=None):
     def log(row):
         writer.writerow({c: log_value(row[c]) for c in fields})
         logf.flush()
-    return logf, log, rows
+    return logf, log
 
 
 def file_name(env_id):
@@ -306,9 +388,11 @@ RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code"
 
 
 def run_settings(cfg):
-    """The settings a run was made under, as JSON: a checkpoint carries them, so that a
-    resume refuses a config.json edited since (Run.restore)."""
-    return json.dumps({k: v for k, v in sorted(vars(cfg).items()) if k not in RESUME_MAY_CHANGE})
+    """The settings a run was made under (cfg: a namespace, or config.json's dict), as
+    JSON: a checkpoint carries them, so that a resume, --evaluate and load_policy refuse
+    a config.json or a checkpoint of another run (check_identity)."""
+    return json.dumps({k: v for k, v in sorted((cfg if isinstance(cfg, dict) else vars(cfg)).items())
+                       if k not in RESUME_MAY_CHANGE})
 
 
 def upgrade_config(c):

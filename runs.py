@@ -12,10 +12,11 @@ import time
 
 import numpy as np
 
-from envs import CheckedEnv, dict_layout, evaluate, make_env, set_rng_state
-from rundir import (RUN_FILES, blas_kernels, check_counters, code_version, columns, command_line,
-                    died_before_checkpoint, is_run_config, load_checkpoint, lock_run_dir, open_log, package_versions, read_progress,
-                    run_name, run_settings, save_checkpoint, write_config)
+from envs import CheckedEnv, dict_layout, evaluate, make_env, say_import, set_rng_state, spaces_record
+from rundir import (COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
+                    check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
+                    load_checkpoint, lock_run_dir, open_log, package_versions, read_progress, run_name,
+                    run_settings, save_checkpoint, write_config)
 
 
 # the checkpoint's keys, as a user knows them (check_finite)
@@ -230,14 +231,23 @@ class Run:
     def __init__(self, cfg, out, lock, resume=False):
         self.cfg, self.out, self.resume, self.dir_fd = cfg, out, resume, lock     # lock: the directory's descriptor
         self.ckpt = os.path.join(out, "checkpoint.npz")
+        self.settings = run_settings(cfg)
+        if resume:            # all that can be checked before the env's module is imported: perhaps another's run
+            self.st = load_checkpoint(self.ckpt, like=dict.fromkeys(COUNTERS))
+            check_counters(self.st, self.ckpt, cfg.n, cfg.M)
+            check_identity(out, cfg, self.st)
+            self.rows = check_log(os.path.join(out, "progress.csv"), self.st, columns(cfg.M))
+            say_import(cfg.env, os.path.join(out, "config.json"))
         env = make_env(cfg.env, cfg.env_kwargs)
         self.env = CheckedEnv(env, cfg.env, self.go_on)
         # the env's position is saved only when config.json says so: a resume must find what the run saved
         self.env.saveable = self.env.saveable and getattr(cfg, "resume_exact", True)
+        spaces = spaces_record(env)           # part of what the run is: a resume on other spaces is another run
+        if resume:
+            check_spaces(self.st, spaces, out, cfg.env)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
-                      **dict_layout(env)}
+                      "spaces": json.dumps(spaces), **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
-        self.settings = run_settings(cfg)
 
     def go_on(self):
         """How to go on after the env failed, for its messages: from the last good checkpoint,
@@ -275,19 +285,8 @@ class Run:
         """On a resume, S as the checkpoint left it, and the resume recorded in cfg."""
         if not self.resume:
             return
-        cfg = self.cfg
-        st = load_checkpoint(self.ckpt, like={**flat_state(S), "wall": 0.0, "gym_id": cfg.env}, env_id=cfg.env)
-        check_counters(st, self.ckpt, cfg.n, cfg.M)
-        if "settings" in st:              # a checkpoint of an earlier version does not say
-            made, now = json.loads(str(st["settings"])), json.loads(self.settings)
-            changed = [k for k in {**made, **now} if made.get(k, "absent") != now.get(k, "absent")]
-            if changed:
-                k = changed[0]
-                raise SystemExit(f"error: {os.path.join(self.out, 'config.json')} says {k} = "
-                                 f"{json.dumps(now.get(k, 'absent'))}, but the run was made with "
-                                 f"{json.dumps(made.get(k, 'absent'))} "
-                                 "(the checkpoint records it): a resume goes on with the run's own settings, and "
-                                 "may change --total-steps only; restore config.json, or start a new run")
+        cfg, st = self.cfg, self.st                  # checked in __init__, but for the shapes of S
+        check_like(st, {**flat_state(S), "wall": 0.0, "gym_id": cfg.env}, self.ckpt)
         restore_state(S, st)
         self.wall0, self.env.steps = float(st["wall"]), S.steps
         if not self.env.saveable:
@@ -323,9 +322,8 @@ class Run:
         self.act, self.start_update, self.last_ckpt, self.last_print = act, S.update, S.steps, 0.0
         self.eval_env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env, self.go_on,
                                    evaluation=True) if cfg.eval_every else None
-        self.logf, self.write, rows = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), S.update,
-                                               {"steps": S.steps, "episodes": S.episodes,
-                                                "tv": S.tv_hist[-1] if S.tv_hist else ""}, self.dir_fd)
+        rows = self.rows if self.resume else []
+        self.logf, self.write = open_log(os.path.join(self.out, "progress.csv"), columns(cfg.M), rows, self.dir_fd)
         # the last return and evaluation logged, for the summary: kept here, as the directory may move
         self.last = {c: next(((float(r[c]), int(r["steps"])) for r in reversed(rows) if r[c] != ""), None)
                      for c in ("return_mean", "eval_return")}

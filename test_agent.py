@@ -94,5 +94,6 @@ def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env,
     shutil.copy(os.path.join(other, "checkpoint.npz"), os.path.join(out, "checkpoint.npz"))
     cfg = json.load(open(os.path.join(out, "config.json")))
     json.dump({**cfg, "env": "Pendulum-v1"}, open(os.path.join(out, "config.json"), "w"))
-    with pytest.raises(ValueError, match="was trained on .*Drift.*but config.json says Pendulum-v1"):
+    with pytest.raises(ValueError, match='checkpoint.npz is of another run: it was made with env = ".*Drift.*", where '
+                                         '.*config.json says "Pendulum-v1"'):
         agent.load_policy(out)

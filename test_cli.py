@@ -174,16 +174,14 @@ def test_video_of_an_evaluation_is_a_gif(tmp_path, count_env, capsys, monkeypatc
         assert f"rendering: {count} of at most 400 frames" in printed
     assert iio.imread(gif, index=None).shape == (8, 16, 16, 3)
     assert iio.immeta(gif)["duration"] == 40
-    cfg_path = os.path.join(out, "config.json")
-    cfg = json.load(open(cfg_path))
-    cfg["env_kwargs"]["still"] = True                       # every frame the same picture
-    json.dump(cfg, open(cfg_path, "w"))
-    cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    still = run(tmp_path, "still", "--env", count_env, "--env-kwargs", '{"length": 20, "fps": 125, "still": true}',
+                "--total-steps", "768")                     # every frame the same picture
+    cli.main(["--evaluate", still, "--episodes", "2", "--video", gif])
     held = iio.improps(gif, index=...).shape[0]
     assert held == 1 and f"wrote {gif}: {held} frames, 25 a second, 0.3 s (of the 8 rendered, 7 were identical to " \
         "the one before, which is shown for longer instead)" in capsys.readouterr().out
-    cfg["env_kwargs"]["render_error"] = "no OpenGL context"
-    json.dump(cfg, open(cfg_path, "w"))
+    out = run(tmp_path, "broken", "--env", count_env, "--env-kwargs", '{"render_error": "no OpenGL context"}',
+              "--total-steps", "768")
     cases = [(None, ["--evaluate", out, "--video", gif], "without a display set MUJOCO_GL=egl"),
              ("osmesa", ["--evaluate", out, "--video", gif], "MUJOCO_GL=osmesa does not work here, try egl"),
              (None, ["--evaluate", out, "--video", str(tmp_path / "no" / "a.gif")], f"no directory {tmp_path / 'no'}"),

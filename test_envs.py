@@ -18,7 +18,7 @@ import cli
 import envs
 import runs
 
-from conftest import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN
+from conftest import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN, files_of
 
 
 class Poisoned(gym.Wrapper):
@@ -259,14 +259,15 @@ def test_evaluate_caps_an_endless_episode_and_checks_the_checkpoint(tmp_path, co
     hopper = run(tmp_path, "hopper", "--total-steps", "768")
     cfg = json.load(open(os.path.join(hopper, "config.json")))
     json.dump({**cfg, "env": "Hopper-v5"}, open(os.path.join(hopper, "config.json"), "w"))     # the same sizes
-    with pytest.raises(SystemExit, match="was trained on Hopper-v4, but config.json says Hopper-v5; restore config.json"):
+    with pytest.raises(SystemExit, match='says env = "Hopper-v5", but the run was made with "Hopper-v4" .*restore '
+                                         'config.json'):
         cli.main(["--evaluate", hopper])
     json.dump({**cfg, "env": "Walker2d-v4"}, open(os.path.join(hopper, "config.json"), "w"))
-    older = {k: v for k, v in load(hopper).items() if k != "gym_id"}        # a checkpoint from before gym_id
+    older = {k: v for k, v in load(hopper).items() if k not in ("gym_id", "settings", "spaces")}   # an early version's
     np.savez(os.path.join(hopper, "checkpoint.npz"), **older)
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match=re.escape(f"Walker2d-v4 has the observation space Box(-inf, inf, (17,), "
+                                                   f"float64), and the run in {hopper} was made with Box((11,))")):
         cli.main(["--evaluate", hopper])
-    assert "takes observations of size 11, and Walker2d-v4 gives 17" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -508,3 +509,24 @@ def test_an_env_out_of_memory_is_named_with_the_step_and_what_a_resume_can_do(tm
     assert message.startswith("error: out of memory") and "lower --n" not in message
     assert "a resume keeps the run's --n, --B and network sizes" in message
     assert "continue with " + runs.geppo_command("--resume", out) in message
+
+
+def test_a_resume_and_an_evaluation_refuse_an_env_whose_spaces_changed(tmp_path, hostile, monkeypatch, capsys):
+    """An env that reads its action bounds from outside its kwargs (here the environment):
+    the spaces a run was made with are part of what it is, so a resume and --evaluate
+    on other bounds stop, naming both, and the checkpoint keeps the run's own."""
+    out = str(tmp_path / "w")
+    cli.main(["--env", hostile[0], "--env-kwargs", '{"width_var": "DRIFT_WIDTH"}', *HOSTILE_RUN, "--total-steps", "768",
+              "--out", out])
+    before = files_of(out)
+    monkeypatch.setenv("DRIFT_WIDTH", "4.0")                 # bounds of +-2, where the run had +-1
+    for argv in (["--resume", out, "--total-steps", "1024"], ["--evaluate", out]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        message = str(e.value.code)
+        assert f"{hostile[0]} has the action space Box(-2.0, 2.0, (2,), float32), and the run in {out} was made with " \
+               "Box(-1.0, 1.0, (2,), float32)" in message, argv
+    assert files_of(out) == before
+    monkeypatch.delenv("DRIFT_WIDTH")
+    cli.main(["--resume", out, "--total-steps", "1024"])        # the env as the run had it: it goes on
+    np.testing.assert_array_equal(load(out)["act_high"], [1.0, 1.0])

@@ -269,7 +269,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     cfg = json.loads(good_cfg)
     cfg["env"] = "Hopper-v5"                                     # the same shapes: it would silently go on
     open(cfg_path, "w").write(json.dumps(cfg))
-    with pytest.raises(SystemExit, match="was trained on Hopper-v4, but config.json says Hopper-v5"):
+    with pytest.raises(SystemExit, match='says env = "Hopper-v5", but the run was made with "Hopper-v4"'):
         cli.main(["--resume", out])
     open(cfg_path, "w").write(good_cfg)
     np.save(ckpt_path, np.zeros(3))                               # np.save adds .npy: write the bytes instead
@@ -395,3 +395,27 @@ def test_out_refuses_a_config_json_of_another_program(tmp_path, capsys, text):
     assert f"--out {out} holds another program's config.json (not a run's settings); choose another --out" in err
     assert os.listdir(out) == ["config.json"] and (out / "config.json").read_text() == text
     assert rundir.died_before_checkpoint(str(out)) is False
+
+
+def test_another_seeds_checkpoint_is_refused_by_every_consumer_and_blamed(tmp_path, capsys):
+    """checkpoint.npz of another seed copied into a run directory: --resume, --evaluate
+    and load_policy check the same identity and refuse it, blaming the checkpoint (the
+    file that disagrees with the other two), not config.json; config.json edited is
+    blamed itself, as the checkpoint and the log agree."""
+    out, other = run(tmp_path, "s3", "--total-steps", "768"), run(tmp_path, "s4", "--total-steps", "768", "--seed", "4")
+    ckpt = os.path.join(out, "checkpoint.npz")
+    shutil.copy(os.path.join(other, "checkpoint.npz"), ckpt)
+    before = files_of(out)
+    for argv in (["--resume", out, "--total-steps", "1024"], ["--evaluate", out]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        message = str(e.value.code) + capsys.readouterr().err
+        assert f"error: {ckpt} is of another run: it was made with seed = 4, where {out}/config.json says 3, and " \
+               "progress.csv disagrees with it too" in message, argv
+        assert "restore this run's checkpoint.npz from a copy" in message and "restore config.json" not in message
+    with pytest.raises(ValueError, match=re.escape(f"{ckpt} is of another run: it was made with seed = 4")):
+        geppo.load_policy(out)
+    assert files_of(out) == before
+    shutil.copy(os.path.join(other, "config.json"), os.path.join(out, "config.json"))     # now the log disagrees
+    with pytest.raises(SystemExit, match="progress.csv and the checkpoint are of different runs"):
+        cli.main(["--resume", out, "--total-steps", "1024"])

@@ -339,3 +339,47 @@ def test_every_command_a_message_prints_is_quoted(tmp_path, count_env, monkeypat
         monkeypatch.undo()
         assert str(e.value.code).endswith(f"continue with: {runs.geppo_command('--resume', out)}" if name == "abort"
                                           else f"continue with {runs.geppo_command('--resume', out)}"), name
+
+
+EVIL = '''
+import os
+open(os.environ["EVIL_MARK"], "a").write("imported\\n")
+print("the module was imported", flush=True)
+'''
+
+
+def test_a_resume_checks_the_run_before_it_imports_the_envs_module_and_names_it(tmp_path, monkeypatch, capsys):
+    """config.json's env module:EnvId imports module: a resume of someone else's run
+    directory checks all it can (here: an env that differs from the checkpoint's) before
+    any import, as --evaluate does and --report never imports; a run that passes says
+    which module it imports before importing it."""
+    from conftest import ENV_IDS, HOSTILE_RUN
+    module, mark = f"evilmod{next(ENV_IDS)}", tmp_path / "mark"
+    (tmp_path / f"{module}.py").write_text(EVIL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("EVIL_MARK", str(mark))
+    out = str(tmp_path / "p")
+    cli.main(["--env", "Pendulum-v1", *HOSTILE_RUN, "--total-steps", "768", "--out", out])
+    path = os.path.join(out, "config.json")
+    json.dump({**json.load(open(path)), "env": f"{module}:Pendulum-v1"}, open(path, "w"))
+    for argv in (["--resume", out, "--total-steps", "1024"], ["--evaluate", out]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert not mark.exists(), argv
+        assert f"{path} says env = \"{module}:Pendulum-v1\", but the run was made with \"Pendulum-v1\"" in \
+            str(e.value.code), argv
+    cli.main(["--report", out])
+    assert not mark.exists()
+    own = str(tmp_path / "own")
+    try:
+        cli.main(["--env", f"{module}:Pendulum-v1", *HOSTILE_RUN, "--total-steps", "768", "--out", own])
+        for argv in (["--resume", own, "--total-steps", "1024"], ["--evaluate", own, "--episodes", "1"]):
+            sys.modules.pop(module)                                  # as in a new process
+            capsys.readouterr()
+            cli.main(argv)
+            printed = capsys.readouterr().out
+            note = f"note: {own}/config.json names the env {module}:Pendulum-v1: making it imports the Python " \
+                   f"module {module} ({tmp_path / module}.py), which runs its code"
+            assert printed.index(note) < printed.index("the module was imported"), argv
+    finally:
+        sys.modules.pop(module, None)
