@@ -268,10 +268,11 @@ def columns(M):
     return COLUMNS + [f"tv_prior_{i}" for i in range(M)] + [f"clip_frac_{i}" for i in range(M)]
 
 
-def read_progress(path, updates=None, fields=None):
+def read_progress(path, updates=None, fields=None, n=None):
     """The rows of progress.csv, each checked to be whole and numeric; with `updates`,
     only the rows of updates 1..updates, which must all be there in order; with
-    `fields`, the header must be those columns. Errors name the line and what to do."""
+    `fields`, the header must be those columns; with n, each row's steps and episodes
+    must be ones a run of batches of n logs. Errors name the line and what to do."""
     if not os.path.exists(path):
         raise SystemExit(f"error: {path} is missing" + (f", but the checkpoint is at update {updates}: restore it "
                          "from a copy, or start a new run" if updates else "; the run has not logged an update yet"))
@@ -295,8 +296,19 @@ def read_progress(path, updates=None, fields=None):
                     [float(v) for v in row.values() if v != ""]
                 except ValueError:
                     raise ValueError(f"line {line} is not numbers") from None
-                if row["update"] != str(len(rows) + 1):           # as geppo.py writes it: an integer
-                    raise ValueError(f"line {line} logs update {row['update']} where {len(rows) + 1} belongs")
+                u = len(rows) + 1
+                if row["update"] != str(u):           # as geppo.py writes it: an integer
+                    raise ValueError(f"line {line} logs update {row['update']} where {u} belongs")
+                if n is not None:
+                    episodes = float(row["episodes"])
+                    if row["steps"] != str(n * (u + 1)):
+                        raise ValueError(f"line {line} logs update {u} at {row['steps']} steps, where it is at "
+                                         f"{n * (u + 1)} (the warm-up's {n}, then {n} an update)")
+                    if not episodes.is_integer():
+                        raise ValueError(f"line {line} logs {row['episodes']} episodes, not a whole number")
+                    if rows and episodes < float(rows[-1]["episodes"]):
+                        raise ValueError(f"line {line} logs {row['episodes']} episodes, fewer than the "
+                                         f"{rows[-1]['episodes']} of line {line - 1}")
                 rows.append(row)
             if cut and updates is not None and len(rows) < updates:
                 raise ValueError(f"line {cut} is cut short or has extra fields")     # a row the checkpoint needs
@@ -309,12 +321,12 @@ def read_progress(path, updates=None, fields=None):
     return rows
 
 
-def check_log(path, st, fields):
+def check_log(path, st, fields, n):
     """The rows of progress.csv that a resume from the checkpoint st keeps, checked: those
-    of updates 1..u (st's update), whole and in order (read_progress), the last showing
-    what st knows of it (steps, episodes, TV step)."""
+    of updates 1..u (st's update), each one geppo.py writes (read_progress), the last
+    showing what st knows of it (steps, episodes, TV step)."""
     update = int(st["update"])
-    rows = read_progress(path, update, fields) if update else []
+    rows = read_progress(path, update, fields, n) if update else []
     differ = log_differs(rows[-1], st) if rows else ""
     if differ:
         raise SystemExit(f"error: {path} and the checkpoint are of different runs: at update {update} the log has "

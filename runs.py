@@ -236,7 +236,7 @@ class Run:
             self.st = load_checkpoint(self.ckpt, like=dict.fromkeys(COUNTERS))
             check_counters(self.st, self.ckpt, cfg.n, cfg.M)
             check_identity(out, cfg, self.st)
-            self.rows = check_log(os.path.join(out, "progress.csv"), self.st, columns(cfg.M))
+            self.rows = check_log(os.path.join(out, "progress.csv"), self.st, columns(cfg.M), cfg.n)
             say_import(cfg.env, os.path.join(out, "config.json"))
         env = make_env(cfg.env, cfg.env_kwargs)
         self.env = CheckedEnv(env, cfg.env, self.go_on)

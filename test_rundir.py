@@ -119,8 +119,8 @@ def test_a_resume_says_which_rows_it_drops_and_refuses_another_runs_log(tmp_path
                                          r"has (episodes \d+ against \d+, )?tv 0.0\d+ against 0.0\d+ in the checkpoint"):
         cli.main(["--resume", out, "--total-steps", "1536"])
     shutil.copy(os.path.join(run(tmp_path, "o2", "--total-steps", "2048", "--n", "512"), "progress.csv"),
-                os.path.join(out, "progress.csv"))                           # another n: other steps at update 3
-    with pytest.raises(SystemExit, match=r"at update 3 the log has steps 2048 against 1024, "):
+                os.path.join(out, "progress.csv"))                           # another n: other steps at every update
+    with pytest.raises(SystemExit, match=r"line 2 logs update 1 at 1024 steps, where it is at 512 "):
         cli.main(["--resume", out, "--total-steps", "1536"])
 
 
@@ -419,3 +419,37 @@ def test_another_seeds_checkpoint_is_refused_by_every_consumer_and_blamed(tmp_pa
     shutil.copy(os.path.join(other, "config.json"), os.path.join(out, "config.json"))     # now the log disagrees
     with pytest.raises(SystemExit, match="progress.csv and the checkpoint are of different runs"):
         cli.main(["--resume", out, "--total-steps", "1024"])
+
+
+def test_a_resume_checks_every_row_of_the_log_it_keeps(tmp_path):
+    """Each kept row must be one geppo.py writes: update u at n (u + 1) steps (the warm-up
+    batch counted), episodes whole and never falling. A row edited otherwise (plot.py
+    would refuse the run later) stops the resume with the line, and changes nothing."""
+    import csv
+    import io
+    import tables
+    out = run(tmp_path, "e", "--total-steps", "1280")                     # updates 1..4 at 512..1280 steps
+    log = os.path.join(out, "progress.csv")
+    good = open(log).read()
+    rows = list(csv.DictReader(io.StringIO(good)))
+    last_episodes = int(rows[2]["episodes"])
+    for i, column, value, message in ((0, "steps", "900", "line 2 logs update 1 at 900 steps, where it is at 512 "
+                                                             "(the warm-up's 256, then 256 an update)"),
+                                      (1, "episodes", str(last_episodes + 3), f"line 4 logs {last_episodes} episodes, "
+                                                                              f"fewer than the {last_episodes + 3} of "
+                                                                              "line 3"),
+                                      (1, "episodes", "2.5", "line 3 logs 2.5 episodes, not a whole number")):
+        edited = [{**r, column: value} if j == i else r for j, r in enumerate(rows)]
+        text = io.StringIO(newline="")
+        w = csv.DictWriter(text, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(edited)
+        open(log, "w", newline="").write(text.getvalue())
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            cli.main(["--resume", out, "--total-steps", "1536"])
+        assert open(log, newline="").read() == text.getvalue()
+        if column == "steps":
+            with pytest.raises(SystemExit, match="steps are not increasing"):      # as plot.py would refuse it later
+                tables.load_run(out)
+    open(log, "w").write(good)
+    cli.main(["--resume", out, "--total-steps", "1536"])
