@@ -31,7 +31,7 @@ import weights
 from agent import load_policy
 from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
-from rundir import (check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, try_lock,
+from rundir import (check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config, try_lock,
                     upgrade_config)
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
@@ -389,7 +389,9 @@ def main(argv=None):
         if not run_dir:      # an unset $DIR in a script: it would otherwise start a new run
             parser.error(f"--{flag} got an empty directory name; give the directory of a run started by geppo.py")
         if not os.path.exists(os.path.join(run_dir, "config.json")):
-            parser.error(f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
+            lost = lost_config(run_dir)
+            parser.error(f"{lost}, then run the command again" if lost else
+                         f"{run_dir}: no config.json there; give the directory of a run started by geppo.py")
         ignored = [k for k, v in vars(args).items()
                    if k not in (flag, *allowed) and (k in typed or v != parser.get_default(k))]
         if ignored:

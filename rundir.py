@@ -254,6 +254,16 @@ def died_before_checkpoint(out):
         return False
 
 
+def lost_config(d):
+    """For a directory that holds a run's checkpoint or log but no config.json: what it
+    lacks and how to restore it; else None."""
+    present = [f for f in ("checkpoint.npz", "progress.csv") if os.path.exists(os.path.join(d, f))]
+    if not present or os.path.exists(os.path.join(d, "config.json")):
+        return None
+    return (f"{d} holds {' and '.join(present)} but no config.json, which holds the run's settings: restore "
+            "config.json from a copy (a resume checks it against the settings the checkpoint was made with)")
+
+
 COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "tv_target", "lr_actor",
            "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
            "t_env", "t_policy", "t_update",

@@ -15,7 +15,7 @@ import numpy as np
 from envs import CheckedEnv, dict_layout, evaluate, make_env, say_import, set_rng_state, spaces_record
 from rundir import (COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
                     check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
-                    load_checkpoint, lock_run_dir, open_log, package_versions, read_progress, run_name,
+                    load_checkpoint, lock_run_dir, lost_config, open_log, package_versions, read_progress, run_name,
                     run_settings, save_checkpoint, write_config)
 
 
@@ -436,8 +436,9 @@ def new_run_dir(parser, cfg, argv):
                 os.remove(os.path.join(out, f))
             present = []
         if "checkpoint.npz" in present:
-            parser.error(f"--out {out} holds a run already: continue it with {geppo_command('--resume', out)}, "
-                         "or choose another --out")
+            parser.error((f"--out {lost_config(out)}, then continue the run with " if "config.json" not in present
+                          else f"--out {out} holds a run already: continue it with ")
+                         + f"{geppo_command('--resume', out)}, or choose another --out")
         if "config.json" in present and not is_run_config(os.path.join(out, "config.json")):
             parser.error(f"--out {out} holds another program's config.json (not a run's settings); choose another "
                          "--out, or move it away first")

@@ -453,3 +453,19 @@ def test_a_resume_checks_every_row_of_the_log_it_keeps(tmp_path):
                 tables.load_run(out)
     open(log, "w").write(good)
     cli.main(["--resume", out, "--total-steps", "1536"])
+
+
+def test_a_deleted_config_json_is_named_with_how_to_restore_it(tmp_path, capsys):
+    """A run directory whose config.json is gone: --resume, --evaluate and --out each say
+    what is missing and how to restore it, rather than sending the user to the other."""
+    out = run(tmp_path, "c", "--total-steps", "768")
+    os.rename(os.path.join(out, "config.json"), tmp_path / "saved.json")
+    for argv in (["--resume", out], ["--evaluate", out], SMOKE + ["--out", out]):
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+        err = capsys.readouterr().err
+        assert f"{out} holds checkpoint.npz and progress.csv but no config.json, which holds the run's settings: " \
+               "restore config.json from a copy" in err, argv
+        assert "give the directory of a run" not in err and "holds a run already" not in err, argv
+    os.rename(tmp_path / "saved.json", os.path.join(out, "config.json"))
+    cli.main(["--resume", out, "--total-steps", "1024"])
