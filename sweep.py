@@ -80,8 +80,9 @@ def run_status(run_dir, total=None):
 
 
 def busy(out):
-    """True when a geppo.py holds the run directory's lock (runs.lock_run_dir): one
-    started by hand, perhaps in its warm-up, that the sweep must not start beside."""
+    """True when a geppo.py holds the run directory's lock (rundir.lock_run_dir): one
+    started or resumed by hand, perhaps in its warm-up, that the sweep must not start
+    beside, nor leave a file of its own in."""
     fd = try_lock(out)
     if fd is None:
         return True
@@ -195,6 +196,10 @@ def main(argv=None):
             out, lock = run_dir(args.root, run), None
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
                 os.makedirs(out, exist_ok=True)
+                if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
+                    print(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
+                    results[i] = "busy"
+                    continue
                 lock = open(os.path.join(out, "sweep.lock"), "w")
                 try:
                     fcntl and fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -216,11 +221,6 @@ def main(argv=None):
                       f"[{i}] {status}: {geppo_command(*cmd[2:])}", flush=True)
                 results[i] = "skipped" if status == "done" or args.dry_run else "left"
                 lock and lock.close()
-                continue
-            if status == "new" and busy(out):    # geppo.py replaces what a dead run left itself
-                print(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
-                results[i] = "busy"
-                lock.close()
                 continue
             log = open(os.path.join(out, "stdout.txt"), "a")
             print(f"\n$ {geppo_command(*cmd[2:])}", file=log, flush=True)

@@ -289,3 +289,24 @@ def test_a_sweep_leaves_a_config_json_of_another_program_alone(tmp_path, capsys,
                      "directory that died before its first checkpoint (written by hand, or for another directory, "
                      "or resumed); move the directory away to run it again"]
     assert sweep.run_status(str(d)) == ("foreign", 0)
+
+
+@pytest.mark.skipif(sweep.fcntl is None, reason="run directory locks need fcntl (POSIX)")
+def test_a_run_another_process_holds_is_busy_whether_new_or_resumed(tmp_path, capsys):
+    """A run of the sweep's root stopped and resumed by hand: while that geppo.py holds
+    its directory, the sweep calls it busy, starts nothing there and leaves no file in it."""
+    root = tmp_path / "root"
+    d = str(root / "Pendulum-v1__ppo__0")
+    flags = ["--n", "256", "--minibatches", "4", "--epochs", "1"]
+    cli.main(["--env", "Pendulum-v1", "--algo", "ppo", "--seed", "0", *flags, "--total-steps", "512", "--out", d])
+    before = sorted(os.listdir(d))
+    fd = rundir.try_lock(d)                                  # as the resume started by hand holds it
+    try:
+        code = sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "--root", str(root), "--",
+                           *flags, "--total-steps", "1024"])
+    finally:
+        os.close(fd)
+    out = capsys.readouterr().out
+    assert code == 0 and f"[0] skip {d}: a geppo.py process is writing to it" in out, out
+    assert "1 busy in another process" in out and "0 failed" in out
+    assert sorted(os.listdir(d)) == before
