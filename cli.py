@@ -268,14 +268,21 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     unknown = sorted(set(given) - set(names))
     if unknown:
         raise TypeError(f"train() has no setting {unknown[0]!r}; the settings are {', '.join(names)}")
-    argv = [GEPPO]
-    for k, v in given.items():
-        if v is not None:
-            argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
-                                                   [json.dumps(v) if isinstance(v, dict) else str(v)])]
-
     def error(message):
         raise ValueError(message)
+
+    def number(x):                   # a numpy scalar as the Python number it is
+        if isinstance(x, np.generic):
+            return x.item()
+        raise TypeError(f"{x!r} is not JSON")
+    argv = [GEPPO]
+    try:
+        for k, v in given.items():
+            if v is not None:
+                argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
+                                                       [json.dumps(v, default=number) if isinstance(v, dict) else str(v)])]
+    except TypeError as e:
+        error(f"--{k.replace('_', '-')}: {e}: give JSON's numbers, strings, lists and objects")
     try:
         parser, args = parse_args(argv[1:], error)
         cfg = configure(parser, args)

@@ -315,3 +315,18 @@ def test_the_flags_are_geppo_settings_with_their_defaults_and_meanings():
     for f in dataclasses.fields(geppo.Settings):
         if f.name not in cli.DERIVED and f.default is not None:     # eps: Lemma 4's unless given
             assert cfg[f.name] == (list(f.default) if isinstance(f.default, tuple) else f.default), f.name
+
+
+def test_train_takes_numpy_numbers_as_the_python_numbers_they_are(tmp_path, hostile):
+    """numpy scalars in env_kwargs, as in seed or lr_actor: the numbers they are, in
+    config.json and the command that makes the run again; a value JSON has no form for
+    is refused with the command line's message."""
+    out = cli.train(env=hostile[0], env_kwargs={"width": np.float32(3.0), "actions": np.int64(2)}, seed=np.int64(1),
+                    lr_actor=np.float32(1e-3), total_steps=np.int64(512), n=256, minibatches=8, epochs=1,
+                    out=str(tmp_path / "np"))
+    cfg = json.load(open(os.path.join(out, "config.json")))
+    assert cfg["env_kwargs"] == {"width": 3.0, "actions": 2} and isinstance(cfg["env_kwargs"]["actions"], int)
+    assert load(out)["act_high"].tolist() == [1.5, 1.5]
+    with pytest.raises(ValueError, match="--env-kwargs: .*not JSON"):
+        cli.train(env=hostile[0], env_kwargs={"width": {1, 2}}, out=str(tmp_path / "bad"))
+    assert not os.path.exists(tmp_path / "bad")
