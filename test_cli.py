@@ -330,3 +330,29 @@ def test_train_takes_numpy_numbers_as_the_python_numbers_they_are(tmp_path, host
     with pytest.raises(ValueError, match="--env-kwargs: .*not JSON"):
         cli.train(env=hostile[0], env_kwargs={"width": {1, 2}}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
+
+
+# Table 2 (Appendix D) of the paper, and the sizes of Appendix D's networks: every default of a run
+TABLE2 = {"gamma": 0.995, "lam": 0.97, "c_bar": 1.0, "epochs": 10, "minibatches": 32, "lr_actor": 3e-4,
+          "lr_critic": 3e-4, "eps_ppo": 0.2, "n": 1024, "B": 2, "M_max": 10, "prune": 0.01, "alpha": 0.03, "beta": 0.5,
+          "std_mult": 1.0, "max_grad_norm": 0.5, "nu": [0.4, 0.3, 0.2, 0.1], "M": 4, "eps": 0.1,
+          "hidden_pi": [64, 64], "hidden_v": [64, 64]}
+
+
+def test_every_table2_default_is_the_runs_setting_and_config_json_says_so(tmp_path):
+    """Every default of Table 2 as the settings of a run given no flag, and as its
+    config.json records them (eps: Lemma 4's 0.2 / E_nu[i + 1] = 0.1; PPO: N = 2048)."""
+    import runs
+    out = str(tmp_path / "defaults")
+    parser, args = cli.parse_args(["--out", out])
+    cfg = cli.configure(parser, args)
+    d, lock = runs.new_run_dir(parser, cfg, [cli.GEPPO, "--out", out])
+    os.close(lock)
+    written = json.load(open(os.path.join(d, "config.json")))
+    for settings in (vars(cfg), written):
+        for k, v in TABLE2.items():
+            assert settings[k] == pytest.approx(v, rel=1e-12), k
+        assert (settings["weights"], settings["algo"], settings["adaptive_lr"]) == ("optimal-ess", "geppo", True)
+    parser, args = cli.parse_args(["--algo", "ppo"])
+    ppo = cli.configure(parser, args)
+    assert (ppo.n, ppo.M, ppo.eps, ppo.nu) == (2048, 1, 0.2, [1.0])

@@ -469,3 +469,19 @@ def test_a_deleted_config_json_is_named_with_how_to_restore_it(tmp_path, capsys)
         assert "give the directory of a run" not in err and "holds a run already" not in err, argv
     os.rename(tmp_path / "saved.json", os.path.join(out, "config.json"))
     cli.main(["--resume", out, "--total-steps", "1024"])
+
+
+def test_a_log_of_one_update_is_a_run_and_not_one_that_died(tmp_path, capsys):
+    """A run directory without its checkpoint whose log holds one update is a run's logs
+    (never replaced); only a log of its header alone is what a run that died before its
+    first checkpoint leaves."""
+    out = run(tmp_path, "one", "--total-steps", "512")                   # the warm-up, then one update
+    os.remove(os.path.join(out, "checkpoint.npz"))
+    assert len(read_log(out)) == 1 and rundir.died_before_checkpoint(out) is False
+    before = files_of(out)
+    with pytest.raises(SystemExit):
+        cli.main(SMOKE + ["--out", out])
+    assert "holds config.json and progress.csv of another run" in capsys.readouterr().err and files_of(out) == before
+    log = os.path.join(out, "progress.csv")
+    open(log, "w").write(open(log).readline())                           # its header alone
+    assert rundir.died_before_checkpoint(out) is True

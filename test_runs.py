@@ -321,6 +321,17 @@ def test_ppo_resumes_an_env_whose_position_cannot_be_saved(tmp_path, count_env):
     assert int(load(out)["steps"]) == 768 and json.load(open(os.path.join(out, "config.json")))["inexact_resumes"]
 
 
+def test_a_resumed_log_goes_on_with_the_runs_wall_time(tmp_path):
+    """progress.csv's time is seconds of training so far, the run's and not the session's:
+    a resume starts from the checkpoint's wall time (here set to 5,000 s)."""
+    out = run(tmp_path, "t", "--total-steps", "768")
+    path = os.path.join(out, "checkpoint.npz")
+    np.savez(path[:-4], **{**dict(np.load(path)), "wall": np.float64(5000.0)})
+    cli.main(["--resume", out, "--total-steps", "1024"])
+    times = [float(r["time"]) for r in read_log(out, drop_time=False)]
+    assert times[1] < 5000 <= times[2] < 5600                 # the row logged after the resume
+
+
 def test_every_command_a_message_prints_is_quoted(tmp_path, count_env, monkeypatch):
     """The 'continue with' of an env failure, of a second Ctrl-C and of a full disk is
     geppo_command's, as the summary's is: quoted (a run directory with a space), naming

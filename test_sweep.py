@@ -291,6 +291,18 @@ def test_a_sweep_leaves_a_config_json_of_another_program_alone(tmp_path, capsys,
     assert sweep.run_status(str(d)) == ("foreign", 0)
 
 
+def test_a_run_is_done_when_less_than_a_batch_of_steps_is_left(tmp_path):
+    """A run of n = 512 and total_steps 4000 at 3,584 steps has no room for a batch: done,
+    not resumed; at 3,072 one batch fits."""
+    d = tmp_path / "r"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"n": 512, "total_steps": 4000}))
+    for steps, status in ((3584, "done"), (3072, "resume")):
+        np.savez(d / "checkpoint.npz", steps=steps)
+        assert sweep.run_status(str(d)) == (status, steps)
+    assert sweep.run_status(str(d), total=4096) == ("resume", 3072)
+
+
 @pytest.mark.skipif(sweep.fcntl is None, reason="run directory locks need fcntl (POSIX)")
 def test_a_run_another_process_holds_is_busy_whether_new_or_resumed(tmp_path, capsys):
     """A run of the sweep's root stopped and resumed by hand: while that geppo.py holds
