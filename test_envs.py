@@ -16,6 +16,7 @@ import pytest
 import agent
 import cli
 import envs
+import geppo
 import runs
 
 from conftest import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN, files_of

@@ -414,7 +414,7 @@ def test_another_seeds_checkpoint_is_refused_by_every_consumer_and_blamed(tmp_pa
                "progress.csv disagrees with it too" in message, argv
         assert "restore this run's checkpoint.npz from a copy" in message and "restore config.json" not in message
     with pytest.raises(ValueError, match=re.escape(f"{ckpt} is of another run: it was made with seed = 4")):
-        geppo.load_policy(out)
+        agent.load_policy(out)
     assert files_of(out) == before
     shutil.copy(os.path.join(other, "config.json"), os.path.join(out, "config.json"))     # now the log disagrees
     with pytest.raises(SystemExit, match="progress.csv and the checkpoint are of different runs"):
