@@ -12,9 +12,10 @@ numbers are the appendix's; where the authors' code, the paper and common practi
 differ, the comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
 (PPO's r_t(theta)) and r_k the same at pi_k, the policy before the update; rew is the
 appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
-G_stats are the running statistics of the observations and of the discounted return
-G. This file imports only nets.py and vtrace.py; cli.py, the program, imports it, and
-`python geppo.py` hands over to cli.py.
+G_stats are the running statistics of the observations and of G, the running discounted
+sum of the episode's rewards, G_t = gamma G_{t-1} + rew_t (the reward scale's; not the
+paper's return, which discounts forward from t). This file imports only nets.py and
+vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands over to cli.py.
 """
 import math
 import os
@@ -157,7 +158,8 @@ def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
       surrogate_before/after  eq. (23)'s first term E_{i~nu} E[(pi / pi_{k-i}) A] at pi = pi_k and after,
                   without its factor 1/(1 - gamma) (a constant that only scales it: 200 at gamma 0.995)
       ess         eq. (36), in samples: (sum M_nu)^2 / sum M_nu^2 = n / sum nu_i^2 on a full buffer
-      clip_frac_i the fraction of age-i samples at or beyond the clip, |r - r_k| >= eps (the authors count > eps)
+      clip_frac, clip_frac_i  the fraction of all samples / of the age-i samples at or beyond the
+                  clip, |r - r_k| >= eps (the authors' outside_clip is the first, counted with > eps)
       approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted on the
                   buffer (the authors log the exact Gaussian KL on the buffer's states, unweighted)
     """
@@ -191,7 +193,8 @@ def buffer(M, n, obs_dim, act_dim):
                   final one, not the reset's)
       logp        log pi_{k-i}(a|s), the behaviour probability, recorded when a was sampled
       rew         the reward, the appendix's r(s, a)
-      G           the episode's discounted return so far, which the reward scale's statistics take
+      G           G_t = gamma G_{t-1} + rew_t over the episode so far (the newest reward weighs
+                  most), which the reward scale's statistics take
       term, done  the episode truly ended (no V(s2)) / it ended or a time limit cut it
     While fewer than M batches exist (the first M - 1 updates), an update uses only the last
     S.batches of them; the rows above may still hold the warm-up batch, never used. Each

@@ -42,9 +42,10 @@ def _scan(x, g):
     g_t <- g_t g_{t+k} doubles k, so after ceil(log2 T) passes x holds the same
     sum as the loop, in tree order: exact up to rounding. Once g[:T-k] is all
     0, every later pass adds exact zeros, so stopping then is exact. Safe: with
-    gamma lam c_bar <= 1 each product lies in [0, 1] and can only underflow to
-    0, dropping terms below the dtype's smallest normal times |delta| (1e-38 in float32,
-    1e-308 in float64); nothing is divided. Two g buffers
+    gamma lam c_bar <= 1 each product lies in [0, 1]: below the dtype's smallest normal
+    (1e-38 in float32, 2e-308 in float64) it keeps fewer digits, and it becomes an exact
+    0, dropping its term, only below the smallest subnormal (1e-45, 5e-324), far below
+    anything that counts beside |delta|; nothing is divided. Two g buffers
     and one scratch array avoid temporaries and overlapping writes.
     """
     T = x.shape[0]

@@ -36,7 +36,7 @@ def _check_nu(nu):
     return nu
 
 
-def _mean_age(nu):
+def _E_i_plus_1(nu):
     return float(nu @ np.arange(1, nu.size + 1))  # E_{i~nu}[i+1]
 
 
@@ -57,10 +57,11 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     authors do, weights below `prune` are set to 0 and the rest renormalised
     (a weight at `prune`, to the solver's tolerance TOL, is kept; the authors'
     `weights > 0.01` drops it, a case no default meets),
-    so a pruned nu may miss its program's constraint by about the pruned mass times how
-    far the pruned ages lie from E[i+1]:
-    eq. (39) for "tv", and for "ess" eq. (40)'s sum nu_i (i+1) = B and with it
-    eq. (37)'s TV target (B = 6, M_max = 20: E[i+1] = 5.93; none at B = 2). Index i
+    so a pruned nu may miss its program's constraint: for "ess", eq. (40)'s sum nu_i (i+1)
+    = B, and with it eq. (37)'s TV target, by about the pruned mass times how far the
+    pruned ages lie from E[i+1] (B = 6, M_max = 20: E[i+1] = 5.93); for "tv", eq. (39)'s
+    sum nu_i^2 <= 1/B by about twice the pruned mass over B (B = 5, M_max = 20: 0.2029
+    against 0.2, an ESS of 4.93 n for 5 n); neither misses at B = 2. Index i
     is the age of a batch, so the array is cut after its last kept weight and
     any zero inside it would stay a zero; the optimum is nu_i = max(0, a - b i),
     decreasing in i, so in practice only the tail is pruned. M = len(nu).
@@ -114,7 +115,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         raise ValueError(f"prune={prune} removes every weight (largest is {res.x.max():.4f}); lower prune")
     nu = nu[: np.flatnonzero(nu)[-1] + 1]
     # a weight within 1e-13 of a 12-decimal number is that number: the solver's round-off
-    # goes, and nu reads as Table 2 prints it ([0.4, 0.3, 0.2, 0.1], not 0.3999999999999996)
+    # goes, and nu reads as Figure 3's weights are written ([0.4, 0.3, 0.2, 0.1], not 0.3999999999999996)
     nu = nu / nu.sum()
     short = np.round(nu, 12)
     return np.where(np.abs(short - nu) < 1e-13, short, nu)
@@ -142,7 +143,7 @@ def clip_epsilon(eps_ppo, nu):
     eps_PPO / 2 (eqs. (28) and (30))."""
     if not 0 < eps_ppo < math.inf:
         raise ValueError(f"eps_ppo must be positive and finite (PPO's clip, paper: 0.2), got {eps_ppo!r}")
-    return eps_ppo / _mean_age(_check_nu(nu))
+    return eps_ppo / _E_i_plus_1(_check_nu(nu))
 
 
 def effective_sample_size(nu):
@@ -154,7 +155,7 @@ def effective_sample_size(nu):
 def tv_change_factor(nu, B):
     """Eq. (37) relative to PPO: total-variation change per N = B n samples is
     B / E_{i~nu}[i+1] times PPO's eps_PPO / 2 (for a nu whose ESS is at least N)."""
-    return _check_B(B) / _mean_age(_check_nu(nu))
+    return _check_B(B) / _E_i_plus_1(_check_nu(nu))
 
 
 def main(argv=None):
