@@ -24,9 +24,9 @@ import re
 import sys
 import time
 
+import geppo            # first: it keeps BLAS to one thread, which numpy reads as it loads
 import numpy as np
 
-import geppo
 import weights
 from agent import load_policy
 from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit

@@ -12,9 +12,9 @@ numbers are the appendix's; where the authors' code, the paper and common practi
 differ, the comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
 (PPO's r_t(theta)) and r_k the same at pi_k, the policy before the update; rew is the
 appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
-G_stats are the running statistics of the observations and of G, the running discounted
-sum of the episode's rewards, G_t = gamma G_{t-1} + rew_t (the reward scale's; not the
-paper's return, which discounts forward from t). This file imports only nets.py and
+G_stats are the running statistics of the observations and of G, the episode's running
+discounted sum of rewards G_t = gamma G_{t-1} + rew_t (the reward scale's: the newest
+reward weighs most; the paper's return sums the rewards after t). This file imports only nets.py and
 vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands over to cli.py.
 """
 import math
@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 
 # 64-wide layers gain nothing from BLAS threads and lose a lot when the cores are
-# busy (measured: 10x slower beside two other runs); set before numpy loads BLAS.
+# busy (measured: 10x slower beside two other runs). Set before numpy loads BLAS, so
+# cli.py, the program, imports this file before numpy.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
@@ -244,7 +245,7 @@ def rollout(env, S, buf, n, net, gamma):
         a = nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o).astype(net.params.dtype)) + noise[t - start]
         o2, rew, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))   # the env sees a clipped copy
         ep["ret"] += rew
-        ep["G"] = gamma * ep["G"] + rew            # forward discounted return, for the reward scale
+        ep["G"] = gamma * ep["G"] + rew            # the running discounted sum, for the reward scale
         buf["s"][t], buf["a"][t], buf["rew"][t], buf["s2"][t] = o, a, rew, o2
         buf["G"][t], buf["term"][t], buf["done"][t] = ep["G"], term, term or trunc
         if term or trunc:
@@ -337,7 +338,7 @@ def learn(cfg, run):
     S = SimpleNamespace(theta=net.theta, phi=net.phi, adam=net.opt, lr=cfg.lr_actor,
                         batches=0,              # batches in the buffer: fewer than M in the first updates
                         steps=0, update=0, tv_hist=[], episodes=0, o=None,
-                        ep={"ret": 0.0, "G": 0.0},      # the running episode's return and discounted return
+                        ep={"ret": 0.0, "G": 0.0},      # the running episode's return and its G
                         rng=rng, obs_stats=nets.stats_init(obs_dim), G_stats=nets.stats_init(),
                         buf={x: v[n:] for x, v in buf.items()},     # the M - 1 batches the next update keeps
                         env=env)

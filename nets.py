@@ -304,13 +304,15 @@ def normalize(st, x, clip=10.0):
     Appendix D: a running mean and std; the clip at 10 is the authors' code's, not in
     the paper). The authors divide by max(std, 1e-8) of the unbiased (t - 1) variance, in
     float32: close to this (the variances differ by t/(t - 1), under 0.1 % after the
-    first batch), far apart only for a dimension that is constant or barely seen."""
+    first batch), far apart only for a dimension whose std is below about 1e-3 (a constant
+    one), where the 1e-8 under the root counts (ours divides by 1.41 times theirs at 1e-4)."""
     return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
 
 
 def scale(st, rew, clip=10.0):
     """rew / sqrt(var + 1e-8), clipped to +-clip: the reward scale divides by the running
-    std of the forward discounted return G_t = gamma G_{t-1} + rew_t of every step, and
-    does not centre (the authors' code scales so, with the backward reward-to-go of
-    complete episodes: docs/departures.md; Appendix D standardises only observations)."""
+    std of the running discounted sum G_t = gamma G_{t-1} + rew_t (the rewards up to t)
+    at every step, and does not centre (the authors' code scales so, with the discounted
+    reward-to-go of complete episodes, the rewards from t on: docs/departures.md;
+    Appendix D standardises only observations)."""
     return np.clip(rew / np.sqrt(st["var"] + 1e-8), -clip, clip)

@@ -292,7 +292,7 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
     returned, on truncation the final one and not the reset one, and s[t+1] = s2[t]
     inside an episode; done is set on truncation and termination, term on termination
     only (eq. (41)'s delta bootstraps a truncation). ret, the reward scale's statistic,
-    is the forward discounted return G_t = r_t + gamma G_{t-1}, from 0 at each episode start."""
+    is the running discounted sum G_t = r_t + gamma G_{t-1}, from 0 at each episode start."""
     envs = []
 
     def make_env(env_id, *args, **kwargs):

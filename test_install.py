@@ -228,3 +228,16 @@ def test_the_installed_geppo_command_trains_and_names_itself_in_what_it_prints(t
     assert json.load(open(tmp_path / "run" / "config.json"))["command"].startswith("python ")
     assert json.load(open(tmp_path / "run" / "config.json"))["command"].endswith(
         "geppo.py --env Pendulum-v1 --n 256 --minibatches 4 --epochs 1 --total-steps 512 --out run")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="counts threads in /proc")
+def test_the_program_keeps_blas_to_one_thread_however_it_is_started():
+    """geppo.py sets BLAS to one thread before numpy loads it; cli.py (the `geppo` command,
+    cli.train) must import it first, or numpy starts one BLAS thread per core. The
+    threads of the process after `import cli` with the variables unset, against set."""
+    code = "import cli; print([x for x in open('/proc/self/status') if x.startswith('Threads')][0].split()[1])"
+    unset = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                              "MKL_NUM_THREADS")}
+    threads = [subprocess.run([sys.executable, "-c", code], cwd=HERE, env=env, capture_output=True, text=True,
+                              check=True).stdout.strip() for env in (unset, {**unset, "OPENBLAS_NUM_THREADS": "1"})]
+    assert threads[0] == threads[1]

@@ -59,7 +59,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     `weights > 0.01` drops it, a case no default meets),
     so a pruned nu may miss its program's constraint: for "ess", eq. (40)'s sum nu_i (i+1)
     = B, and with it eq. (37)'s TV target, by about the pruned mass times how far the
-    pruned ages lie from E[i+1] (B = 6, M_max = 20: E[i+1] = 5.93); for "tv", eq. (39)'s
+    pruned ages' i + 1 lie from E[i+1] (B = 6, M_max = 20: E[i+1] = 5.93); for "tv", eq. (39)'s
     sum nu_i^2 <= 1/B by about twice the pruned mass over B (B = 5, M_max = 20: 0.2029
     against 0.2, an ESS of 4.93 n for 5 n); neither misses at B = 2. Index i
     is the age of a batch, so the array is cut after its last kept weight and
