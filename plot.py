@@ -54,12 +54,10 @@ def steps_label(x, pos=None):
 
 
 def plot(s, out, window=None):
-    """One PNG per env of the training return and one of the TV step per update, each smoothed
-    by a trailing mean over `window` steps (group_curve); by default the authors' WINDOW, cut
-    to a quarter of the env's shortest run (run_window), as the tables cut theirs. The title
-    says the window used; the x axis counts steps in k and M. A grey band covers the first
-    window, where the trailing mean is over all the steps so far: a curve's slope changes where
-    the band ends, the window then full and moving on, which is the smoothing, not learning."""
+    """One PNG per env of the training return and one of the TV step per update, smoothed as the
+    module's docstring says (group_curve; window None: WINDOW cut by run_window to the env's shortest
+    run), the window in the title, steps in k and M. The grey band's end, where the window is full,
+    bends a curve's slope: that is the smoothing, not learning."""
     try:
         import matplotlib
         matplotlib.use("Agg")

@@ -134,15 +134,10 @@ _BOOTSTRAP_KEYWORDS = set(inspect.signature(scipy.stats.bootstrap).parameters)
 
 
 def bootstrap_improvement(g, b, resamples=RESAMPLES, level=LEVEL, seed=0):
-    """The percentile bootstrap interval (lo, hi), in %, of improvement(g, b) over seeds.
-    Each of `resamples` resamples draws len(g) of GePPO's per-seed values and len(b) of the
-    baseline's, with replacement, the two independently (they are different runs; their
-    seed numbers are not paired), and computes the improvement of the resampled means; the
-    interval is the (1 - level)/2 and (1 + level)/2 percentiles of those (np.percentile,
-    linear). The Generator is seeded afresh with `seed` in every call (GePPO's draws first,
-    a (resamples, len(g)) array, then the baseline's), so an env's interval is reproducible
-    and does not depend on which other envs are tabled. None if either side has fewer than
-    2 seeds: one seed resamples to itself and says nothing of the spread."""
+    """The percentile bootstrap interval (lo, hi), in %, of improvement(g, b) over seeds (bootstrap():
+    GePPO's seeds and the baseline's resampled independently, as different runs whose seed numbers
+    are not paired, GePPO's drawn first), so an env's interval does not depend on which other envs
+    are tabled. None if either side has fewer than 2 seeds: one seed resamples to itself."""
     return bootstrap_mean_improvement([(g, b)], resamples, level, seed)
 
 

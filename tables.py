@@ -243,12 +243,13 @@ def section(s, kind):
                     line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
                 out.append(line)
         return "## Average return throughout training", out
-    if kind == "final":
+    if kind in ("final", "trend"):       # one cell per env and algorithm: its final return, or its peak and end
+        cell = (lambda g: fmt(g["final"])) if kind == "final" else (lambda g: peak_end(g["runs"], w["trend"]))
         out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
-        for env in names:
-            out.append(f"| {env} | " + " | ".join(fmt(groups[env, a]["final"]) if (env, a) in groups else ""
-                                                for a in algos) + " |")
-        return f"## Final return (last {w['final']:,} steps)", out
+        out += [f"| {env} | " + " | ".join(cell(groups[env, a]) if (env, a) in groups else "" for a in algos) + " |"
+                for env in names]
+        return (f"## Final return (last {w['final']:,} steps)" if kind == "final"
+                else "## Peak and end of the smoothed return"), out
     if kind == "tv":
         out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " |",
                 "|---" * (3 + len(algos)) + "|"]
@@ -259,20 +260,12 @@ def section(s, kind):
                        + " | ".join(tv_edges(groups[env, a]["runs"], w["edge"]) if (env, a) in groups else ""
                                     for a in algos) + " |")
         return f"## TV step per update (first and last {w['edge']:,} steps)", out
-    if kind == "trend":
-        out += ["| env | " + " | ".join(label(a) for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
-        for env in names:
-            out.append(f"| {env} | " + " | ".join(peak_end(groups[env, a]["runs"], w["trend"]) if (env, a) in groups
-                                                else "" for a in algos) + " |")
-        return "## Peak and end of the smoothed return", out
-    if kind == "headline":
-        return f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline(s)
-    if kind == "draws":
-        return f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws(s)
-    if kind == "reach":
-        return f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach(s)
-    if kind == "robust":
-        return "## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust(s)
+    extra = {"headline": (f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline),
+             "draws": (f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws),
+             "reach": (f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach),
+             "robust": ("## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust)}
+    if kind in extra:
+        return extra[kind][0], extra[kind][1](s)
     raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
 
 
@@ -449,15 +442,10 @@ def markdown(lines):
 
 
 def table(s, title=None, extra=False):
-    """The Markdown results of a summarise() result: the main table (average return throughout
-    training per env and algorithm, GePPO's improvement with its bootstrap interval, the mean
-    improvement over envs with and without Ant), the final-return table, the TV step at the
-    start and end of training (tv_edges), the smoothed return's peak and end (peak_end), and
-    per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
-    s["windows"] (run_windows): the defaults, or a quarter of a shorter run. extra: also the
-    sections of EXTRA (the headline with its interval, five-seed draws, samples to reach PPO's
-    final return, robust statistics), which are left out by default so that the tables made
-    before them (results/*.md) stay as they were."""
+    """The Markdown results of a summarise() result: the sections of KINDS (section), with extra those
+    of EXTRA too (left out by default so that the tables made before them, results/*.md, stay as they
+    were), then per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
+    s["windows"] (run_windows): the defaults, or a quarter of a shorter run."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     k = window_bins(w["final"])
     cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
