@@ -31,7 +31,7 @@ import weights
 from agent import load_policy
 from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
-from rundir import (check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config, try_lock,
+from rundir import (busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
                     upgrade_config)
 from runs import Interrupt, Run, new_run_dir, report, geppo_command
 
@@ -52,8 +52,7 @@ def read_config(parser, run_dir):
     except (OSError, ValueError) as e:
         parser.error(f"{path} is unreadable ({e}); give the directory of a run started by geppo.py")
     upgrade_config(c)
-    needed = [k for k in vars(parser.parse_args([])) if k not in CLI_ONLY]
-    missing = [k for k in needed + ["nu", "M", "adaptive_lr"] if k not in c]
+    missing = [k for k in [*vars(parser.parse_args([])), *DERIVED] if k not in CLI_ONLY and k not in c]
     problem = f"it has no '{missing[0]}'" if missing else check_settings(c)
     if not problem:
         kinds = {"env": str, "env_kwargs": dict, "algo": str, "weights": str, "dtype": str, "adaptive_lr": bool,
@@ -141,15 +140,20 @@ def parse_args(argv=None, error=None):
     a("--video", metavar="FILE.gif", help="with --evaluate: render its episodes (mean action) into this GIF; needs "
       "imageio, and without a display MUJOCO_GL=egl (or osmesa); --episodes 1 keeps it short")
     a("--report", metavar="RUN_DIR", help="summarise the run in RUN_DIR (weights, TV against target, ESS, lr) and exit")
-    args = parser.parse_args(argv)
-    return parser, args
+    return parser, parser.parse_args(argv)
 
 
 # Every number a run reads, what it must be (NaN fails every comparison, so it is refused too)
 INTEGERS = {"n": 1, "epochs": 1, "minibatches": 1, "total_steps": 1, "checkpoint_every": 1, "episodes": 1, "B": 1,
             "M_max": 1, "seed": 0, "eval_every": 0}                        # the smallest value allowed
-RANGES = {"eps_ppo": (0, math.inf), "eps": (0, math.inf), "lr_actor": (0, math.inf), "lr_critic": (0, math.inf),
-          "c_bar": (0, math.inf), "std_mult": (0, math.inf), "gamma": (0, 1), "lam": (0, 1)}   # (low, high]
+# each number that is no count, with what it must be: 'NAME must ..., got x'
+NUMBERS = ([(name, lambda x: 0 < x < math.inf, "be positive and finite")
+            for name in ("eps_ppo", "eps", "lr_actor", "lr_critic", "c_bar", "std_mult")]
+           + [(name, lambda x: 0 < x <= 1, "lie in (0, 1]") for name in ("gamma", "lam")]
+           + [("alpha", lambda x: 0 <= x <= 1, "be in [0, 1] (lr changes by the factor 1 + alpha an update; "
+               "Table 2: 0.03)"), ("beta", lambda x: 0 <= x <= 1, "be in [0, 1]"),
+              ("max_grad_norm", lambda x: x > 0, "be positive (inf: no clip)"),
+              ("prune", lambda x: 0 <= x < 1, "be in [0, 1)")])
 M_MAX_LIMIT = 100      # the weight programs take about a second at 100 and minutes at 400
 
 
@@ -159,20 +163,12 @@ def check_settings(c):
         x = c[name]
         if not (isinstance(x, int) and not isinstance(x, bool) and x >= low):
             return f"{name} must be {'positive' if low else 'an integer >= 0'}, got {x!r}"
-    for name, (low, high) in RANGES.items():
+    for name, ok, what in NUMBERS:
         x = c[name]
         if x is None and name == "eps":             # not given: Lemma 4 sets it
             continue
-        if not (isinstance(x, (int, float)) and not isinstance(x, bool) and low < x <= high and math.isfinite(x)):
-            return (f"{name} must lie in (0, 1], got {x!r}" if high == 1 else
-                    f"{name} must be positive and finite, got {x!r}")
-    checks = [("alpha", lambda x: 0 <= x <= 1, "in [0, 1] (lr changes by the factor 1 + alpha an update; Table 2: 0.03)"),
-              ("beta", lambda x: 0 <= x <= 1, "in [0, 1]"),
-              ("max_grad_norm", lambda x: x > 0, "positive (inf: no clip)"), ("prune", lambda x: 0 <= x < 1, "in [0, 1)")]
-    for name, ok, what in checks:
-        x = c[name]
         if not (isinstance(x, (int, float)) and not isinstance(x, bool) and ok(x)):
-            return f"{name} must be {what}, got {x!r}"
+            return f"{name} must {what}, got {x!r}"
     for name in ("hidden_pi", "hidden_v"):
         x = c[name]
         if not (isinstance(x, list) and x and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in x)):
@@ -223,8 +219,7 @@ def configure(parser, args):
     settings with an argparse error that names the flag."""
     ppo, default = args.algo != "geppo", geppo.Settings
     env_name = args.env.split("-")[0]
-    unused = not_applying(parser, args)
-    if unused:
+    if unused := not_applying(parser, args):
         parser.error(unused)
     if args.total_steps is None:
         args.total_steps = 1_000_000
@@ -239,8 +234,7 @@ def configure(parser, args):
     args.hidden_pi = args.hidden_pi or args.hidden or list(default.hidden_pi)
     args.hidden_v = args.hidden_v or args.hidden or list(default.hidden_v)
     del args.hidden
-    problem = check_settings(vars(args))
-    if problem:
+    if problem := check_settings(vars(args)):
         parser.error(as_flag(problem))
     try:
         nu = np.array([1.0]) if ppo else weights.policy_weights(args.weights, args.B, args.M_max, args.prune)
@@ -322,12 +316,9 @@ def evaluate_run(parser, args):
         except ImportError:
             parser.error("--video needs imageio: pip install imageio")
     ckpt_path = os.path.join(args.evaluate, "checkpoint.npz")
-    if not os.path.exists(ckpt_path):       # a live run in its warm-up holds the lock: it is no dead run
-        fd = try_lock(args.evaluate)
-        if fd is None:
-            parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its "
-                         "warm-up batch, and its first checkpoint comes at the end of it: wait, then try again")
-        os.close(fd)
+    if not os.path.exists(ckpt_path) and busy(args.evaluate):    # a live run in its warm-up: no dead run
+        parser.error(f"{args.evaluate} has no checkpoint yet: a geppo.py process is running that run, in its "
+                     "warm-up batch, and its first checkpoint comes at the end of it: wait, then try again")
     ckpt = load_checkpoint(ckpt_path, like={"steps": 0})
     check_identity(args.evaluate, cfg, ckpt)
     try:
@@ -424,8 +415,7 @@ def main(argv=None):
                 if args.total_steps < done + cfg.n:
                     parser.error(f"--total-steps {args.total_steps} leaves no room for another batch of n = {cfg.n} "
                                  f"after the {done:,} steps this run has taken; give at least {done + cfg.n:,}")
-                problem = check_settings({**vars(cfg), "total_steps": args.total_steps})
-                if problem:
+                if problem := check_settings({**vars(cfg), "total_steps": args.total_steps}):
                     parser.error(as_flag(problem))
                 cfg.total_steps = args.total_steps          # a new total: Run.open_log writes it, the log known good
         except BaseException:

@@ -21,7 +21,6 @@ except ImportError:
 import numpy as np
 
 
-
 def write_atomic(path, write, dir_fd=None):
     """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
     a full disk or a power cut leaves the old file or the new one, whole, and no .tmp.
@@ -210,8 +209,7 @@ def check_counters(st, path, n, M):
     bad = [key for key, good in ok.items() if not good]
     if bad:
         raise SystemExit(f"error: the checkpoint {path} holds '{bad[0]}' = {np.array2string(st[bad[0]], threshold=6)}, "
-                         "which no run reaches; "
-                         "it was damaged: start a new run, or restore a copy")
+                         "which no run reaches; it was damaged: start a new run, or restore a copy")
 
 
 def config_object(path):
@@ -444,11 +442,10 @@ def package_versions():
 
 
 def blas_kernels():
-    """{library: kernel} of each OpenBLAS this process has loaded (numpy's, scipy's):
-    OpenBLAS picks its kernel for the CPU (Haswell, Zen, SkylakeX, ...) and the kernel
-    sets the round-off of every matrix product, so the same seed and package versions
-    give the same run only where the kernel is the same too. {} where it cannot tell
-    (no /proc/self/maps, another BLAS)."""
+    """{library: kernel} of each OpenBLAS this process has loaded (numpy's, scipy's): the
+    kernel OpenBLAS picks for the CPU (Haswell, Zen, ...) sets the round-off of every matrix
+    product, so the same seed and package versions repeat a run only on the same kernel. {}
+    where it cannot tell (no /proc/self/maps, another BLAS)."""
     import ctypes
     try:
         paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
@@ -506,6 +503,17 @@ def try_lock(out):
     except OSError:
         os.close(fd)
         return None
+
+
+def busy(out):
+    """True when a geppo.py holds the run directory's lock (lock_run_dir): one started or
+    resumed, perhaps in its warm-up, that a sweep must not start beside, nor leave a file
+    of its own in, and whose directory --evaluate must not take for a dead run's."""
+    fd = try_lock(out)
+    if fd is None:
+        return True
+    os.close(fd)                  # closing releases it: the next owner takes it
+    return False
 
 
 def lock_run_dir(parser, out):

@@ -40,7 +40,7 @@ import numpy as np
 from geppo import ALGOS
 from cli import CLI_ONLY, parse_args, configure
 from envs import CheckedEnv, make_env
-from rundir import rounded, try_lock, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
+from rundir import busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
 from runs import geppo_command
 
 try:
@@ -79,17 +79,6 @@ def run_status(run_dir, total=None):
     return ("done" if steps + n > total else "resume"), steps
 
 
-def busy(out):
-    """True when a geppo.py holds the run directory's lock (rundir.lock_run_dir): one
-    started or resumed by hand, perhaps in its warm-up, that the sweep must not start
-    beside, nor leave a file of its own in."""
-    fd = try_lock(out)
-    if fd is None:
-        return True
-    os.close(fd)                  # closing releases it: the child takes it next
-    return False
-
-
 def command(run, out, extra, total=None):
     """The geppo.py command of one run, after run_status's decision (total: --total-steps)."""
     env, algo, seed = run
@@ -100,11 +89,6 @@ def command(run, out, extra, total=None):
     else:
         cmd += ["--env", env, "--algo", algo, "--seed", str(seed), "--out", out] + extra
     return status, steps, cmd
-
-
-def run_dir(root, run):
-    """The directory of run (env, algo, seed) under root, named as geppo.py names its own."""
-    return os.path.join(root, run_name(*run))
 
 
 def run_settings(p, env, algo, extra, made):
@@ -193,7 +177,7 @@ def main(argv=None):
     while (queue and not stops[0]) or running:
         while queue and not stops[0] and len(running) < max(args.jobs, 1):
             i, run = queue.pop(0)
-            out, lock = run_dir(args.root, run), None
+            out, lock = os.path.join(args.root, run_name(*run)), None     # named as geppo.py names its own
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
                 os.makedirs(out, exist_ok=True)
                 if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
