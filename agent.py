@@ -60,20 +60,15 @@ def policy_act(mean_net, log_std, obs_stats, low, high, dict_keys=None, dict_dty
 
 def load_policy(run_dir, ckpt=None):
     """The agent saved in run_dir as act(obs, deterministic=True, rng=None) (see
-    policy_act), for your own code: NumPy alone, no Gymnasium and no env made.
-
-        act = agent.load_policy("runs/RUN_DIR")
-        obs, _ = env.reset()
-        obs, reward, terminated, truncated, _ = env.step(act(obs))
-
-    It applies the saved observation normaliser (frozen), the policy of checkpoint.npz
-    and the action bounds; obs is what the env returns (for a Dict observation space
-    the dict itself, or the vector FlattenObservation makes of it). The network's sizes
-    come from the checkpoint and config.json's hidden_pi. A checkpoint from before the
-    bounds were saved in it (act_low, act_high) has them read from the env instead.
-    ckpt: the checkpoint's arrays, when the caller has read and checked them already. A
-    run_dir without a run is a FileNotFoundError, a damaged or foreign one (a checkpoint
-    of another run among them: rundir.check_identity) a ValueError."""
+    policy_act), for your own code (as the module's docstring shows): NumPy alone, no
+    Gymnasium and no env made. It applies the saved observation normaliser (frozen), the
+    policy of checkpoint.npz and the action bounds; obs is what the env returns (for a
+    Dict observation space the dict itself, or the vector FlattenObservation makes of it).
+    The network's sizes come from the checkpoint and config.json's hidden_pi. A checkpoint
+    from before the bounds were saved in it (act_low, act_high) has them read from the env
+    instead. ckpt: the checkpoint's arrays, when the caller has read and checked them
+    already. A run_dir without a run is a FileNotFoundError, a damaged or foreign one (a
+    checkpoint of another run among them: rundir.check_identity) a ValueError."""
     try:
         cfg = upgrade_config(config_object(os.path.join(run_dir, "config.json")))
         hidden = cfg.get("hidden_pi")
@@ -113,6 +108,4 @@ def load_policy(run_dir, ckpt=None):
         low, high = env.action_space.low, env.action_space.high
         env.close()
     return policy_act(mean_net, log_std, {"mean": st["obs_stats_mean"], "var": st["obs_stats_var"]}, low, high,
-                      st["dict_keys"].tolist() if "dict_keys" in st else None,
-                      st["dict_dtypes"].tolist() if "dict_dtypes" in st else None,
-                      st["dict_sizes"].tolist() if "dict_sizes" in st else None)
+                      *(st[k].tolist() if k in st else None for k in ("dict_keys", "dict_dtypes", "dict_sizes")))

@@ -112,10 +112,8 @@ def train(env_id, algo, steps, extra, tmp):
 
 def measure_training(a, tmp):
     """--repeats rounds of GePPO then PPO, one run at a time (two at once would
-    share the 2 cores), with the limit measured again after every run. On a
-    shared machine the speed of everything drifts by 20-30 % within minutes, so
-    each run is held against the mean of the two limits measured just before and
-    just after it, and the median over the rounds is the ratio reported."""
+    share the 2 cores), each run held against the mean of the env-alone limits
+    measured just before and just after it (the module's docstring says why)."""
     limits, runs = [env_alone(a.env, a.env_steps)[0]["env_sps"]], {"geppo": [], "ppo": []}
     for i in range(a.repeats):
         for algo in runs:

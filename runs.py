@@ -214,8 +214,7 @@ def restore_state(S, st):
         elif isinstance(x, np.ndarray):
             x[...] = st[name]
         else:
-            value = st[name].tolist() if isinstance(x, list) else type(x)(st[name])
-            holder[key] = value
+            holder[key] = st[name].tolist() if isinstance(x, list) else type(x)(st[name])
     for key, x in vars(S).items():
         get(vars(S), key, key, x)
 
@@ -226,7 +225,7 @@ class Run:
     and the timings), checkpoint (when one is due), print, going (the stop: the
     step budget or a Ctrl-C) and finish. `env` is the run's CheckedEnv. Used as
     `with Run(cfg, out, lock) as run:`, which holds Interrupt's handlers for its length;
-    lock (runs.lock_run_dir's) is the directory's descriptor, into which every file goes."""
+    lock (rundir.lock_run_dir's) is the directory's descriptor, into which every file goes."""
 
     def __init__(self, cfg, out, lock, resume=False):
         self.cfg, self.out, self.resume, self.dir_fd = cfg, out, resume, lock     # lock: the directory's descriptor
@@ -409,9 +408,8 @@ def new_run_dir(parser, cfg, argv):
     """The directory of a new run, checked, locked and holding its config.json: cfg.out,
     or runs/ENV__ALGO__SEED__TIME. The env is made, reset, stepped and closed once first
     (checked: a CheckedEnv), so that an unknown env or one that cannot step fails before
-    anything is written. Returns the
-    directory and its lock (a descriptor: closing it releases the directory).
-    parser.error(message) reports a problem (and does not return)."""
+    anything is written. Returns the directory and its lock (a descriptor: closing it
+    releases the directory). parser.error(message) reports a problem (and does not return)."""
     env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env,
                      lambda: "nothing was written: fix the env or its --env-kwargs, then run the command again")
     env.reset(seed=0)
