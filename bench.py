@@ -309,18 +309,14 @@ def wide_step(obs_dim, act_dim, hidden_pi, hidden_v, rows_list, rounds, calls):
 
     mbs = {rows: batch(rows) for rows in (*rows_list, 8)}
     refs, lays = {rows: reference(rows) for rows in mbs}, {rows: layout(rows) for rows in mbs}
-    t = {k: [] for k in ("clip", "adam", "losses_8", "layout_8")}
-    t.update({f"{k}_{rows}": [] for rows in rows_list for k in ("step", "matmul", "layout", "losses")})
+    timed = [(f"{k}_{rows}", f, x) for rows in rows_list for k, f, x in (("step", step, mbs[rows]),
+             ("matmul", refs[rows], ()), ("layout", lays[rows], ()), ("losses", losses, mbs[rows]))]
+    timed += [("losses_8", losses, mbs[8]), ("layout_8", lays[8], ()), ("clip", nets.clip_grad_norm, (grad_theta, 0.5)),
+              ("adam", nets.adam_step, (params, grad, opt, rates))]         # a round times these, in this order
+    t = {k: [] for k in ("clip", "adam", "losses_8", "layout_8", *(k for k, _, _ in timed))}
     for _ in range(rounds):
-        for rows in rows_list:
-            t[f"step_{rows}"].append(cpu(step, *mbs[rows]))
-            t[f"matmul_{rows}"].append(cpu(refs[rows]))
-            t[f"layout_{rows}"].append(cpu(lays[rows]))
-            t[f"losses_{rows}"].append(cpu(losses, *mbs[rows]))
-        t["losses_8"].append(cpu(losses, *mbs[8]))
-        t["layout_8"].append(cpu(lays[8]))
-        t["clip"].append(cpu(nets.clip_grad_norm, grad_theta, 0.5))
-        t["adam"].append(cpu(nets.adam_step, params, grad, opt, rates))
+        for k, f, x in timed:
+            t[k].append(cpu(f, *x))
     us = {k: 1e6 * float(np.median(v)) for k, v in t.items()}
     out = {"sizes_pi": sizes_pi, "sizes_v": sizes_v, "n_params": params.size, "rounds": rounds,
            "calls": calls, "clock": "time.thread_time", "us": us,
