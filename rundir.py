@@ -69,13 +69,10 @@ def save_checkpoint(path, state, dir_fd=None):
 
 
 OPTIONAL_KEYS = ("gym_id", "settings")      # keys that checkpoints of earlier versions lack
-
-
 RENAMED = {"k": "batches", "buf_r": "buf_rew",     # keys that checkpoints of earlier versions named so
            "obs_mean": "obs_stats_mean", "obs_var": "obs_stats_var", "obs_count": "obs_stats_count",
            "ret_mean": "G_stats_mean", "ret_var": "G_stats_var", "ret_count": "G_stats_count", "buf_ret": "buf_G"}
 RENAMED_COLUMNS = {"tv_per_N": "tv_sum_B", "tv_per_N_ppo": "tv_sum_B_target"}   # progress.csv's, likewise
-
 
 # what a checkpoint must hold for its counters and identity to be checked before the env is made
 COUNTERS = ("batches", "update", "steps", "adam_t", "episodes", "tv_hist", "lr", "obs_stats_count", "G_stats_count",
@@ -266,8 +263,6 @@ COLUMNS = ["steps", "update", "episodes", "return_mean", "eval_return", "tv", "t
            "clip_frac", "approx_kl", "entropy", "critic_loss", "explained_var", "sps", "time",
            "t_env", "t_policy", "t_update",
            "tv_sum_B", "tv_sum_B_target", "tv_penalty", "surrogate_before", "surrogate_after", "ess"]
-
-
 TIME_COLUMNS = ("sps", "time", "t_env", "t_policy", "t_update")   # seconds: wall time, and this iteration's split
 
 

@@ -226,11 +226,10 @@ def section(s, kind):
         means = [("mean over envs", lambda env: True)]
         if ants and len(ants) < len(names):
             means.append((f"mean over envs without {', '.join(ants)}", lambda env: not is_ant(env)))
-        for name, keep in means:
-            if bases:
-                vals = [mean_improvements(s, b, keep) for b in bases]
-                out.append(f"| **{name}** | |" + " |" * len(algos)
-                           + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
+        for name, keep in means if bases else []:
+            vals = [mean_improvements(s, b, keep) for b in bases]
+            out.append(f"| **{name}** | |" + " |" * len(algos)
+                       + "".join(f" **{m:+.1f} %** ({k} env{'s' * (k != 1)}) |" if k else " |" for m, k in vals))
         out.append("")
         if uneven:
             out += ["seeds: " + " / ".join(label(a) for a in algos) + " where they differ.", ""]
