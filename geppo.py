@@ -14,16 +14,17 @@ differ, the comment says which is followed and why. Names: r is the ratio pi / p
 appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
 G_stats are the running statistics of the observations and of G, the episode's running
 discounted sum of rewards G_t = gamma G_{t-1} + rew_t (the reward scale's: the newest
-reward weighs most; the paper's return sums the rewards after t). This file imports only nets.py and
-vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands over to cli.py.
+reward weighs most; the paper's return sums the rewards from t on). This file imports
+only nets.py and vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands
+over to cli.py.
 """
 import math
 import os
 from dataclasses import dataclass
 from types import SimpleNamespace
 
-# 64-wide layers gain nothing from BLAS threads and lose a lot when the cores are
-# busy (measured: 10x slower beside two other runs). Set before numpy loads BLAS, so
+# 64-wide layers are too small to gain from BLAS threads, which would only contend
+# with other runs for the cores. Set before numpy loads BLAS, so
 # cli.py, the program, imports this file before numpy.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -71,7 +72,7 @@ class Settings:
     max_grad_norm: float = 0.5   # global-norm clip of the actor gradient, the authors' code's (inf: no clip)
     hidden_pi: tuple = (64, 64)  # hidden layer sizes of the policy (64 64; Appendix E's wide experiment: 400 300)
     hidden_v: tuple = (64, 64)   # hidden layer sizes of the value network (64 64)
-    dtype: str = "float32"       # precision of the networks and the update (float32: twice as fast; statistics float64)
+    dtype: str = "float32"       # precision of the networks and the update (float32: a critic step 2x as fast; stats float64)
 
 
 # ----------------------------------------------------------------------------

@@ -96,7 +96,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         fun, jac = (lambda nu: s * (nu @ c)), (lambda nu: s * c)
         con = {"type": "ineq", "fun": lambda nu: 1.0 / B - nu @ nu, "jac": lambda nu: -2 * nu}
     simplex = {"type": "eq", "fun": lambda nu: nu.sum() - 1, "jac": lambda nu: ones}
-    from scipy import optimize           # here, so that agent.load_policy needs NumPy alone
+    from scipy import optimize           # here: importing this module loads SciPy only for Theorems 4 and 5
     res = optimize.minimize(fun, x0, jac=jac, method="SLSQP", bounds=[(0, None)] * M_max,
                             constraints=[con, simplex], options={"ftol": ftol, "maxiter": 1000})
     if not res.success:
@@ -115,7 +115,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
         raise ValueError(f"prune={prune} removes every weight (largest is {res.x.max():.4f}); lower prune")
     nu = nu[: np.flatnonzero(nu)[-1] + 1]
     # a weight within 1e-13 of a 12-decimal number is that number: the solver's round-off
-    # goes, and nu reads as Figure 3's weights are written ([0.4, 0.3, 0.2, 0.1], not 0.3999999999999996)
+    # goes, and nu reads as Figure 3's weights are written ([0.4, 0.3, 0.2, 0.1], not 0.3999999999999997)
     nu = nu / nu.sum()
     short = np.round(nu, 12)
     return np.where(np.abs(short - nu) < 1e-13, short, nu)
