@@ -313,7 +313,9 @@ def set_env_state(env, st):
     set_rng_state(u.np_random.bit_generator, st["np_random"], "env_np_random")
 
 
-FLOATS = (float, int, np.float64, np.float32)     # rewards checked in the fast path
+FLOATS = (float, int, np.float64, np.float32)     # rewards that are numbers without a conversion
+REALS = (float, np.float64, np.float32)           # the ones math.isfinite takes as they are (an int can overflow it)
+F64 = np.dtype(np.float64)                        # one object: `is` tells an observation that needs no conversion
 
 
 # what Gymnasium's API has each call of the env return, for the failure's message
@@ -353,10 +355,25 @@ class CheckedEnv:
         return self.checked(o, "observation of a reset", after, step, "reset"), info
 
     def step(self, action):
+        # This runs at every step of training, beside an env step of tens of microseconds, and
+        # in full it took a tenth of that: what most envs return (a float reward, a float64
+        # array of the space's shape) passes in a few cheap tests and one copy; anything else
+        # takes check_reward and checked, which accept the same and say what is wrong.
         t = time.perf_counter()
         o, rew, term, trunc, info = self.call("step", self.steps + 1, action)
         self.seconds += time.perf_counter() - t
         self.steps += 1
+        if not (type(rew) in REALS and math.isfinite(rew)):
+            self.check_reward(rew)
+        if type(o) is np.ndarray and o.dtype is F64 and o.shape == self.shape:
+            o = o.copy()                 # checked's copy, for an array that needs no conversion
+            if not math.isfinite(o.dot(self.ones)):
+                self.check_finite(o, "observation", self.steps)
+        else:
+            o = self.checked(o, "observation", "observation", self.steps)
+        return o, rew, term, trunc, info
+
+    def check_reward(self, rew):
         try:
             number = type(rew) in FLOATS or np.ndim(rew) == 0 and isinstance(np.asarray(rew).item(), (int, float))
             finite = number and math.isfinite(rew)
@@ -366,7 +383,6 @@ class CheckedEnv:
             raise self.failure(TypeError(f"a reward of type {type(rew).__name__} and shape {np.shape(rew)}"))
         if not finite:
             self.nonfinite("reward", self.steps, rew)
-        return self.checked(o, "observation", "observation", self.steps), rew, term, trunc, info
 
     def close(self):
         self.call("close")
@@ -413,11 +429,16 @@ class CheckedEnv:
             o = np.array(x, dtype=np.float64)    # a copy; exact for float32 and integer observations
         except (TypeError, ValueError, OverflowError) as e:    # a ragged list among them
             raise self.failure(e, step, name) from e
-        # the sum is finite only if every entry is (a NaN or inf carries through), and is quick;
-        # one that overflowed from finite entries is told apart by the entries themselves
-        if not math.isfinite(o.dot(self.ones)) and not np.isfinite(o).all():
-            self.nonfinite(finite_what, step, o)
+        if not math.isfinite(o.dot(self.ones)):
+            self.check_finite(o, finite_what, step)
         return o
+
+    def check_finite(self, o, what, step):
+        """After a sum of o that is not finite: the sum is finite only if every entry is (a
+        NaN or inf carries through), and is quick; one that overflowed from finite entries
+        is told apart by the entries themselves."""
+        if not np.isfinite(o).all():
+            self.nonfinite(what, step, o)
 
     def nonfinite(self, what, step, x):
         if self.evaluation:
