@@ -241,9 +241,9 @@ def rollout(env, S, buf, n, net, gamma):
     # the batch's sampling noise, drawn at once: sigma xi and log pi(a|s) of every action
     noise, buf["logp"][-n:] = nets.policy_noise(net.log_std, S.rng.standard_normal((n, len(net.log_std)),
                                                                                     dtype=net.params.dtype))
-    finished, o, ep = [], S.o, S.ep
+    finished, o, ep, normalize = [], S.o, S.ep, nets.normalizer(S.obs_stats)     # S.obs_stats holds still here
     for t in range(start, start + n):
-        a = nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o).astype(net.params.dtype)) + noise[t - start]
+        a = nets.policy_mean(net.mean_net, normalize(o).astype(net.params.dtype)) + noise[t - start]
         o2, rew, term, trunc, _ = env.step(np.minimum(np.maximum(a, low), high))   # the env sees a clipped copy
         ep["ret"] += rew
         ep["G"] = gamma * ep["G"] + rew            # the running discounted sum, for the reward scale

@@ -306,7 +306,15 @@ def normalize(st, x, clip=10.0):
     float32: close to this (the variances differ by t/(t - 1), under 0.1 % after the
     first batch), far apart only for a dimension whose std is below about 1e-3 (a constant
     one), where the 1e-8 under the root counts (ours divides by 1.41 times theirs at 1e-4)."""
-    return np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -clip), clip)
+    return normalizer(st, clip)(x)
+
+
+def normalizer(st, clip=10.0):
+    """normalize(st, x, clip) as a function of x, with sqrt(var + 1e-8) taken once: the
+    rollout normalises one observation a step, with statistics that hold still until
+    the update, and so saves two of normalize's six NumPy calls a step (a third of its time)."""
+    mean, std = st["mean"], np.sqrt(st["var"] + 1e-8)
+    return lambda x: np.minimum(np.maximum((x - mean) / std, -clip), clip)
 
 
 def scale(st, rew, clip=10.0):
