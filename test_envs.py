@@ -428,6 +428,37 @@ def test_an_env_returning_what_cannot_be_a_number_is_named(tmp_path, kwargs, mes
         env.step(np.zeros(1))
 
 
+def test_the_checks_fast_path_passes_what_the_full_checks_pass():
+    """A float64 observation of the space's shape and a float reward take CheckedEnv.step's
+    fast path: still a copy, still checked for NaN and inf, and a sum that overflows from
+    finite entries passes; a float32 observation and an int reward take the full checks."""
+    class Plain(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        o, rew = np.zeros(2), 0.0
+
+        def reset(self, *, seed=None, options=None):
+            return self.o, {}
+
+        def step(self, action):
+            return self.o, self.rew, False, False, {}
+    env = envs.CheckedEnv(Plain(), "Plain-v0")
+    env.reset(seed=0)
+    passing = [(np.array([1e308, 1e308]), 1.5), (np.array([1.0, -0.0], np.float32), 3),
+               (np.array([-0.0, 2]), np.float32(2))]
+    for o, rew in passing:
+        env.env.o, env.env.rew = o, rew
+        got = env.step(np.zeros(1))
+        assert got[0] is not o and got[0].dtype == np.float64 and got[1] is rew
+        np.testing.assert_array_equal(got[0], o)
+        assert (np.signbit(got[0]) == np.signbit(o)).all()          # a copy bit for bit, -0.0 kept
+    for o, rew, what in [(np.array([0.0, np.nan]), 0.0, "observation"), (np.zeros(2), -math.inf, "reward"),
+                         (np.array([np.inf, -np.inf]), 0.0, "observation")]:
+        env.env.o, env.env.rew = o, rew
+        with pytest.raises(FloatingPointError, match=f"Plain-v0 returned a non-finite {what} at environment step"):
+            env.step(np.zeros(1))
+
+
 def test_each_known_warning_of_making_an_env_is_printed_once_a_run(tmp_path):
     """A HalfCheetah-v4 run makes its env three times (checked, trained on, evaluated on):
     Gymnasium's 'out of date' and MuJoCo's 'settotalmass' come once each, and nothing

@@ -114,6 +114,9 @@ def test_running_stats_over_uneven_chunks_equal_numpy():
     np.testing.assert_allclose(z.mean(0), 0, atol=1e-9)
     np.testing.assert_allclose(z.std(0), 1, rtol=1e-6)
     assert nets.normalize(st, x.mean(0) + 1e6).max() == 10.0      # clipped to +-10
+    row = nets.normalizer(st)            # the rollout's, one row at a time: the bits of the formula on the batch
+    np.testing.assert_array_equal(np.array([row(xi) for xi in x]),
+                                  np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -10), 10))
     r = nets.stats_init()                                            # scalar stats: reward scale
     nets.stats_update(r, np.array([1.0, 3.0]))
     assert np.isclose(nets.scale(r, np.array(2.0)), 2.0 / np.sqrt(1.0 + 1e-8))  # divides, no centring
