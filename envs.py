@@ -123,10 +123,11 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
 
 
 def discard(env):
-    """Close an env that make_env refuses or replaces: its own error on closing must not hide why."""
+    """Close an env that is refused, replaced or done with, where its own error on closing
+    (a CheckedEnv's is a SystemExit that names it) must not hide why."""
     try:
         env.close()
-    except Exception:
+    except (Exception, SystemExit):
         pass
 
 

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from envs import CheckedEnv, dict_layout, evaluate, make_env, say_import, set_rng_state, spaces_record
+from envs import CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record
 from rundir import (COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
                     check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
                     load_checkpoint, lock_run_dir, lost_config, open_log, package_versions, read_progress, run_name,
@@ -275,10 +275,7 @@ class Run:
         for sig, handler in self.handlers.items():
             signal.signal(sig, handler)
         for env in (self.env, self.eval_env):
-            try:
-                env is None or env.close()
-            except (Exception, SystemExit):   # an env that fails to close must not hide why the run ended
-                pass
+            env is None or discard(env)       # an env that fails to close must not hide why the run ended
 
     def restore(self, S):
         """On a resume, S as the checkpoint left it, and the resume recorded in cfg."""
