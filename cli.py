@@ -40,6 +40,7 @@ DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that confi
 PER_TASK = ("n", "lr_actor", "std_mult", "hidden_pi", "hidden_v")   # their defaults depend on the algorithm or the env
 CHOICES = {"algo": ALGOS, "weights": weights.SCHEMES, "dtype": ("float32", "float64")}
 # each setting's help: the comment after its field in geppo.Settings
+BOOL_FLAGS = [f.name for f in dataclasses.fields(geppo.Settings) if f.type is bool and f.name not in DERIVED]
 SETTING_HELP = {m[1]: m[2] for m in re.finditer(r"^    (\w+): \w+ = .*?  # (.*)$", inspect.getsource(geppo.Settings), re.M)}
 
 
@@ -124,7 +125,9 @@ def parse_args(argv=None, error=None):
     a("--env-kwargs", type=json_object, default={}, metavar="JSON",
       help="keyword arguments for gym.make, a JSON object, e.g. '{\"use_contact_forces\": true}' for Ant")
     for f in dataclasses.fields(geppo.Settings):        # the algorithm's settings: geppo.py's list, with its defaults
-        if f.name not in DERIVED:                       # a tuple: layer sizes, as a list of ints
+        if f.type is bool and f.name not in DERIVED:    # a switch, off by default
+            a("--" + f.name.replace("_", "-"), action="store_true", help=SETTING_HELP[f.name])
+        elif f.name not in DERIVED:                     # a tuple: layer sizes, as a list of ints
             a("--" + f.name.replace("_", "-"), type=int if f.type is tuple else f.type, nargs="+" if f.type is tuple
               else None, default=None if f.name in PER_TASK else f.default, choices=CHOICES.get(f.name),
               help=SETTING_HELP[f.name])
@@ -272,7 +275,9 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     argv = [GEPPO]
     try:
         for k, v in given.items():
-            if v is not None:
+            if isinstance(v, bool) and k in BOOL_FLAGS:      # a switch: its flag, or nothing
+                argv += ["--" + k.replace("_", "-")] if v else []
+            elif v is not None:
                 argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
                                                        [json.dumps(v, default=number) if isinstance(v, dict) else str(v)])]
     except TypeError as e:

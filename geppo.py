@@ -73,6 +73,12 @@ class Settings:
     hidden_pi: tuple = (64, 64)  # hidden layer sizes of the policy (64 64; Appendix E's wide experiment: 400 300)
     hidden_v: tuple = (64, 64)   # hidden layer sizes of the value network (64 64)
     dtype: str = "float32"       # precision of the networks and the update (float32: a critic step 2x as fast; stats float64)
+    reset_every_batch: bool = False  # start every batch from env.reset(), the cut episode uncounted (the authors' runner)
+
+
+# Settings added after runs were made, with the value every run made before had: a
+# config.json or checkpoint without the key was made with it
+ADDED = {"reset_every_batch": False}
 
 
 # ----------------------------------------------------------------------------
@@ -232,11 +238,12 @@ def present(buf, size, S, dtype):
 # ----------------------------------------------------------------------------
 # The algorithm: one iteration per batch of n new samples
 # ----------------------------------------------------------------------------
-def rollout(env, S, buf, n, net, gamma):
+def rollout(env, S, buf, n, net, gamma, reset_every_batch=False):
     """Collect n steps with the current policy into the last n rows of buf (raw
-    inputs, unclipped actions); episodes continue across calls (the authors reset the
-    env at every batch: docs/departures.md). Returns the undiscounted returns of the
-    episodes that finished."""
+    inputs, unclipped actions); episodes continue across calls, or, with
+    reset_every_batch, the next batch starts from env.reset(), as the authors' runner
+    does (docs/departures.md). Returns the undiscounted returns of the episodes that
+    finished."""
     low, high, start = env.action_space.low, env.action_space.high, len(buf["a"]) - n
     # the batch's sampling noise, drawn at once: sigma xi and log pi(a|s) of every action
     noise, buf["logp"][-n:] = nets.policy_noise(net.log_std, S.rng.standard_normal((n, len(net.log_std)),
@@ -254,6 +261,13 @@ def rollout(env, S, buf, n, net, gamma):
             ep.update(ret=0.0, G=0.0)
             o2, _ = env.reset()
         o = o2
+    if reset_every_batch and not buf["done"][-1]:
+        # The authors' protocol: the batch's last step is cut as a time limit cuts (V-trace
+        # bootstraps from V(s2) there), the cut episode never counts as finished, and the
+        # next batch starts from a new episode
+        buf["done"][-1] = True
+        ep.update(ret=0.0, G=0.0)
+        o, _ = env.reset()
     S.o, S.episodes = o, S.episodes + len(finished)
     return finished
 
@@ -349,7 +363,7 @@ def learn(cfg, run):
     if S.steps == 0:
         # Warm-up: one batch with the initial policy, only to start the normalisers (the
         # authors' code discards one batch too; the paper has none); its steps count.
-        rollout(env, S, buf, n, net, cfg.gamma)
+        rollout(env, S, buf, n, net, cfg.gamma, cfg.reset_every_batch)
         nets.stats_update(S.obs_stats, buf["s"][-n:])
         nets.stats_update(S.G_stats, buf["G"][-n:])
         S.steps = n
@@ -359,7 +373,7 @@ def learn(cfg, run):
     while run.going(S):                            # stop: the step budget, or a Ctrl-C
         # The oldest batch leaves the buffer; collect n new samples with pi_k
         drop_oldest(buf, n)
-        finished = rollout(env, S, buf, n, net, cfg.gamma)
+        finished = rollout(env, S, buf, n, net, cfg.gamma, cfg.reset_every_batch)
         run.lap()
         S.steps += n
         S.batches = min(S.batches + 1, M)

@@ -20,6 +20,8 @@ except ImportError:
 
 import numpy as np
 
+from geppo import ADDED
+
 
 def write_atomic(path, write, dir_fd=None):
     """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
@@ -138,6 +140,8 @@ def check_identity(run_dir, cfg, st):
     ckpt, cfg_path = os.path.join(run_dir, "checkpoint.npz"), os.path.join(run_dir, "config.json")
     now = json.loads(run_settings(cfg))
     made = json.loads(str(st["settings"])) if "settings" in st else {"env": str(st["gym_id"])} if "gym_id" in st else {}
+    if "settings" in st:
+        made = {**ADDED, **made}          # a setting added since: the value the run was made with
     changed = [k for k in ({**made, **now} if "settings" in st else made)
                if made.get(k, "absent") != now.get(k, "absent")]
     if not changed:
@@ -416,6 +420,8 @@ def upgrade_config(c):
         c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
     c.setdefault("env_kwargs", {})       # from before --env-kwargs
     c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    for k, v in ADDED.items():           # a setting added since: the value the run was made with
+        c.setdefault(k, v)
     return c
 
 

@@ -337,6 +337,50 @@ def test_rollout_stores_the_sample_its_log_prob_and_the_true_next_observation(tm
                                                                  rec["s"][rows], rec["a"][rows]), rtol=1e-10)
 
 
+class EndlessPoint(PushedPoint):
+    """PushedPoint that never terminates: under a long TimeLimit an episode outlasts a batch."""
+    def step(self, action):
+        o, reward, _, trunc, info = super().step(action)
+        return o, reward, False, trunc, info
+
+
+@pytest.mark.parametrize("reset", [True, False])
+def test_reset_every_batch_starts_each_batch_anew_and_cuts_its_last_step(tmp_path, monkeypatch, reset):
+    """--reset-every-batch, the authors' protocol: every batch starts from env.reset()
+    (its first s is a reset's observation), its last step is cut as a time limit cuts
+    (done, not term, so V-trace bootstraps from V(s2), the observation the env returned,
+    and the piece ends at every batch's end, old batches included), and the cut episode
+    never counts: with episodes of 1,000 steps and batches of 256, none ends. Off, the
+    episodes run on across batches, and one of 1,000 steps ends."""
+    envs = []
+
+    def make_env(env_id, *args, **kwargs):
+        envs.append(StepLog(gym.wrappers.TimeLimit(EndlessPoint(), max_episode_steps=1000)))
+        return envs[-1]
+    monkeypatch.setattr(runs, "make_env", make_env)
+    saved, vt = record(monkeypatch, runs, "save_checkpoint"), record(monkeypatch, vtrace, "vtrace")
+    out = run(tmp_path, "reset", "--env", "Point-v0", "--total-steps", "1280", "--dtype", "float64",
+              "--checkpoint-every", "256", *(["--reset-every-batch"] if reset else []))
+    cfg, log, n = json.load(open(os.path.join(out, "config.json"))), envs[-1], 256
+    assert cfg["reset_every_batch"] is reset and len(log.steps) == 5 * n
+    ckpts = [c["in"]["state"] for c in saved][:5]        # after the warm-up and each of 4 updates
+    rec = {x: np.concatenate([c[f"buf_{x}"][-n:] for c in ckpts]) for x in ("s", "s2", "term", "done")}
+    starts = range(0, 5 * n, n)
+    if reset:
+        assert sorted(log.resets) == [*starts, 5 * n]
+        for t in starts:
+            np.testing.assert_array_equal(rec["s"][t], log.resets[t])
+        assert not rec["term"].any()
+        np.testing.assert_array_equal(np.flatnonzero(rec["done"]), np.arange(n - 1, 5 * n, n))
+        np.testing.assert_array_equal(rec["s2"][n - 1::n], [log.steps[t]["o2"] for t in range(n - 1, 5 * n, n)])
+        assert all(int(c["episodes"]) == 0 for c in ckpts) and {r["return_mean"] for r in read_log(out)} == {""}
+        ends, terminated = vt[-1]["in"]["ends"], vt[-1]["in"]["terminated"]
+        assert ends[n - 1::n].all() and ends.sum() == len(ends) // n and not terminated.any()
+    else:
+        assert sorted(log.resets) == [0, 1000] and np.flatnonzero(rec["done"]).tolist() == [999]
+        assert int(ckpts[-1]["episodes"]) == 1
+
+
 def test_the_newest_batch_has_r_k_one_and_every_consumer_the_same_r_k(tmp_path, monkeypatch):
     """r_k = pi_k / pi_{k-i}, eq. (43)'s ratio, is 1 on the newest batch: pi_k collected
     it, and the normalisers take it in only after the update (step 6), so pi_k sees it

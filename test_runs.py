@@ -40,6 +40,21 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
         assert np.array_equal(cw[key], cp[key]), key
 
 
+@pytest.mark.parametrize("algo", ["geppo", "ppo"])
+def test_a_run_that_resets_every_batch_resumes_exactly(tmp_path, algo):
+    """--reset-every-batch: the checkpoint holds the env just reset for the next batch, so a
+    resume continues bit for bit, and config.json keeps the setting."""
+    flags = ("--reset-every-batch", "--algo", algo, "--n", "256")
+    whole = run(tmp_path, "whole", "--total-steps", "2048", *flags)
+    part = run(tmp_path, "part", "--total-steps", "1024", *flags)
+    cli.main(["--resume", part, "--total-steps", "2048"])
+    assert json.load(open(os.path.join(part, "config.json")))["reset_every_batch"] is True
+    assert read_log(part) == read_log(whole)
+    cw, cp = load(whole), load(part)
+    for key in ("theta", "phi", "adam_m", "obs_stats_var", "G_stats_var", "rng", "buf_done", "env_sim", "ep_ret", "o"):
+        assert np.array_equal(cw[key], cp[key]), key
+
+
 def test_a_run_stopped_right_after_its_warm_up_resumes_exactly(tmp_path, monkeypatch):
     """The warm-up checkpoint (no batch in the buffer yet, update 0) is one a resume
     continues from, bit for bit."""
