@@ -1,9 +1,9 @@
 """GePPO: Generalized Proximal Policy Optimization with Sample Reuse
 (Queeney, Paschalidis and Cassandras, NeurIPS 2021), in plain NumPy.
 
-    python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults (cli.py: every flag)
-    run_dir = cli.train(env="Hopper-v4", total_steps=200_000, seed=0)     # the same from Python
-    act = agent.load_policy(run_dir)                   # the trained agent, NumPy only: action = act(obs)
+    python geppo.py --env HalfCheetah-v4               # GePPO with the paper's defaults (--help: every flag)
+    run_dir = geppo_lab.train(env="Hopper-v4", total_steps=200_000, seed=0)     # the same from Python
+    act = geppo_lab.load_policy(run_dir)               # the trained agent, NumPy only: action = act(obs)
 
 The paper's algorithm alone, each function after what it uses: the settings, the
 objective and its bounds, the buffer, then `rollout`, `update` and `learn`, the one
@@ -15,8 +15,8 @@ appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
 G_stats are the running statistics of the observations and of G, the episode's running
 discounted sum of rewards G_t = gamma G_{t-1} + rew_t (the reward scale's: the newest
 reward weighs most; the paper's return sums the rewards from t on). This file imports
-only nets.py and vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands
-over to cli.py.
+only nets.py and vtrace.py; the package geppo_lab, the program, imports it, and
+`python geppo.py` hands over to its command line, geppo_lab/cli.py.
 """
 import math
 import os
@@ -25,7 +25,7 @@ from types import SimpleNamespace
 
 # 64-wide layers are too small to gain from BLAS threads, which would only contend
 # with other runs for the cores. Set before numpy loads BLAS, so
-# cli.py, the program, imports this file before numpy.
+# the package geppo_lab, the program, imports this file before numpy.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
@@ -44,7 +44,7 @@ ALGOS = ("geppo", "ppo", "ppo-adapt")
 class Settings:
     """Every setting the algorithm reads. The defaults are Table 2's where it has one, else
     Appendix D's text (B = 2, Theorem 5's weights, 64-64 networks) or the authors' code
-    (M_max, prune, max_grad_norm). cli.py makes a flag of each but the derived nu, M and
+    (M_max, prune, max_grad_norm). geppo_lab/cli.py makes a flag of each but the derived nu, M and
     adaptive_lr (lr_actor: --lr-actor, the comment its help); cli.configure sets those,
     eps (Lemma 4), PPO's n and Ant's and Humanoid's lr_actor and std_mult."""
     algo: str = "geppo"          # geppo; ppo (GePPO with M = 1, n = N = 2048, eps 0.2); ppo-adapt (PPO + adaptive lr)
@@ -387,6 +387,6 @@ def learn(cfg, run):
     return net.theta, net.phi
 
 
-if __name__ == "__main__":      # python geppo.py ...: the program is the command line, cli.py, which imports this file
+if __name__ == "__main__":      # python geppo.py ...: the program is the package's command line, which imports this file
     import runpy
-    runpy.run_module("cli", run_name="__main__")
+    runpy.run_module("geppo_lab.cli", run_name="__main__")

@@ -1,26 +1,34 @@
-"""The algorithm, geppo.py, and every derivative against finite differences: the
-networks' gradients and the clipped objective's, the objective against PPO's and
-a per-sample loop, the bound terms, what `learn` passes between the pieces, and
-whole runs by a fixed seed (the same numbers twice, an agent that learns)."""
+"""The core's tests, a section per module: every derivative against finite
+differences first (the networks' and the clipped objective's), then nets.py
+beyond its gradients, V-trace against a literal reading of eqs. (41)-(42) and a
+plain loop, the weights against Theorems 2-5's closed forms, and the algorithm:
+the objective against PPO's and a per-sample loop, the bound terms, what `learn`
+passes between the pieces, and whole runs by a fixed seed (the same numbers
+twice, an agent that learns). The gradient checks alone, with their errors:
+
+    python -m pytest test_geppo.py -m gradients -s -q
+"""
 import inspect
 import json
 import math
 import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
+import geppo            # first: it keeps BLAS to one thread, which numpy reads as it loads
 import gymnasium as gym
 import numpy as np
 import pytest
+import scipy.optimize
 
-import agent
-import cli
-import envs
-import geppo
 import nets
-import runs
 import vtrace
 import weights
+from geppo_lab import agent, cli, envs, runs
 
-from conftest import SIZES, small_policy, record, run, read_log, load
+from geppo_lab.tests.helpers import record, run, read_log, load
 
 
 def numeric_grad(f, x, h=1e-5):
@@ -56,6 +64,23 @@ def policy_grad_error():
     return rel_error(grad, fd), rel_error(g_log_std, fd[-3:])
 
 
+SIZES = [5, 7, 6, 3]     # a small net keeps the check fast and still has two hidden layers
+
+
+def small_policy(seed=0):
+    rng = np.random.default_rng(seed)
+    theta = nets.policy_init(SIZES, np.array([0.5, 1.0, 2.0]), rng)
+    theta[:-3] += 0.3 * rng.standard_normal(theta.size - 3)   # move off the 0.01-gain init
+    *p, log_std = nets.views(theta, nets.policy_shapes(SIZES))
+    s = rng.standard_normal((9, SIZES[0]))
+    a = rng.standard_normal((9, SIZES[-1]))
+    return theta, p, log_std, s, a, rng
+
+
+# ====================================================================================================
+# nets.py and the objective: every derivative against finite differences (-m gradients)
+# ====================================================================================================
+@pytest.mark.gradients
 @pytest.mark.parametrize("sizes", [SIZES, [5, 7, 1, 1], [5, 1, 6, 3]])   # one-column layers: the outer-product path
 def test_mlp_gradients_match_finite_differences(sizes):
     rng = np.random.default_rng(1)
@@ -71,12 +96,14 @@ def test_mlp_gradients_match_finite_differences(sizes):
     assert err_theta < 1e-6 and err_x < 1e-6
 
 
+@pytest.mark.gradients
 def test_policy_logp_gradients_match_finite_differences():
     err, err_log_std = policy_grad_error()
     print(f"gaussian log pi: max rel error theta {err:.2e}, log std {err_log_std:.2e}")
     assert err < 1e-6 and err_log_std < 1e-6
 
 
+@pytest.mark.gradients
 def test_gradient_check_catches_a_broken_derivative(monkeypatch):
     """Drop the '-1' of d log pi / d log sigma = z^2 - 1: the check must fail."""
     monkeypatch.setattr(nets, "gaussian_logp_backward",
@@ -94,6 +121,7 @@ def test_gradient_check_catches_a_broken_derivative(monkeypatch):
     assert policy_grad_error()[0] > 1e-2
 
 
+@pytest.mark.gradients
 def test_value_loss_gradient_matches_finite_differences():
     rng = np.random.default_rng(2)
     sizes = [5, 7, 6, 1]
@@ -121,6 +149,7 @@ def objective_batch(seed=5, n=12):
     return theta, p, log_std, s, a, logp_beh, r_k, w, adv
 
 
+@pytest.mark.gradients
 def test_policy_loss_gradient_matches_finite_differences_clipped_and_not():
     theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch()
     theta[:-3] += 0.05 * np.random.default_rng(9).standard_normal(theta.size - 3)   # move pi away from pi_k
@@ -139,6 +168,588 @@ def test_policy_loss_gradient_matches_finite_differences_clipped_and_not():
     assert err < 1e-6
 
 
+# ====================================================================================================
+# nets.py beyond its gradients: the Gaussian's density, the initial std, the orthogonal init, the
+# flat vector's views, Adam against hand-worked steps, the gradient clip, the running statistics
+# ====================================================================================================
+def test_gaussian_logp_matches_the_density_and_sampling():
+    theta, p, log_std, s, a, rng = small_policy()
+    logp, _ = nets.policy_logp(p, log_std, s, a)
+    mu, sd = nets.policy_mean(p, s), np.exp(log_std)
+    density = np.prod(np.exp(-0.5 * ((a - mu) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)), axis=1)
+    np.testing.assert_allclose(np.exp(logp), density, rtol=1e-12)
+    noise1, logp1 = nets.policy_noise(log_std, rng.standard_normal(3))
+    a1 = nets.policy_mean(p, s[0]) + noise1                                          # 1-D fast path
+    np.testing.assert_allclose(logp1, nets.policy_logp(p, log_std, s[:1], a1[None])[0][0], rtol=1e-12)
+    noise, logp_draws = nets.policy_noise(log_std, rng.standard_normal((4000, 3)))
+    draws = nets.policy_mean(p, s[:1]) + noise
+    np.testing.assert_allclose(logp_draws, nets.policy_logp(p, log_std, np.repeat(s[:1], 4000, 0), draws)[0],
+                               rtol=1e-12)
+    assert np.all(np.abs(draws.mean(0) - mu[0]) < 4 * sd / np.sqrt(4000))
+    assert np.all(np.abs(draws.std(0) / sd - 1) < 0.05)
+    entropy_mc = -np.mean(nets.policy_logp(p, log_std, np.repeat(s[:1], 4000, 0), draws)[0])
+    assert abs(nets.entropy(log_std) - entropy_mc) < 0.1
+
+
+def test_initial_std_is_a_multiple_of_half_the_action_range():
+    np.testing.assert_allclose(nets.initial_std([-1, -3], [1, 3], 0.5), [0.5, 1.5])
+    np.testing.assert_allclose(nets.initial_std([-np.inf, 0], [np.inf, 4], 2.0), [2.0, 4.0])
+
+
+def test_orthogonal_init_has_orthonormal_columns_or_rows_times_gain():
+    rng = np.random.default_rng(3)
+    for shape, gain in [((17, 64), np.sqrt(2)), ((64, 64), np.sqrt(2)), ((64, 6), 0.01), ((64, 1), 1.0)]:
+        W = nets.orthogonal(shape, gain, rng)
+        assert W.shape == shape
+        gram = W @ W.T if shape[0] <= shape[1] else W.T @ W
+        np.testing.assert_allclose(gram, gain ** 2 * np.eye(min(shape)), atol=1e-12)
+    sizes = [17, 64, 64, 6]
+    theta = nets.mlp_init(sizes, 0.01, rng)
+    W1, b1, W2, b2, W3, b3 = nets.views(theta, nets.layer_shapes(sizes))
+    assert not (b1.any() or b2.any() or b3.any())
+    np.testing.assert_allclose(W3.T @ W3, 1e-4 * np.eye(6), atol=1e-15)
+    np.testing.assert_allclose(W2.T @ W2, 2 * np.eye(64), atol=1e-12)
+
+
+def test_views_share_memory_with_the_flat_vector():
+    theta = np.zeros(nets.policy_init(SIZES, np.ones(3), np.random.default_rng(0)).size)
+    *p, log_std = nets.views(theta, nets.policy_shapes(SIZES))
+    theta += 1.0
+    assert all(np.all(v == 1.0) for v in p) and np.all(log_std == 1.0)
+    with pytest.raises(AssertionError):
+        nets.views(theta, nets.policy_shapes(SIZES)[:-1])
+
+
+def test_adam_first_steps_by_hand():
+    theta, g = np.array([1.0, -2.0]), np.array([0.5, -4.0])
+    st = nets.adam_init(theta)
+    nets.adam_step(theta, g, st, lr=0.1)
+    # t=1: m_hat = g, v_hat = g^2, so the step is lr * sign(g) (up to eps)
+    np.testing.assert_allclose(theta, [1.0 - 0.1, -2.0 + 0.1], rtol=1e-7)
+    theta1 = theta.copy()
+    g2 = np.array([-1.0, 2.0])
+    nets.adam_step(theta, g2, st, lr=0.05)     # the rate may change between steps
+    m = 0.9 * 0.1 * g + 0.1 * g2
+    v = 0.999 * 0.001 * g ** 2 + 0.001 * g2 ** 2
+    step = 0.05 * (m / (1 - 0.9 ** 2)) / (np.sqrt(v / (1 - 0.999 ** 2)) + 1e-8)
+    np.testing.assert_allclose(theta, theta1 - step, rtol=1e-12)
+    # the first moment, worked out for the first entry: 0.9 * 0.1 * 0.5 + 0.1 * (-1) = -0.055
+    np.testing.assert_allclose(st["m"], [-0.055, 0.9 * 0.1 * -4.0 + 0.1 * 2.0], rtol=1e-12)
+    assert st["t"] == 2
+
+
+def test_adam_groups_are_separate_adam_steps():
+    """lr as ((size, rate), ...), train's form (eta for theta, the critic's rate for phi),
+    is Adam on each group alone with its own rate, bias corrections included."""
+    rng = np.random.default_rng(0)
+    theta, gs = rng.standard_normal(7), rng.standard_normal((3, 7))
+    parts = [theta[:4].copy(), theta[4:].copy()]
+    st, st_parts = nets.adam_init(theta), [nets.adam_init(x) for x in parts]
+    for t, (g, (r1, r2)) in enumerate(zip(gs, [(0.1, 0.02), (0.05, 0.02), (0.2, 0.01)])):
+        nets.adam_step(theta, g, st, ((4, r1), (3, r2)))
+        nets.adam_step(parts[0], g[:4], st_parts[0], r1)
+        nets.adam_step(parts[1], g[4:], st_parts[1], r2)
+        np.testing.assert_allclose(theta, np.concatenate(parts), rtol=1e-14)
+    with pytest.raises(AssertionError, match="do not cover params"):
+        nets.adam_step(theta, gs[0], st, ((4, 0.1), (2, 0.1)))
+
+
+def test_clip_grad_norm():
+    small = np.array([0.3, -0.4])
+    assert np.isclose(nets.clip_grad_norm(small, 0.5), 0.5) and np.allclose(small, [0.3, -0.4])
+    big = np.array([3.0, -4.0, 12.0])
+    assert np.isclose(nets.clip_grad_norm(big, 0.5), 13.0)
+    np.testing.assert_allclose(big, np.array([3.0, -4.0, 12.0]) * 0.5 / 13.0)
+    assert np.isclose(np.linalg.norm(big), 0.5)
+
+
+def test_running_stats_over_uneven_chunks_equal_numpy():
+    rng = np.random.default_rng(4)
+    x = rng.normal(3.0, 2.0, (1000, 4)) * [1, 10, 0.1, 1e3]
+    st = nets.stats_init(4)
+    for chunk in np.split(x, [1, 2, 10, 11, 400, 999]):
+        nets.stats_update(st, chunk)
+    assert st["count"] == 1000
+    np.testing.assert_allclose(st["mean"], x.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(st["var"], x.var(0), rtol=1e-10)
+    z = nets.normalize(st, x)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-9)
+    np.testing.assert_allclose(z.std(0), 1, rtol=1e-6)
+    assert nets.normalize(st, x.mean(0) + 1e6).max() == 10.0      # clipped to +-10
+    row = nets.normalizer(st)            # the rollout's, one row at a time: the bits of the formula on the batch
+    np.testing.assert_array_equal(np.array([row(xi) for xi in x]),
+                                  np.minimum(np.maximum((x - st["mean"]) / np.sqrt(st["var"] + 1e-8), -10), 10))
+    r = nets.stats_init()                                            # scalar stats: reward scale
+    nets.stats_update(r, np.array([1.0, 3.0]))
+    assert np.isclose(nets.scale(r, np.array(2.0)), 2.0 / np.sqrt(1.0 + 1e-8))  # divides, no centring
+    np.testing.assert_array_equal(nets.scale(r, np.array([-50.0, 50.0])), [-10.0, 10.0])   # clipped to +-10
+
+
+# ====================================================================================================
+# vtrace.py: V-trace against a literal reading of eqs. (41)-(42) and a plain backward loop, GAE and
+# TD(lambda) as its on-policy case, and how it ends pieces
+# ====================================================================================================
+def _random_data(rng, T, p_end=0.2, c_bar=1.0):
+    """Random rewards/values, terminations, truncations, cuts and truncated ratios."""
+    r, v, nv = rng.normal(size=(3, T))
+    u = rng.random(T)
+    terminated = u < p_end / 2
+    ends = u < p_end                      # terminations, truncations and cuts
+    ends[-1] = terminated[-1] or rng.random() < 0.5   # vtrace must ignore ends[-1]
+    ratio = np.exp(rng.normal(scale=0.8, size=T))
+    ratio[rng.random(T) < 0.15] = 0.0     # c = 0 entries
+    return r, v, nv, terminated, ends, np.minimum(c_bar, ratio)
+
+
+def _delta(r, v, nv, terminated, gamma):
+    return [r[t] + (0.0 if terminated[t] else gamma * nv[t]) - v[t] for t in range(len(r))]
+
+
+def _piece_end(ends, t):
+    while t < len(ends) - 1 and not ends[t]:
+        t += 1
+    return t
+
+
+def _literal_reference(r, v, nv, terminated, ends, c, gamma, lam):
+    """Eqs. (41)-(42) as written: K-step estimates, then GAE's lambda-average.
+
+    For a piece with L steps left, the K = 1..L-1 estimates get weight
+    (1 - lam) lam^(K-1) and the full one (K = L) keeps the rest, lam^(L-1).
+    """
+    d = _delta(r, v, nv, terminated, gamma)
+    adv, vt = [], []
+    for t in range(len(r)):
+        L = _piece_end(ends, t) - t + 1
+
+        def a_k(K):   # eq. (42)
+            return d[t] + sum(gamma**j * math.prod(c[t + 1:t + j + 1]) * d[t + j]
+                              for j in range(1, K))
+
+        def v_k(K):   # eq. (41), product from i = 0
+            return v[t] + sum(gamma**j * math.prod(c[t:t + j + 1]) * d[t + j]
+                              for j in range(K))
+
+        w = [(1 - lam) * lam**(K - 1) for K in range(1, L)] + [lam**(L - 1)]
+        adv.append(sum(wk * a_k(K) for K, wk in enumerate(w, 1)))
+        vt.append(sum(wk * v_k(K) for K, wk in enumerate(w, 1)))
+    return np.array(adv), np.array(vt)
+
+
+@pytest.mark.parametrize("impl", [vtrace.vtrace, vtrace.vtrace_loop], ids=["scan", "loop"])
+@pytest.mark.parametrize("gamma", [0.9, 0.995])
+@pytest.mark.parametrize("lam", [0.0, 0.5, 0.97, 1.0])
+@pytest.mark.parametrize("c_bar", [1.0, 2.5])
+def test_vtrace_matches_literal_eqs_41_42(impl, gamma, lam, c_bar):
+    """Both the scan and the plain recursion against eqs. (41)-(42) written as K-step sums."""
+    rng = np.random.default_rng(int(1000 * gamma + 10 * lam + c_bar))
+    for T, p_end in [(1, 0.0), (1, 1.0), (2, 0.0), (2, 1.0), (7, 0.3), (40, 0.15),
+                     (25, 0.0), (12, 1.0)]:
+        data = _random_data(rng, T, p_end, c_bar)
+        adv, vt = impl(*data, gamma, lam)
+        ref_adv, ref_vt = _literal_reference(*data, gamma, lam)
+        assert np.max(np.abs(adv - ref_adv)) < 1e-10
+        assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+@pytest.mark.parametrize("p_end", [0.0, 0.001, 0.05, 0.5, 1.0])
+def test_vtrace_matches_backward_loop(p_end):
+    rng = np.random.default_rng(7)
+    for gamma, lam, c_bar in [(0.995, 0.97, 1.0), (0.9, 0.5, 2.0), (1.0, 1.0, 1.5)]:
+        data = _random_data(rng, 3000, p_end, c_bar)
+        adv, vt = vtrace.vtrace(*data, gamma, lam)
+        ref_adv, ref_vt = vtrace.vtrace_loop(*data, gamma, lam)
+        assert np.max(np.abs(adv - ref_adv)) < 1e-10
+        assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+def test_vtrace_last_element_is_an_end_and_flags_may_be_float():
+    r, v, nv, term, ends, c = _random_data(np.random.default_rng(3), 50, 0.1)
+    term[-1] = False
+    ends[-1] = False
+    a0, v0 = vtrace.vtrace(r, v, nv, term, ends, c, 0.99, 0.9)
+    ends[-1] = True
+    a1, v1 = vtrace.vtrace(r, v, nv, term.astype(float), ends.astype(float), c, 0.99, 0.9)
+    np.testing.assert_array_equal(a0, a1)
+    np.testing.assert_array_equal(v0, v1)
+    assert a0[-1] == r[-1] + 0.99 * nv[-1] - v[-1]      # the last advantage is delta
+
+
+def _consistent_episodes(rng, T, p_end):
+    """Data as a runner produces it: next_values[t] = values[t + 1] inside a piece."""
+    r, v, nv, term, ends, _ = _random_data(rng, T, p_end)
+    inside = ~ends[:-1]
+    nv[:-1][inside] = v[1:][inside]
+    return r, v, nv, term, ends
+
+
+def _sb3_style_gae(r, v, nv, terminated, ends, gamma, lam):
+    """SB3's reversed GAE loop; a truncation's bootstrap is folded into the reward."""
+    T = len(r)
+    r = r.copy()
+    boot = ends & ~terminated
+    boot[-1] = False
+    r[boot] += gamma * nv[boot]
+    adv = np.zeros(T)
+    last_gae_lam = 0.0
+    for step in reversed(range(T)):
+        if step == T - 1:
+            next_non_terminal = 1.0 - terminated[step]
+            next_value = nv[step]
+        else:
+            next_non_terminal = 1.0 - ends[step]
+            next_value = v[step + 1]
+        delta = r[step] + gamma * next_value * next_non_terminal - v[step]
+        last_gae_lam = delta + gamma * lam * next_non_terminal * last_gae_lam
+        adv[step] = last_gae_lam
+    return adv, adv + v
+
+
+def _td_lambda_return(r, v, nv, terminated, ends, gamma, lam):
+    T = len(r)
+    G = np.zeros(T)
+    for t in reversed(range(T)):
+        boot = 0.0 if terminated[t] else nv[t]
+        if t == T - 1 or ends[t]:
+            G[t] = r[t] + gamma * boot
+        else:
+            G[t] = r[t] + gamma * ((1 - lam) * boot + lam * G[t + 1])
+    return G
+
+
+@pytest.mark.parametrize("gamma, lam", [(0.99, 0.95), (0.995, 0.97), (0.9, 0.0), (1.0, 1.0)])
+def test_gae_is_vtrace_with_c_one_and_textbook_gae(gamma, lam):
+    rng = np.random.default_rng(11)
+    for T, p_end in [(1, 0.0), (2, 1.0), (500, 0.02), (300, 0.4)]:
+        data = _consistent_episodes(rng, T, p_end)
+        adv, vt = vtrace.gae(*data, gamma, lam)
+        a1, v1 = vtrace.vtrace(*data, np.ones(T), gamma, lam)
+        np.testing.assert_array_equal(adv, a1)
+        np.testing.assert_array_equal(vt, v1)
+        sb_adv, sb_ret = _sb3_style_gae(*data, gamma, lam)
+        assert np.max(np.abs(adv - sb_adv)) < 1e-10
+        assert np.max(np.abs(vt - sb_ret)) < 1e-10
+        assert np.max(np.abs(vt - _td_lambda_return(*data, gamma, lam))) < 1e-10
+
+
+def test_time_limit_bootstraps_and_termination_does_not():
+    gamma, T = 0.99, 200
+    v = np.full(T, 1.0 / (1.0 - gamma))
+    r, ones = np.ones(T), np.ones(T)
+    truncated = np.zeros(T, bool)
+    truncated[[49, 99, 100, 150]] = True
+    no_term = np.zeros(T, bool)
+    adv, vt = vtrace.vtrace(r, v, v, no_term, truncated, ones, gamma, 0.97)
+    assert np.max(np.abs(adv)) < 1e-10
+    assert np.max(np.abs(vt - v)) < 1e-10
+    # One episode terminating at T-1, values still 1/(1-gamma): with lam = 1 the
+    # target telescopes to the exact finite-horizon value (1 - gamma^(T-t))/(1 - gamma).
+    term = np.zeros(T, bool)
+    term[-1] = True
+    _, vt = vtrace.vtrace(r, v, v, term, term, ones, gamma, 1.0)
+    exact = (1.0 - gamma ** np.arange(T, 0, -1)) / (1.0 - gamma)
+    assert vt[-1] == 1.0
+    assert np.max(np.abs(vt - exact)) < 1e-10
+    # With the exact finite-horizon values the advantages vanish for any lam.
+    nv = np.append(exact[1:], 0.0)
+    adv, vt = vtrace.vtrace(r, exact, nv, term, term, ones, gamma, 0.97)
+    assert np.max(np.abs(adv)) < 1e-10
+    assert np.max(np.abs(vt - exact)) < 1e-10
+
+
+def test_vtrace_c_placement_hand_computed():
+    # gamma = lam = 0.5, V = 0, so delta = r and gamma lam = 0.25.
+    r, zeros, c = np.array([1.0, 2.0, 3.0]), np.zeros(3), np.array([0.5, 0.25, 2.0])
+    flags = np.zeros(3, bool)
+    adv, vt = vtrace.vtrace(r, zeros, zeros, flags, flags, c, 0.5, 0.5)
+    # adv_2 = 3; adv_1 = 2 + 0.25 * c_2 * 3 = 3.5; adv_0 = 1 + 0.25 * c_1 * 3.5
+    np.testing.assert_array_equal(adv, [1.21875, 3.5, 3.0])
+    np.testing.assert_array_equal(vt, c * adv)          # [0.609375, 0.875, 6.0]
+    # Using c_t instead of c_{t+1} in the recursion gives a different number:
+    # adv_1 = 2 + 0.25 * 0.25 * 3 = 2.1875, adv_0 = 1 + 0.25 * 0.5 * 2.1875.
+    # (Shifting c by one makes vtrace's c_{t+1} the original c_t.)
+    shifted, _ = vtrace.vtrace(r, zeros, zeros, flags, flags, np.r_[9.0, c[:2]], 0.5, 0.5)
+    np.testing.assert_array_equal(shifted, [1.2734375, 2.1875, 3.0])
+    assert shifted[0] != adv[0]
+
+
+@pytest.mark.parametrize("gamma, lam, c_val", [(1.0, 1.0, 1.0), (1.0, 1.0, 1e-300),
+                                               (0.995, 0.97, 1.0)])
+def test_vtrace_long_piece_underflow(gamma, lam, c_val):
+    T = 100_000
+    rng = np.random.default_rng(5)
+    r, v, nv = rng.normal(size=(3, T))
+    flags, c = np.zeros(T, bool), np.full(T, c_val)
+    adv, vt = vtrace.vtrace(r, v, nv, flags, flags, c, gamma, lam)
+    ref_adv, ref_vt = vtrace.vtrace_loop(r, v, nv, flags, flags, c, gamma, lam)
+    assert np.all(np.isfinite(adv)) and np.all(np.isfinite(vt))
+    assert np.max(np.abs(adv - ref_adv)) < 1e-10
+    assert np.max(np.abs(vt - ref_vt)) < 1e-10
+
+
+def test_vtrace_float32_in_float32_out():
+    data = _random_data(np.random.default_rng(9), 4096, 0.001)
+    adv64, vt64 = vtrace.vtrace(*data, 0.995, 0.97)
+    r, v, nv, term, ends, c = data
+    f = np.float32
+    adv32, vt32 = vtrace.vtrace(r.astype(f), v.astype(f), nv.astype(f), term, ends,
+                                c.astype(f), 0.995, 0.97)
+    assert adv32.dtype == np.float32 and vt32.dtype == np.float32
+    scale = np.max(np.abs(adv64))
+    assert np.max(np.abs(adv32 - adv64)) < 1e-5 * scale
+    assert np.max(np.abs(vt32 - vt64)) < 1e-5 * scale
+    g32 = vtrace.gae(r.astype(f), v.astype(f), nv.astype(f), term, ends, 0.995, 0.97)
+    assert g32[0].dtype == np.float32 and g32[1].dtype == np.float32
+
+
+def test_terminal_next_value_is_ignored_and_bad_input_is_rejected():
+    r, v, nv, term, ends, c = _random_data(np.random.default_rng(2), 30, 0.3)
+    term[-1] = ends[-1] = True
+    nv2 = nv.copy()
+    nv2[term] = np.nan
+    a0, _ = vtrace.vtrace(r, v, nv, term, ends, c, 0.99, 0.9)
+    a1, _ = vtrace.vtrace(r, v, nv2, term, ends, c, 0.99, 0.9)
+    np.testing.assert_array_equal(a0, a1)
+    with pytest.raises(ValueError, match="one length"):
+        vtrace.vtrace(r, v[:-1], nv, term, ends, c, 0.99, 0.9)
+    with pytest.raises(ValueError, match="ends"):
+        vtrace.vtrace(r, v, nv, term, np.zeros(30, bool), c, 0.99, 0.9)
+
+
+# ====================================================================================================
+# weights.py: the policy weights against Theorems 2-5's closed forms and KKT conditions, Lemma 4's
+# clip, pruning, and its command line
+# ====================================================================================================
+CASES = [(2, 3), (2, 10), (3, 7), (3, 12), (5, 9), (5, 20), (8, 30)]  # (B, M_max)
+
+
+def padded(nu, M_max):
+    return np.pad(nu, (0, M_max - nu.size))
+
+
+def test_table2_theorem5_b2():
+    nu = weights.optimal_weights(2)
+    np.testing.assert_allclose(nu, [0.4, 0.3, 0.2, 0.1], rtol=0, atol=1e-9)
+    assert nu.size == 4
+    assert weights.clip_epsilon(0.2, nu) == pytest.approx(0.1, abs=1e-10)
+    np.testing.assert_array_equal(weights.policy_weights("optimal-ess", 2), nu)
+    raw = weights.optimal_weights(2, prune=0)  # before pruning; round-off (< TOL) counts as 0
+    assert raw.size == 4
+    raw = padded(raw, 10)
+    np.testing.assert_allclose(raw, [0.4, 0.3, 0.2, 0.1] + [0] * 6, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("B", [1, 2, 3, 5, 10])
+def test_uniform_closed_forms(B):
+    eps = 0.2
+    nu2 = weights.policy_weights("uniform-m-b", B)  # Theorem 2, eqs. (32), (33)
+    np.testing.assert_allclose(nu2, np.full(B, 1 / B))
+    assert weights.clip_epsilon(eps, nu2) == pytest.approx(2 / (B + 1) * eps, rel=1e-12)
+    assert weights.tv_change_factor(nu2, B) == pytest.approx(2 * B / (B + 1), rel=1e-12)
+    assert weights.effective_sample_size(nu2) == pytest.approx(B, rel=1e-12)
+    nu3 = weights.policy_weights("uniform-2b-1", B)  # Theorem 3, eqs. (34), (35)
+    assert nu3.size == 2 * B - 1
+    assert weights.clip_epsilon(eps, nu3) == pytest.approx(eps / B, rel=1e-12)
+    assert weights.tv_change_factor(nu3, B) == pytest.approx(1.0, rel=1e-12)
+    assert weights.effective_sample_size(nu3) == pytest.approx(2 * B - 1, rel=1e-12)
+
+
+@pytest.mark.parametrize("objective", ["ess", "tv"])
+@pytest.mark.parametrize("prune", [0.0, 0.01])
+def test_b1_is_ppo(objective, prune):
+    nu = weights.optimal_weights(1, M_max=10, objective=objective, prune=prune)
+    np.testing.assert_array_equal(nu, [1.0])
+    assert weights.clip_epsilon(0.2, nu) == 0.2
+    assert weights.tv_change_factor(nu, 1) == 1.0
+
+
+def kkt_residuals(nu, B, objective):
+    """Stationarity residual, smallest dual variable and complementary slackness of
+    nu for eq. (40) ("ess") or eq. (38) ("tv"), multipliers fitted by least squares
+    over the equality constraints, the ESS constraint and the active bounds nu_i = 0."""
+    M = nu.size
+    c = np.arange(1.0, M + 1)
+    active = np.flatnonzero(nu < 1e-6)
+    bounds = -np.eye(M)[:, active]  # gradient of -nu_i <= 0 is -e_i
+    if objective == "ess":  # grad ||nu||^2 + lam1 * 1 + lam2 * c + kappa . (-e_i) = 0
+        grad, A = 2 * nu, np.column_stack([np.ones(M), c, bounds])
+        duals_start, slack = 2, 0.0  # lam1, lam2 are free (equalities)
+    else:  # grad c.nu + lam * 1 + mu * 2 nu + kappa . (-e_i) = 0, mu >= 0
+        grad, A = c, np.column_stack([np.ones(M), 2 * nu, bounds])
+        duals_start, slack = 1, nu @ nu - 1 / B
+    mult, *_ = np.linalg.lstsq(A, -grad, rcond=None)
+    stationarity = np.abs(grad + A @ mult).max()
+    duals = mult[duals_start:]  # mu (tv only) and kappa must be >= 0
+    comp = abs(mult[1] * slack) if objective == "tv" else 0.0
+    return stationarity, (duals.min() if duals.size else 0.0), comp
+
+
+@pytest.mark.parametrize("B,M_max", CASES)
+def test_theorem5_optimal(B, M_max):
+    nu = padded(weights.optimal_weights(B, M_max, "ess", prune=0), M_max)
+    c = np.arange(1.0, M_max + 1)
+    assert abs(nu.sum() - 1) < 1e-9 and abs(nu @ c - B) < 1e-9 and nu.min() >= 0
+    stat, dual_min, _ = kkt_residuals(nu, B, "ess")
+    assert stat < 1e-7 and dual_min > -1e-7
+    # Random feasible points of eq. (40): a random distribution mixed with e_0 or
+    # e_{M-1} so that E[i+1] = B exactly; none may have a smaller sum nu_i^2.
+    q = np.random.default_rng(B * 100 + M_max).dirichlet(np.full(M_max, 0.5), size=2000)
+    m = q @ c
+    end = np.where(m > B, 0, M_max - 1)
+    t = np.where(m > B, (m - B) / (m - 1), (B - m) / (M_max - m))
+    q = (1 - t)[:, None] * q + t[:, None] * np.eye(M_max)[end]
+    np.testing.assert_allclose(q @ c, B, atol=1e-9)
+    assert np.min(np.sum(q * q, axis=1)) >= nu @ nu - 1e-12
+    # Beats the uniform Theorem 3 weights: ESS >= 2B-1.
+    assert weights.effective_sample_size(nu) >= 2 * B - 1 - 1e-9
+
+
+@pytest.mark.parametrize("B,M_max", CASES + [(2, 2), (4, 4)])
+def test_theorem4_optimal(B, M_max):
+    nu = padded(weights.optimal_weights(B, M_max, "tv", prune=0), M_max)
+    c = np.arange(1.0, M_max + 1)
+    assert abs(nu.sum() - 1) < 1e-9 and nu @ nu <= 1 / B + 1e-9 and nu.min() >= 0
+    if M_max > B:  # at M_max = B the feasible set is one point, no multipliers exist
+        stat, dual_min, comp = kkt_residuals(nu, B, "tv")
+        assert stat < 1e-5 and dual_min > -1e-7 and comp < 1e-7
+    # Random feasible points of eq. (38): a random distribution q mixed with the
+    # uniform u over M_max until ||q||^2 <= 1/B; none may have a smaller E[i+1].
+    q = np.random.default_rng(B * 100 + M_max).dirichlet(np.full(M_max, 0.5), size=2000)
+    sq = np.sum(q * q, axis=1)
+    keep = np.sqrt(np.clip((1 / B - 1 / M_max) / np.maximum(sq - 1 / M_max, 1e-300), 0, 1))
+    q = keep[:, None] * q + (1 - keep)[:, None] / M_max
+    assert np.max(np.sum(q * q, axis=1)) <= 1 / B + 1e-12
+    assert np.min(q @ c) >= nu @ c - 1e-9
+    # Beats the uniform Theorem 2 weights: TV factor >= 2B/(B+1).
+    assert weights.tv_change_factor(nu, B) >= 2 * B / (B + 1) - 1e-9
+
+
+def truncated_linear_ess(B, M_max):
+    """Closed form of eq. (40) from its KKT conditions: nu_i = max(0, a - b i);
+    try every support size K and keep the feasible profile of least sum nu_i^2."""
+    best = None
+    for K in range(1, M_max + 1):
+        i = np.arange(K)
+        A = np.array([[K, -i.sum()], [(i + 1).sum(), -(i * (i + 1)).sum()]], dtype=float)
+        a, b = np.linalg.lstsq(A, [1.0, B], rcond=None)[0]
+        nu = padded(a - b * i, M_max)
+        if nu.min() >= -1e-12 and abs(nu.sum() - 1) < 1e-9 and abs(nu @ np.arange(1, M_max + 1) - B) < 1e-9:
+            if best is None or nu @ nu < best @ best:
+                best = nu
+    return best
+
+
+def truncated_linear_tv(B, M_max):
+    """Closed form of eq. (38) from its KKT conditions: nu_i proportional to
+    max(0, t - i), with t set so that sum nu_i^2 = 1/B (the constraint is active for B > 1)."""
+    i = np.arange(M_max)
+    profile = lambda t: np.maximum(0, t - i) / np.maximum(0, t - i).sum()
+    t = scipy.optimize.brentq(lambda t: profile(t) @ profile(t) - 1 / B, 1.0, 1e8, xtol=1e-13)
+    return profile(t)
+
+
+@pytest.mark.parametrize("B,M_max", CASES)
+def test_weights_closed_form_profiles(B, M_max):
+    ess = padded(weights.optimal_weights(B, M_max, "ess", prune=0), M_max)
+    np.testing.assert_allclose(ess, truncated_linear_ess(B, M_max), rtol=0, atol=1e-8)
+    tv = padded(weights.optimal_weights(B, M_max, "tv", prune=0), M_max)
+    np.testing.assert_allclose(tv, truncated_linear_tv(B, M_max), rtol=0, atol=1e-6)
+
+
+def test_weights_pruning_drops_tail_and_renormalises():
+    raw = weights.optimal_weights(3, 12, "tv", prune=0)
+    nu = weights.optimal_weights(3, 12, "tv", prune=0.06)
+    kept = raw[raw >= 0.06]
+    assert nu.size == kept.size < raw.size
+    np.testing.assert_allclose(nu, kept / kept.sum(), rtol=1e-12)
+
+
+def test_weights_pruning_keeps_a_weight_at_the_threshold(monkeypatch):
+    """Only weights below `prune` are dropped: one at it is kept, to the solver's
+    tolerance TOL. Table 2's nu (Theorem 5, eq. (40), B = 2) keeps its 0.1 at
+    --prune 0.1, though SLSQP returns it a round-off below 0.1; a weight clearly
+    below the threshold goes and the rest are renormalised."""
+    table2 = weights.optimal_weights(2)
+    np.testing.assert_array_equal(weights.optimal_weights(2, prune=0.1), table2)
+    np.testing.assert_allclose(table2, [0.4, 0.3, 0.2, 0.1], rtol=0, atol=1e-9)
+    # a solver that returns the weights exactly: 0.1 is at the threshold
+    exact = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.array([0.4, 0.3, 0.2, 0.1] + [0.0] * 6),
+                                                          success=True, message="ok")
+    monkeypatch.setattr(scipy.optimize, "minimize", exact)
+    np.testing.assert_allclose(weights.optimal_weights(2, prune=0.1), [0.4, 0.3, 0.2, 0.1], rtol=1e-12)
+    assert weights.optimal_weights(2, prune=0.1 + weights.TOL / 2).size == 4          # within the tolerance
+    np.testing.assert_allclose(weights.optimal_weights(2, prune=0.1 + 1e-6), [4 / 9, 3 / 9, 2 / 9], rtol=1e-12)
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: weights.optimal_weights(0), r"B must be an integer >= 1"),
+    (lambda: weights.optimal_weights(2.5), r"B must be an integer >= 1"),
+    (lambda: weights.optimal_weights(3, M_max=4, objective="ess"), r"M_max >= 2B-1 = 5"),
+    (lambda: weights.optimal_weights(3, M_max=2, objective="tv"), r"M_max >= B = 3"),
+    (lambda: weights.optimal_weights(2, prune=1.0), r"prune must be in \[0, 1\)"),
+    (lambda: weights.optimal_weights(2, prune=-0.1), r"prune must be in \[0, 1\)"),
+    (lambda: weights.optimal_weights(2, prune=0.5), r"prune=0.5 removes every weight"),
+    (lambda: weights.optimal_weights(2, objective="kl"), r"objective must be 'ess'"),
+    (lambda: weights.clip_epsilon(0.0, [1.0]), r"eps_ppo must be positive and finite"),
+    (lambda: weights.clip_epsilon(-0.2, [1.0]), r"eps_ppo must be positive and finite"),
+    (lambda: weights.clip_epsilon(math.inf, [1.0]), r"eps_ppo must be positive and finite"),
+    (lambda: weights.effective_sample_size([0.5, 0.6]), r"sum nu_i = 1"),
+    (lambda: weights.tv_change_factor([1.0], 0), r"B must be an integer >= 1"),
+    (lambda: weights.uniform_weights(0), r"M must be an integer >= 1"),
+    (lambda: weights.policy_weights("optimal", 2),
+     r"uniform-m-b, uniform-2b-1, optimal-tv, optimal-ess"),
+])
+def test_weights_bad_input(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_weights_large_m_max_and_the_single_feasible_point():
+    """The paper suggests a large M_max; the optimum does not move. With M_max = B,
+    Theorem 4's only feasible nu is uniform (sum nu_i^2 >= 1/M, equality only there)."""
+    np.testing.assert_allclose(weights.optimal_weights(2, 100, "ess"), [0.4, 0.3, 0.2, 0.1], atol=1e-9)
+    np.testing.assert_allclose(padded(weights.optimal_weights(3, 90, "ess", 0), 90),
+                               padded(weights.optimal_weights(3, 7, "ess", 0), 90), atol=1e-9)
+    np.testing.assert_array_equal(weights.optimal_weights(13, 13, "tv", 0), np.full(13, 1 / 13))
+
+
+def test_weights_solver_failure_is_an_error(monkeypatch):
+    fail = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.full(10, 0.1), success=False,
+                                                         message="Iteration limit reached")
+    monkeypatch.setattr(scipy.optimize, "minimize", fail)
+    with pytest.raises(RuntimeError, match="Iteration limit reached"):
+        weights.optimal_weights(2)
+    # "Success" with infeasible weights (E[i+1] = 5.5, not B = 2) is also refused.
+    lie = lambda *a, **k: scipy.optimize.OptimizeResult(x=np.full(10, 0.1), success=True, message="ok")
+    monkeypatch.setattr(scipy.optimize, "minimize", lie)
+    with pytest.raises(RuntimeError, match="violates its constraints by 3.5"):
+        weights.optimal_weights(2)
+
+
+def test_weights_cli_table(capsys):
+    assert weights.main(["--B", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = re.split(r"\s{2,}", lines[1].strip())
+    rows = {r[0]: dict(zip(header, r)) for r in (re.split(r"\s{2,}", ln.strip()) for ln in lines[2:])}
+    assert len(rows) == 4
+    t5 = rows["Theorem 5 (optimal ESS)"]
+    assert float(t5["eps_GePPO"]) == pytest.approx(0.1, abs=1e-4)
+    assert int(t5["M"]) == 4 and float(t5["ESS/n"]) == pytest.approx(10 / 3, abs=1e-3)
+    assert [float(w) for w in t5["nu"].split()] == [0.4, 0.3, 0.2, 0.1]
+    assert float(rows["Theorem 2 (uniform, M=B)"]["TV factor"]) == pytest.approx(4 / 3, abs=1e-4)
+
+
+def test_weights_cli_bad_input_is_an_argparse_error():
+    script = Path(weights.__file__)
+    out = subprocess.run([sys.executable, str(script), "--B", "6"], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "M_max >= 2B-1 = 11" in out.stderr and "Traceback" not in out.stderr
+
+
+# ====================================================================================================
+# geppo.py: the objective against PPO's and a per-sample loop, the bound terms, what learn passes
+# between the pieces, whole runs by a fixed seed
+# ====================================================================================================
 def test_objective_with_one_policy_is_ppos_clipped_surrogate():
     theta, p, log_std, s, a, logp_beh, r_k, w, adv = objective_batch(seed=6, n=40)
     logp_beh = nets.policy_logp(p, log_std, s, a)[0] + 0.3 * np.random.default_rng(1).standard_normal(40)

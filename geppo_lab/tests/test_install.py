@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-import rundir
+import geppo_lab
+from geppo_lab import rundir
 
-from conftest import HERE, read_log
+from geppo_lab.tests.helpers import HERE, read_log
 
 
 LOCK_FILE = os.path.join(HERE, "requirements-lock.txt")
@@ -138,10 +139,11 @@ def test_a_shipped_run_is_reproduced_row_for_row(tmp_path):
     assert len(again) == len(shipped) == REPRO_UPDATES
 
 
-def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
-    """pip wheel . (setuptools, no network) makes a wheel that holds every module of the
-    repository, each .py here but the tests, and nothing else besides its metadata; it
-    requires what requirements.txt does, with the same lower bounds."""
+CORE = ("geppo", "nets", "vtrace", "weights")     # the algorithm, at the root; the rest is the package geppo_lab
+
+
+def build_wheel(tmp_path):
+    """pip wheel of a copy of the repository (setuptools, no network): the wheel's path."""
     from importlib.util import find_spec
     if find_spec("setuptools") is None:
         pytest.skip("setuptools is not installed: pip install 'setuptools>=70.1' to build the wheel without a network")
@@ -149,23 +151,30 @@ def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
         pytest.skip("this setuptools makes no wheel without the wheel package: pip install 'setuptools>=70.1' "
                     "(or wheel) to build it without a network")
     src = tmp_path / "src"                      # a copy: a build leaves build/ and *.egg-info/ beside the sources
-    src.mkdir()
-    for f in os.listdir(HERE):
-        if os.path.isfile(os.path.join(HERE, f)) and not f.startswith("."):
-            shutil.copy(os.path.join(HERE, f), src)
+    shutil.copytree(HERE, src, ignore=shutil.ignore_patterns(".*", "results", "docs", "runs", "build", "*.egg-info",
+                                                             "__pycache__"))
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
                            "-w", str(tmp_path / "dist"), str(src)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    import zipfile
     (wheel,) = (tmp_path / "dist").glob("*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    tracked = subprocess.run(["git", "-C", HERE, "ls-files", "*.py"], capture_output=True, text=True)
-    files = tracked.stdout.split() if tracked.returncode == 0 and tracked.stdout.strip() else os.listdir(HERE)
-    modules = {f for f in files if f.endswith(".py") and "/" not in f     # a user's own scripts aside
-               and not f.startswith("test_") and f != "conftest.py"}
-    assert {"geppo.py", "nets.py", "vtrace.py", "weights.py", "envs.py", "rundir.py", "runs.py", "cli.py", "agent.py"} <= modules
-    assert {n for n in names if ".dist-info/" not in n} == modules
-    (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
+    return wheel
+
+
+def test_the_wheel_holds_four_modules_and_one_package_and_requirements_txt(tmp_path):
+    """The wheel holds the algorithm's four modules and the package geppo_lab (each of its
+    modules, none of its tests) and nothing else besides its metadata, so that installed
+    it adds four top-level names and one package; it requires what requirements.txt does,
+    with the same lower bounds."""
+    import zipfile
+    wheel = build_wheel(tmp_path)
+    names = {n for n in zipfile.ZipFile(wheel).namelist() if ".dist-info/" not in n}
+    package = {f"geppo_lab/{f}" for f in os.listdir(os.path.join(HERE, "geppo_lab")) if f.endswith(".py")}
+    assert {"geppo_lab/cli.py", "geppo_lab/__init__.py", "geppo_lab/sweep.py"} <= package
+    assert names == {f"{m}.py" for m in CORE} | package
+    (top,) = [n for n in zipfile.ZipFile(wheel).namelist() if n.endswith(".dist-info/top_level.txt")] or [None]
+    if top:
+        assert sorted(zipfile.ZipFile(wheel).read(top).decode().split()) == sorted([*CORE, "geppo_lab"])
+    (meta,) = [n for n in zipfile.ZipFile(wheel).namelist() if n.endswith(".dist-info/METADATA")]
     requires = [line.split(":", 1)[1].replace(" ", "") for line in zipfile.ZipFile(wheel).read(meta).decode().splitlines()
                 if line.startswith("Requires-Dist:")]
     wanted = [line.split("#")[0].strip().replace(" ", "") for line in open(os.path.join(HERE, "requirements.txt"))]
@@ -173,27 +182,71 @@ def test_the_wheel_holds_every_module_and_requirements_txt(tmp_path):
     assert 'matplotlib;extra=="plot"' in requires
 
 
+def test_installed_the_commands_and_the_python_names_work_from_another_directory(tmp_path):
+    """The wheel installed into a directory of its own (no clone on the path): from another
+    directory, the geppo command (pyproject.toml's script, geppo_lab.cli:run) trains and
+    prints its commands as `geppo ...`, `python -m geppo_lab.sweep --dry-run` lists its runs,
+    geppo_lab.load_policy loads the agent, and a user's own stats.py or cli.py beside
+    their script shadows nothing of ours."""
+    wheel = build_wheel(tmp_path)
+    site = tmp_path / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", str(site),
+                           str(wheel)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    work = tmp_path / "work"
+    work.mkdir()
+    for own in ("stats", "cli", "envs", "plot"):          # a user's own modules of the same names
+        (work / f"{own}.py").write_text("raise ImportError('the user\'s own module was imported')\n")
+    (tmp_path / "bin").mkdir()
+    env = {**os.environ, "PYTHONPATH": str(site), "PATH": f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}"}
+    script = tmp_path / "bin" / "geppo"                   # what pip writes for the console script
+    script.write_text(f"#!{sys.executable}\nimport sys\nfrom geppo_lab.cli import run\nsys.exit(run())\n")
+    script.chmod(0o755)
+    proc = subprocess.run(["geppo", "--env", "Pendulum-v1", "--n", "256", "--minibatches", "4", "--epochs", "1",
+                           "--total-steps", "512", "--out", "run"], cwd=work, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "  evaluate it    geppo --evaluate run --episodes 10\n" in proc.stdout
+    cfg = json.load(open(work / "run" / "config.json"))
+    assert cfg["command"].startswith("python ") and cfg["command"].endswith(
+        "geppo.py --env Pendulum-v1 --n 256 --minibatches 4 --epochs 1 --total-steps 512 --out run")
+    code = "import numpy as np, geppo_lab; print(geppo_lab.load_policy('run')(np.zeros(3)).shape)"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "(1,)", proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "geppo_lab.sweep", "--envs", "Pendulum-v1", "--seeds", "0-1",
+                           "--dry-run"], cwd=work, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.startswith("6 runs"), proc.stdout + proc.stderr
+
+
 def local_imports(path, top_level_only=False):
-    """The repository's modules that the file at path imports: anywhere in it (a function's
-    import too), or with top_level_only those that load with it."""
+    """The repository's modules that the file at path imports, as names: a core module's
+    ("geppo"), a package module's ("geppo_lab.runs"; `from geppo_lab import runs` too, and
+    the package itself "geppo_lab"); anywhere in it (a function's import too), or with
+    top_level_only those that load with it."""
     tree = ast.parse(open(path).read())
-    local = {f[:-3] for f in os.listdir(HERE) if f.endswith(".py")}
+    pkg = {"geppo_lab." + f[:-3] for f in os.listdir(os.path.join(HERE, "geppo_lab")) if f.endswith(".py")}
+    local = set(CORE) | pkg | {"geppo_lab"}
     nodes = tree.body if top_level_only else ast.walk(tree)
     found = set()
     for node in nodes:
         if isinstance(node, ast.Import):
-            found |= {a.name.split(".")[0] for a in node.names}
+            found |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            found.add(node.module.split(".")[0])
-    return found & local
+            subs = {f"{node.module}.{a.name}" for a in node.names} & pkg
+            found |= subs or {node.module}
+    return {m.removesuffix(".__init__") for m in found} & local
 
 
 def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
     """No module imports one that imports it, at any depth and by any import (one inside a
-    function too), and geppo.py loads only the networks and V-trace."""
-    modules = [f[:-3] for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")
-               and f != "conftest.py"]
-    graph = {m: local_imports(os.path.join(HERE, m + ".py")) - {m} for m in modules}
+    function too), the package's modules included; the core imports nothing of the
+    package; geppo.py loads only the networks and V-trace."""
+    files = {m: os.path.join(HERE, m + ".py") for m in CORE}
+    files.update({"geppo_lab." + f[:-3]: os.path.join(HERE, "geppo_lab", f)
+                  for f in os.listdir(os.path.join(HERE, "geppo_lab")) if f.endswith(".py")})
+    files["geppo_lab"] = files.pop("geppo_lab.__init__")
+    graph = {m: local_imports(path) - {m} for m, path in files.items()}
+    assert len(graph) >= 14 and "geppo_lab.sweep" in graph
 
     def reach(m, seen):
         for d in graph.get(m, ()):
@@ -203,39 +256,22 @@ def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
         return seen
     circles = sorted(m for m in graph if m in reach(m, set()))
     assert circles == [], f"modules on an import circle: {circles} ({ {m: sorted(graph[m]) for m in circles} })"
-    assert local_imports(os.path.join(HERE, "geppo.py"), top_level_only=True) == {"nets", "vtrace"}
-    assert graph["geppo"] == {"nets", "vtrace"}            # the script's hand-over to cli.py is no import
+    assert local_imports(files["geppo"], top_level_only=True) == {"nets", "vtrace"}
+    assert graph["geppo"] == {"nets", "vtrace"}            # the script's hand-over to the package is no import
     for low in ("nets", "vtrace", "weights"):
         assert graph[low] == set(), f"{low}.py is at the bottom and imports {graph[low]}"
-    assert not any("geppo" in graph[m] for m in ("envs", "runs", "agent"))
-
-
-def test_the_installed_geppo_command_trains_and_names_itself_in_what_it_prints(tmp_path):
-    """pip install makes a `geppo` command (pyproject.toml's script, cli:run); a run it starts
-    prints its commands as `geppo ...`, and config.json keeps the portable python geppo.py form."""
-    assert re.search(r'^\[project\.scripts\]\ngeppo = "cli:run"', open(os.path.join(HERE, "pyproject.toml")).read(), re.M)
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    script = bin_dir / "geppo"          # what pip writes for the script: the interpreter, then cli.run
-    script.write_text(f"#!{sys.executable}\nimport sys\nsys.path.insert(0, {HERE!r})\nfrom cli import run\nrun()\n")
-    script.chmod(0o755)
-    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
-    proc = subprocess.run(["geppo", "--env", "Pendulum-v1", "--n", "256", "--minibatches", "4", "--epochs", "1",
-                           "--total-steps", "512", "--out", "run"], cwd=tmp_path, env=env, capture_output=True,
-                          text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    assert "  evaluate it    geppo --evaluate run --episodes 10\n" in proc.stdout
-    assert json.load(open(tmp_path / "run" / "config.json"))["command"].startswith("python ")
-    assert json.load(open(tmp_path / "run" / "config.json"))["command"].endswith(
-        "geppo.py --env Pendulum-v1 --n 256 --minibatches 4 --epochs 1 --total-steps 512 --out run")
+    assert not any("geppo" in graph[m] for m in ("geppo_lab.envs", "geppo_lab.runs", "geppo_lab.agent"))
+    assert "geppo" in graph["geppo_lab.cli"] and "geppo_lab.runs" in graph["geppo_lab.cli"]     # the graph sees both kinds
+    assert graph["geppo_lab"] == {"geppo", "geppo_lab.cli", "geppo_lab.agent"}
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="counts threads in /proc")
 def test_the_program_keeps_blas_to_one_thread_however_it_is_started():
-    """geppo.py sets BLAS to one thread before numpy loads it; cli.py (the `geppo` command,
-    cli.train) must import it first, or numpy starts one BLAS thread per core. The
-    threads of the process after `import cli` with the variables unset, against set."""
-    code = "import cli; print([x for x in open('/proc/self/status') if x.startswith('Threads')][0].split()[1])"
+    """geppo.py sets BLAS to one thread before numpy loads it; the package (the `geppo`
+    command, geppo_lab.train, python -m geppo_lab.sweep) must import it first, or numpy
+    starts one BLAS thread per core. The threads of the process after `import
+    geppo_lab.cli` with the variables unset, against set."""
+    code = "import geppo_lab.cli; print([x for x in open('/proc/self/status') if x.startswith('Threads')][0].split()[1])"
     unset = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                               "MKL_NUM_THREADS")}
     threads = [subprocess.run([sys.executable, "-c", code], cwd=HERE, env=env, capture_output=True, text=True,

@@ -1,8 +1,8 @@
 """How fast is GePPO here, measured against the environment it trains on.
 
-    python bench.py [--env HalfCheetah-v4] [--steps 50000] [--repeats 3] [--quick] [--json FILE] [--geppo-args "..."]
-    python bench.py --hidden-pi 400 300 --sb3-python /path/to/venv/bin/python   # Appendix E's wide policy, SB3 beside it
-    python bench.py --self-check        # checks the benchmark's own reference code, in a second
+    python -m geppo_lab.bench [--env HalfCheetah-v4] [--steps 50000] [--repeats 3] [--quick] [--json FILE] [--geppo-args "..."]
+    python -m geppo_lab.bench --hidden-pi 400 300 --sb3-python /path/to/venv/bin/python   # Appendix E's wide policy, SB3 beside it
+    python -m geppo_lab.bench --self-check        # checks the benchmark's own reference code, in a second
 
 Measured side by side in one run (OMP_NUM_THREADS=1 everywhere, one core each):
   env alone      gym.make(env) stepped with actions drawn beforehand: the limit
@@ -40,8 +40,9 @@ os.environ["OMP_NUM_THREADS"] = "1"      # before numpy loads BLAS, and inherite
 import numpy as np
 
 import vtrace
+from geppo_lab.rundir import GEPPO_PY
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+HERE = os.path.dirname(GEPPO_PY)     # the clone: geppo.py and its git history
 MiB = 1024.0                             # ru_maxrss is in KiB on Linux
 
 
@@ -420,11 +421,11 @@ def self_check():
     assert np.allclose(adv, [1.5 + 0.5 * 0.5 * 2.0, 2.0, 3.5]), adv
     assert bench_vtrace(1000)["max_diff"] < 1e-10 and split([{"time": "1"}]) is None
     assert split([{"t_env": "1", "t_policy": "2", "t_update": "3", "time": "7"}])["other"] == 1
-    print("bench.py self-check: ok")
+    print("geppo_lab.bench self-check: ok")
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m geppo_lab.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     arg = p.add_argument
     arg("--env", default="HalfCheetah-v4")
     arg("--steps", type=int, default=50_000, help="environment steps of each training run")
@@ -437,7 +438,7 @@ def main():
     arg("--wide", type=int, nargs="+", default=[400, 300], help="policy sizes of the wide minibatch step (Appendix E)")
     arg("--sb3-python", default=sys.executable, help="an interpreter with stable_baselines3 (default: this one)")
     arg("--geppo-args", default="", help='extra flags for geppo.py, e.g. "--lr-actor 1e-4"')
-    arg("--self-check", action="store_true", help="check bench.py's own reference code and exit")
+    arg("--self-check", action="store_true", help="check the benchmark's own reference code and exit")
     a = p.parse_args()
     if a.self_check:
         return self_check()

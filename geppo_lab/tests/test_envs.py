@@ -13,13 +13,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import agent
-import cli
-import envs
+import geppo_lab
+from geppo_lab import agent
+from geppo_lab import cli
+from geppo_lab import envs
 import geppo
-import runs
+from geppo_lab import runs
 
-from conftest import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN, files_of
+from geppo_lab.tests.helpers import HERE, SMOKE, run, read_log, load, ENV_MODULE, HOSTILE_RUN, files_of
 
 
 class Poisoned(gym.Wrapper):
@@ -202,7 +203,7 @@ def test_dict_observations_are_flattened(tmp_path, count_env):
     o, _ = env.reset(seed=0)
     flat = gym.spaces.flatten(env.observation_space, o)
     np.testing.assert_array_equal(flat, np.concatenate([o["a"].ravel(), [o["z"]]]))
-    act = agent.load_policy(out)
+    act = geppo_lab.load_policy(out)
     np.testing.assert_array_equal(act(o), act(flat))
     assert not np.array_equal(act(o), act(flat + 1))
 
@@ -500,7 +501,7 @@ def test_an_env_whose_close_fails_is_named_before_anything_is_written(tmp_path, 
         cli.main(["--env", hostile[0], *kwargs, *HOSTILE_RUN, "--out", out])
     assert f"error: {hostile[0]} failed in close(): RuntimeError: the viewer was never opened" in str(e.value.code)
     assert not os.path.exists(out)
-    import sweep
+    from geppo_lab import sweep
     with pytest.raises(SystemExit):
         sweep.main(["--envs", hostile[0], "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path), "--dry-run",
                     "--", *kwargs])

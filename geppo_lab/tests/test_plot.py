@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-import plot
-import stats
-import tables
+from geppo_lab import plot
+from geppo_lab import stats
+from geppo_lab import tables
 
-from conftest import HERE, run, fake_run, make_fake_sweep, write_run
+from geppo_lab.tests.helpers import HERE, run, fake_run, make_fake_sweep, write_run
 
 
 def test_plot_window_is_in_steps(tmp_path, capsys):
@@ -24,14 +24,14 @@ def test_plot_window_is_in_steps(tmp_path, capsys):
 
 def test_plot_table_cli_needs_no_matplotlib(tmp_path):
     make_fake_sweep(str(tmp_path))
-    code = ("import sys, plot; plot.main([sys.argv[1], '--table', '--no-plots']); "
+    code = ("import sys; from geppo_lab import plot; plot.main([sys.argv[1], '--table', '--no-plots']); "
             "assert 'matplotlib' not in sys.modules")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "150.0 +- 50.0" in out.stdout
     assert "150.0 +- 50.0" in (tmp_path / "results.md").read_text()
     # without matplotlib the table still works and drawing says what to install
-    code = "import sys; sys.modules['matplotlib'] = None; import plot; plot.main([sys.argv[1], '--table'])"
+    code = "import sys; sys.modules['matplotlib'] = None; from geppo_lab import plot; plot.main([sys.argv[1], '--table'])"
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
     assert out.returncode == 1 and "150.0 +- 50.0" in out.stdout and "pip install matplotlib" in out.stderr
 

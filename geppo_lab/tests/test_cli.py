@@ -1,4 +1,4 @@
-"""cli.py: the flags and their checks, the per-env defaults, cli.train from
+"""cli.py: the flags and their checks, the per-env defaults, geppo_lab.train from
 Python, --evaluate and --video, and the messages for what a run cannot do."""
 import dataclasses
 import json
@@ -13,23 +13,24 @@ import sys
 import numpy as np
 import pytest
 
-import cli
+import geppo_lab
+from geppo_lab import cli
 import geppo
 import nets
-import plot
-import rundir
+from geppo_lab import plot
+from geppo_lab import rundir
 import weights
 
-from conftest import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
+from geppo_lab.tests.helpers import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
 
 
 def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
-    """cli.train takes the flags by name, with their defaults and checks, and makes the
+    """geppo_lab.train takes the flags by name, with their defaults and checks, and makes the
     run the command line makes: the same progress.csv and checkpoint, a config.json
     whose command makes it again."""
     monkeypatch.chdir(tmp_path)
     cmd = run(tmp_path, "cmd", "--total-steps", "768", "--lr-actor", "1e-4", "--hidden-pi", "32", "16")
-    out = cli.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
+    out = geppo_lab.train(env="Hopper-v4", total_steps=768, out=str(tmp_path / "py"), seed=3, n=256, minibatches=8,
                       epochs=2, lr_actor=1e-4, hidden_pi=(32, 16))
     assert out == str(tmp_path / "py") and read_log(out) == read_log(cmd) and len(read_log(out)) == 2
     a, b = load(cmd), load(out)
@@ -41,13 +42,13 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
     remade = vars(cli.configure(p, args))
     assert len(c.keys() & remade.keys()) > 25 and all(remade[k] == c[k] for k in c.keys() & remade.keys() - {"out"})
     with pytest.raises(ValueError, match="--gamma must lie in"):
-        cli.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
+        geppo_lab.train(env="Hopper-v4", gamma=1.5, out=str(tmp_path / "bad"))
     with pytest.raises(TypeError, match="no setting 'learning_rate'"):
-        cli.train(env="Hopper-v4", learning_rate=1e-3)
+        geppo_lab.train(env="Hopper-v4", learning_rate=1e-3)
     with pytest.raises(ValueError, match="unknown environment 'NoSuchEnv-v0'"):
-        cli.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
+        geppo_lab.train(env="NoSuchEnv-v0", out=str(tmp_path / "bad"))
     with pytest.raises(ValueError, match="not JSON of finite numbers"):
-        cli.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
+        geppo_lab.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
 
 
@@ -321,14 +322,14 @@ def test_train_takes_numpy_numbers_as_the_python_numbers_they_are(tmp_path, host
     """numpy scalars in env_kwargs, as in seed or lr_actor: the numbers they are, in
     config.json and the command that makes the run again; a value JSON has no form for
     is refused with the command line's message."""
-    out = cli.train(env=hostile[0], env_kwargs={"width": np.float32(3.0), "actions": np.int64(2)}, seed=np.int64(1),
+    out = geppo_lab.train(env=hostile[0], env_kwargs={"width": np.float32(3.0), "actions": np.int64(2)}, seed=np.int64(1),
                     lr_actor=np.float32(1e-3), total_steps=np.int64(512), n=256, minibatches=8, epochs=1,
                     out=str(tmp_path / "np"))
     cfg = json.load(open(os.path.join(out, "config.json")))
     assert cfg["env_kwargs"] == {"width": 3.0, "actions": 2} and isinstance(cfg["env_kwargs"]["actions"], int)
     assert load(out)["act_high"].tolist() == [1.5, 1.5]
     with pytest.raises(ValueError, match="--env-kwargs: .*not JSON"):
-        cli.train(env=hostile[0], env_kwargs={"width": {1, 2}}, out=str(tmp_path / "bad"))
+        geppo_lab.train(env=hostile[0], env_kwargs={"width": {1, 2}}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
 
 
@@ -342,11 +343,11 @@ TABLE2 = {"gamma": 0.995, "lam": 0.97, "c_bar": 1.0, "epochs": 10, "minibatches"
 def test_every_table2_default_is_the_runs_setting_and_config_json_says_so(tmp_path):
     """Every default of Table 2 as the settings of a run given no flag, and as its
     config.json records them (eps: Lemma 4's 0.2 / E_nu[i + 1] = 0.1; PPO: N = 2048)."""
-    import runs
+    from geppo_lab import runs
     out = str(tmp_path / "defaults")
     parser, args = cli.parse_args(["--out", out])
     cfg = cli.configure(parser, args)
-    d, lock = runs.new_run_dir(parser, cfg, [cli.GEPPO, "--out", out])
+    d, lock = runs.new_run_dir(parser, cfg, [cli.GEPPO_PY, "--out", out])
     os.close(lock)
     written = json.load(open(os.path.join(d, "config.json")))
     for settings in (vars(cfg), written):

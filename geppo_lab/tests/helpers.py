@@ -1,7 +1,7 @@
-"""What several test files share: the paths, small networks, whole runs of a
-few updates, a user's env module (count_env) and misbehaving envs (hostile),
-fake runs for tables.py, plot.py and sweep.py, and the draws of a few seeds
-enumerated."""
+"""What several test files share (test_geppo.py at the root too): the paths, small
+networks, whole runs of a few updates, a user's env module (count_env) and
+misbehaving envs (hostile), the fixtures conftest.py hands to pytest, fake runs for
+tables, plot and sweep, and the draws of a few seeds enumerated."""
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -17,24 +17,13 @@ import time
 import numpy as np
 import pytest
 
-import cli
+from geppo_lab import cli
 import nets
-import rundir
+from geppo_lab import rundir
 
-HERE = os.path.dirname(os.path.abspath(__file__))     # the scripts under test, README.md and docs/
-
-
-SIZES = [5, 7, 6, 3]     # a small net keeps the check fast and still has two hidden layers
+HERE = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))   # the repository: geppo.py, README.md, docs/
 
 
-def small_policy(seed=0):
-    rng = np.random.default_rng(seed)
-    theta = nets.policy_init(SIZES, np.array([0.5, 1.0, 2.0]), rng)
-    theta[:-3] += 0.3 * rng.standard_normal(theta.size - 3)   # move off the 0.01-gain init
-    *p, log_std = nets.views(theta, nets.policy_shapes(SIZES))
-    s = rng.standard_normal((9, SIZES[0]))
-    a = rng.standard_normal((9, SIZES[-1]))
-    return theta, p, log_std, s, a, rng
 
 
 def snapshot(x):
@@ -64,6 +53,19 @@ def record(monkeypatch, module, name):
         return out
     monkeypatch.setattr(module, name, wrapper)
     return calls
+
+
+def tool(name):
+    """A tool of the package as the README runs it, python -m geppo_lab.NAME."""
+    return [sys.executable, "-m", f"geppo_lab.{name}"]
+
+
+def repo_env(env=None, **extra):
+    """os.environ (or env) with the repository first on PYTHONPATH, so that a child finds
+    the package from any directory whether or not it is installed; extra: more variables."""
+    env = {**(os.environ if env is None else env), **extra}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (HERE, env.get("PYTHONPATH")) if p)
+    return env
 
 
 SMOKE = ["--env", "Hopper-v4", "--n", "256", "--minibatches", "8", "--epochs", "2", "--seed", "3"]

@@ -15,14 +15,14 @@ import time
 import numpy as np
 import pytest
 
-import cli
+from geppo_lab import cli
 import geppo
 import nets
-import rundir
-import runs
+from geppo_lab import rundir
+from geppo_lab import runs
 import vtrace
 
-from conftest import HERE, record, SMOKE, run, read_log, load, wait_for, files_of
+from geppo_lab.tests.helpers import HERE, record, SMOKE, run, read_log, load, wait_for, files_of
 
 
 @pytest.mark.parametrize("env", ["Hopper-v4", "Ant-v4", "Pendulum-v1", "Hopper-v5"])  # Ant: xpos; Pendulum: state; v5: current ids
@@ -379,7 +379,7 @@ def test_a_resume_checks_the_run_before_it_imports_the_envs_module_and_names_it(
     directory checks all it can (here: an env that differs from the checkpoint's) before
     any import, as --evaluate does and --report never imports; a run that passes says
     which module it imports before importing it."""
-    from conftest import ENV_IDS, HOSTILE_RUN
+    from geppo_lab.tests.helpers import ENV_IDS, HOSTILE_RUN
     module, mark = f"evilmod{next(ENV_IDS)}", tmp_path / "mark"
     (tmp_path / f"{module}.py").write_text(EVIL)
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -22,6 +22,9 @@ import numpy as np
 
 from geppo import ADDED
 
+# the script of a run's commands: geppo.py, beside this package in a clone and once installed
+GEPPO_PY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "geppo.py")
+
 
 def write_atomic(path, write, dir_fd=None):
     """write(f) into path.tmp, on disk before it is renamed to path: an interruption,
@@ -91,7 +94,7 @@ def load_checkpoint(path, like=None):
             "run its command again (config.json's \"command\"): it starts afresh in that directory"
             if died_before_checkpoint(d) else
             "this directory holds a run's logs only (the shipped results keep config.json and progress.csv): "
-            "plot.py and --report read it; to evaluate or continue that run, train it again"
+            "python -m geppo_lab.plot and --report read it; to evaluate or continue that run, train it again"
             if os.path.exists(os.path.join(d, "progress.csv")) else "was the run started with this --out directory?"))
     try:
         f = np.load(path)

@@ -10,7 +10,7 @@ run (main, with the exit statuses). --help shows what follows this paragraph.
     python geppo.py --report runs/RUN_DIR              # weights, TV against its target, ESS, lr
     python geppo.py --env mymodule:MyEnv-v0 --env-kwargs '{"size": 3}'   # your own env (any 1-D Box action space)
 
-From Python, cli.train(env="Hopper-v4", total_steps=200_000, seed=0, lr_actor=1e-4)
+From Python, geppo_lab.train(env="Hopper-v4", total_steps=200_000, seed=0, lr_actor=1e-4)
 takes the same settings, by the flags' names with underscores, and returns the run
 directory.
 """
@@ -28,12 +28,12 @@ import geppo            # first: it keeps BLAS to one thread, which numpy reads 
 import numpy as np
 
 import weights
-from agent import load_policy
-from envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
+from geppo_lab.agent import load_policy
+from geppo_lab.envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
-from rundir import (busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
+from geppo_lab.rundir import (GEPPO_PY, busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
                     upgrade_config)
-from runs import Interrupt, Run, new_run_dir, report, geppo_command
+from geppo_lab.runs import Interrupt, Run, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that configure sets, no flag's
@@ -251,9 +251,6 @@ def configure(parser, args):
     return args
 
 
-GEPPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
-
-
 def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparameters):
     """A new run from Python. The settings are the command line's flags by
     name (lr_actor=1e-4, hidden_pi=[400, 300], env_kwargs={...}), read as the command
@@ -272,7 +269,7 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
         if isinstance(x, np.generic):
             return x.item()
         raise TypeError(f"{x!r} is not JSON")
-    argv = [GEPPO]
+    argv = [GEPPO_PY]
     try:
         for k, v in given.items():
             if isinstance(v, bool) and k in BOOL_FLAGS:      # a switch: its flag, or nothing
@@ -430,7 +427,7 @@ def main(argv=None):
     if args.out == "":        # as for --resume: an unset $DIR in a script
         parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
     cfg = configure(parser, args)
-    out, lock = new_run_dir(parser, cfg, [GEPPO, *(sys.argv[1:] if argv is None else argv)])   # `geppo` too
+    out, lock = new_run_dir(parser, cfg, [GEPPO_PY, *(sys.argv[1:] if argv is None else argv)])   # `geppo` too
     return learn_in(cfg, out, lock)
 
 

@@ -6,15 +6,15 @@ import sys
 
 import numpy as np
 
-from conftest import HERE
+from geppo_lab.tests.helpers import HERE, tool, repo_env
 
 
 def test_bench_quick_reports_every_ratio(tmp_path):
-    subprocess.run([sys.executable, "bench.py", "--self-check"], cwd=HERE, check=True, capture_output=True)
-    bad = subprocess.run([sys.executable, "bench.py", "--repeats", "2"], cwd=HERE, capture_output=True, text=True)
+    subprocess.run([*tool("bench"), "--self-check"], env=repo_env(), check=True, capture_output=True)
+    bad = subprocess.run([*tool("bench"), "--repeats", "2"], env=repo_env(), capture_output=True, text=True)
     assert bad.returncode == 2 and "--repeats must be odd" in bad.stderr
-    out = subprocess.run([sys.executable, os.path.join(HERE, "bench.py"), "--quick", "--json", str(tmp_path / "b.json")],
-                         cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+    out = subprocess.run([*tool("bench"), "--quick", "--json", str(tmp_path / "b.json")],
+                         cwd=tmp_path, env=repo_env(), check=True, capture_output=True, text=True).stdout
     for line in ("GePPO / env alone", "PPO / env alone", "GePPO, 1M steps", "PPO, 1M steps", "peak memory",
                  "V-trace, T = 4,096", "minibatch step, float32", "wide minibatch step, float32: policy 17-400-300-6",
                  "step / matmul", "the rest, us on 128, 64 rows: Adam"):

@@ -10,18 +10,18 @@ import subprocess
 
 import pytest
 
-import agent
-import envs
-import cli
+from geppo_lab import agent
+from geppo_lab import envs
+from geppo_lab import cli
 import geppo
 import nets
-import plot
-import runs
-import tables
+from geppo_lab import plot
+from geppo_lab import runs
+from geppo_lab import tables
 import vtrace
 import weights
 
-from conftest import HERE, make_fake_sweep
+from geppo_lab.tests.helpers import HERE, make_fake_sweep
 
 
 OUTPUT_DIRS = ("runs", ".venv", ".venv-lock")     # made by the README's commands, ignored by git: never repository paths
@@ -43,7 +43,7 @@ def test_readme_paper_map_names_existing_code_and_tests():
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
     modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights, "cli": cli, "agent": agent,
                "runs": runs, "envs": envs}
-    tests = {node.name for f in glob.glob(os.path.join(HERE, "test_*.py"))       # every test file's tests
+    tests = {node.name for f in glob.glob(os.path.join(HERE, "test_*.py")) + glob.glob(os.path.join(HERE, "geppo_lab", "tests", "test_*.py"))
              for node in ast.parse(open(f).read()).body if isinstance(node, ast.FunctionDef)}
     for row in rows:
         paper, _, code, tests = [cell.strip() for cell in row.strip("|").split("|")]
@@ -80,7 +80,8 @@ def readme_repository_paths(text, where="README.md"):
     - every backticked name in the first column of the code table (README.md's "## The code");
     - every argument of a command that looks like a path: in the ```sh blocks (a # comment cut
       off) and in inline code spans that start with `python `, a word (quotes and [ ] stripped)
-      that contains a / or ends in a file extension (plot.py, requirements.txt, results/runs),
+      that contains a / or ends in a file extension (weights.py, requirements.txt, results/runs),
+      and the module file of every `python -m geppo_lab.X` (geppo_lab/X.py),
       is not an option (-x, --x) and is not under runs/ or .venv/, which the commands themselves
       make (runs/RUN_DIR, runs/sweep: the user's output, ignored by git). Commands run from the
       repository's top directory, so these are relative to it, whatever the page."""
@@ -94,7 +95,12 @@ def readme_repository_paths(text, where="README.md"):
     commands = [line.split(" #")[0] for block in re.findall(r"```sh\n(.*?)```", text, re.S) for line in block.splitlines()]
     commands += re.findall(r"`(python [^`]+)`", text)
     for command in commands:
-        for word in command.split():
+        words = command.split()
+        found += [(f"geppo_lab/{tool.split('.')[1]}.py", f"{where}: command ({' '.join(words)})")     # python -m geppo_lab.X
+                  for flag, tool in zip(words, words[1:]) if flag == "-m" and tool.startswith("geppo_lab.")]
+        for before, word in zip(["", *words], words):
+            if before == "-m":
+                continue                                   # a module, named above by its file
             word = word.strip("'\"[]")
             first = word.split("/")[0]
             if (not word.startswith("-") and re.fullmatch(r"[\w.-]+(/[\w.-]*)*", word)
@@ -140,10 +146,10 @@ def test_readme_names_only_tracked_paths():
     pages = doc_files()
     paths = {page: readme_repository_paths(read_doc(page), page) for page in pages}
     found = lambda page: {p for p, _ in paths[page]}
-    assert {"plot.py", "requirements.txt", "results/figures/HalfCheetah-v4_return.png", ".ci/run",
-            "docs/results.md"} <= found("README.md"), "readme_repository_paths no longer finds the README's paths"
+    assert {"geppo_lab/plot.py", "geppo_lab/cli.py", "requirements.txt", "results/figures/HalfCheetah-v4_return.png",
+            "weights.py", "docs/results.md"} <= found("README.md"), "readme_repository_paths no longer finds the README's paths"
     assert {"results/results.md", "results/results_wide.md", "results/runs", "results/figures/Hopper-v4_return.png",
-            "plot.py"} <= found("docs/results.md"), "readme_repository_paths no longer finds docs/results.md's paths"
+            "geppo_lab/plot.py"} <= found("docs/results.md"), "readme_repository_paths no longer finds docs/results.md's paths"
     assert {"docs/results.md", "docs/runs.md", "docs/departures.md", "docs/performance.md"} <= set(pages)
     unlinked = set(pages[1:]) - found("README.md")
     assert not unlinked, f"README.md does not link to {sorted(unlinked)}"
@@ -164,7 +170,7 @@ def test_readme_names_only_tracked_paths():
 
 def test_readme_results_are_the_shipped_logs():
     """Every results table in README.md and docs/ is what plot.py makes of the shipped logs now
-    (python plot.py --readme README.md, and --readme docs/results.md, refill them): no number
+    (python -m geppo_lab.plot --readme README.md, and --readme docs/results.md, refill them): no number
     there is typed by hand. The README opens with the main experiment's ten-seed tables (the
     average return and the headline, whose rows include the average read off the authors'
     smoothed curves), then its five-seed headline and the wide policy's; docs/results.md has
@@ -193,17 +199,17 @@ def test_readme_results_are_the_shipped_logs():
             if blocks[page]:
                 text = read_doc(page)
                 assert tables.readme_blocks(text) == text, \
-                    f"{page}'s results differ from the logs: run python plot.py --readme {page}"
+                    f"{page}'s results differ from the logs: run python -m geppo_lab.plot --readme {page}"
     finally:
         os.chdir(cwd)
 
 
 def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
     """results/results.md, results/results_ten_seeds.md and results/results_wide.md are, byte
-    for byte, what the `python plot.py ... --table ... --md FILE` commands of README.md and
+    for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
     docs/ make of the shipped logs now."""
     commands = [c for page in doc_files()
-                for c in re.findall(r"^python plot\.py (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
+                for c in re.findall(r"^python -m geppo_lab\.plot (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
     assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
                                                 "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
@@ -221,7 +227,7 @@ def test_plot_readme_refills_blocks_and_leaves_the_file_whole_on_an_error(tmp_pa
     root = tmp_path / "runs"
     make_fake_sweep(str(root))
     readme = tmp_path / "R.md"
-    readme.write_text(f"text\n<!-- plot.py {root} : final -->\nstale\n<!-- end -->\nmore\n")
+    readme.write_text(f"text\n<!-- geppo_lab.plot {root} : final -->\nstale\n<!-- end -->\nmore\n")
     plot.main(["--readme", str(readme)])
     text = readme.read_text()
     assert "stale" not in text and "| env | GePPO |" in text and text.endswith("<!-- end -->\nmore\n")

@@ -6,9 +6,9 @@ import itertools
 import numpy as np
 import pytest
 
-import stats
+from geppo_lab import stats
 
-from conftest import NAN, PAIRS, brute_force_draws
+from geppo_lab.tests.helpers import NAN, PAIRS, brute_force_draws
 
 
 def test_binned_curve_by_hand():

@@ -1,14 +1,14 @@
 """Learning curves (the paper's Figures 1 and 4), TV step per update (Figure 5)
 and the results tables, from the run directories under ROOT (any depth).
 
-    python plot.py runs/sweep                      # ROOT/<env>_return.png and ROOT/<env>_tv.png
-    python plot.py runs/sweep --table              # also print the tables and write ROOT/results.md
-    python plot.py runs/sweep --table --no-plots   # the tables alone: needs only numpy and scipy
-    python plot.py results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
-    python plot.py results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
-    python plot.py results/runs --table --no-plots --extra        # also: headline interval, five-seed draws, ...
-    python plot.py runs/sweep --out figs --window 100000 --partial
-    python plot.py --readme README.md              # refill the README's results tables from the shipped logs
+    python -m geppo_lab.plot runs/sweep                      # ROOT/<env>_return.png and ROOT/<env>_tv.png
+    python -m geppo_lab.plot runs/sweep --table              # also print the tables and write ROOT/results.md
+    python -m geppo_lab.plot runs/sweep --table --no-plots   # the tables alone: needs only numpy and scipy
+    python -m geppo_lab.plot results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
+    python -m geppo_lab.plot results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
+    python -m geppo_lab.plot results/runs --table --no-plots --extra        # also: headline interval, five-seed draws, ...
+    python -m geppo_lab.plot runs/sweep --out figs --window 100000 --partial
+    python -m geppo_lab.plot --readme README.md              # refill the README's results tables from the shipped logs
 
 Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
@@ -40,9 +40,9 @@ blocks are tables.py's, the statistics stats.py's.
 import argparse
 import os
 
-from rundir import file_name
-from stats import BIN, WINDOW, window_bins, run_window, group_curve
-from tables import LOOK, EXTRA, README_BLOCK, summarise, parse_seeds, table, readme_blocks, envs, env_runs
+from geppo_lab.rundir import file_name
+from geppo_lab.stats import BIN, WINDOW, window_bins, run_window, group_curve
+from geppo_lab.tables import LOOK, EXTRA, README_BLOCK, summarise, parse_seeds, table, readme_blocks, envs, env_runs
 
 
 def steps_label(x, pos=None):
@@ -64,7 +64,7 @@ def plot(s, out, window=None):
         import matplotlib.pyplot as plt
         import matplotlib.ticker
     except ImportError:
-        raise SystemExit("plot.py: drawing needs matplotlib: pip install matplotlib "
+        raise SystemExit("geppo_lab.plot: drawing needs matplotlib: pip install matplotlib "
                          "(the table alone needs only numpy: --table --no-plots)")
     os.makedirs(out, exist_ok=True)
     for env in envs(s["groups"]):
@@ -113,7 +113,7 @@ def plot(s, out, window=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m geppo_lab.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
     p.add_argument("--out", help="where the PNGs go (default ROOT)")
     p.add_argument("--window", type=int, metavar="STEPS",

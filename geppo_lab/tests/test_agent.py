@@ -9,11 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-import agent
-import cli
+import geppo_lab
+from geppo_lab import agent
+from geppo_lab import cli
 import nets
 
-from conftest import HERE, run, load
+from geppo_lab.tests.helpers import HERE, run, load
 
 
 def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
@@ -24,7 +25,7 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
     capsys.readouterr()
     cli.main(["--evaluate", out, "--episodes", "2"])
     printed = capsys.readouterr().out
-    act, c, env = agent.load_policy(out), load(out), gym.make("Hopper-v4")
+    act, c, env = geppo_lab.load_policy(out), load(out), gym.make("Hopper-v4")
     returns = []
     for j in range(2):
         o, _ = env.reset(seed=10**9 + j)
@@ -44,7 +45,7 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
     np.testing.assert_allclose(sample, np.clip(mu[0] + np.exp(log_std) * xi, -1, 1), rtol=1e-6)
     assert not np.allclose(act(o[0], deterministic=False), sample)
     # in a new process: nothing but NumPy is loaded (no Gymnasium, no MuJoCo)
-    code = ("import sys, numpy as np, agent; print(agent.load_policy(sys.argv[1])(np.zeros(11)).tolist()); "
+    code = ("import sys, numpy as np, geppo_lab; print(geppo_lab.load_policy(sys.argv[1])(np.zeros(11)).tolist()); "
             "assert not {'gymnasium', 'mujoco', 'scipy'} & set(sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code, out], cwd=HERE,
                           capture_output=True, text=True)
@@ -54,16 +55,16 @@ def test_load_policy_gives_the_actions_of_evaluate(tmp_path, capsys):
         act(np.zeros(17))                                       # another env's observation
     # a checkpoint from before the action bounds were saved: they come from the env
     np.savez(os.path.join(out, "checkpoint.npz"), **{k: v for k, v in c.items() if k not in ("act_low", "act_high")})
-    np.testing.assert_array_equal(agent.load_policy(out)(o * 10), act(o * 10))
+    np.testing.assert_array_equal(geppo_lab.load_policy(out)(o * 10), act(o * 10))
     # errors a script can catch (not SystemExit): no run there, or a damaged one
     with pytest.raises(FileNotFoundError, match="config.json does not exist"):
-        agent.load_policy(str(tmp_path / "nowhere"))
+        geppo_lab.load_policy(str(tmp_path / "nowhere"))
     open(os.path.join(out, "checkpoint.npz"), "wb").write(b"not a zip")
     with pytest.raises(ValueError, match="checkpoint.npz is corrupt or unreadable"):
-        agent.load_policy(out)
+        geppo_lab.load_policy(out)
     os.remove(os.path.join(out, "checkpoint.npz"))
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):
-        agent.load_policy(out)
+        geppo_lab.load_policy(out)
 
 
 def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env, hostile):
@@ -71,7 +72,7 @@ def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env,
     env's checkpoint, an rng that is not a Generator: each a clear error; actions,
     mean and sampled, always inside the bounds; a dict in any key order."""
     out = run(tmp_path, "box", "--env", hostile[0], "--total-steps", "768")
-    act = agent.load_policy(out)
+    act = geppo_lab.load_policy(out)
     for bad in (np.array([np.nan, 0, 0]), np.array([1j, 0, 0])):
         with pytest.raises(ValueError, match="no meaningful action"):
             act(bad)
@@ -85,7 +86,7 @@ def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env,
         assert (a >= -1).all() and (a <= 1).all()
     assert (np.abs(sampled) == 1).any()                        # the initial std of 1 takes samples past the bounds
     d = run(tmp_path, "dict", "--env", count_env, "--env-kwargs", '{"obs": "dict"}', "--total-steps", "768")
-    act = agent.load_policy(d)
+    act = geppo_lab.load_policy(d)
     obs = {"z": np.float64(0.3), "a": np.arange(4.0).reshape(2, 2)}
     assert np.array_equal(act(obs), act(dict(reversed(list(obs.items())))))     # the space's order, not the dict's
     with pytest.raises(ValueError, match="'a' has 3 numbers, and this agent takes 4"):
@@ -96,4 +97,4 @@ def test_load_policy_refuses_what_would_give_a_wrong_action(tmp_path, count_env,
     json.dump({**cfg, "env": "Pendulum-v1"}, open(os.path.join(out, "config.json"), "w"))
     with pytest.raises(ValueError, match='checkpoint.npz is of another run: it was made with env = ".*Drift.*", where '
                                          '.*config.json says "Pendulum-v1"'):
-        agent.load_policy(out)
+        geppo_lab.load_policy(out)

@@ -10,18 +10,25 @@ import time
 import numpy as np
 import pytest
 
-import cli
-import rundir
-import sweep
-import tables
+from geppo_lab import cli
+from geppo_lab import rundir
+from geppo_lab import sweep
+from geppo_lab import tables
 
-from conftest import HERE, run, load, wait_for, ENV_MODULE
+from geppo_lab.tests.helpers import HERE, tool, repo_env, run, load, wait_for, ENV_MODULE
 
 
 def dry_run(capsys, *argv):
     assert sweep.main(["--dry-run", *argv]) == 0
     return [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
 
+
+def test_seed_ranges_queue_as_plot_reads_them(capsys):
+    """--seeds takes ranges as plot does (0-2 5: seeds 0, 1, 2 and 5), each seed once."""
+    from geppo_lab import sweep
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0-2", "5", "1", "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("4 runs") and [line.split("--seed ")[1].split()[0] for line in lines[1:]] == ["0", "1", "2", "5"]
 
 def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
@@ -103,7 +110,7 @@ def test_finished_unfinished_new(tmp_path, capsys):
 
 
 def test_tiny_sweep_end_to_end_then_skips(tmp_path):
-    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "--algos", "geppo", "ppo",
+    cmd = [*tool("sweep"), "--envs", "InvertedPendulum-v4", "--algos", "geppo", "ppo",
            "--seeds", "0", "--jobs", "2", "--root", str(tmp_path), "--",
            "--total-steps", "4096", "--n", "512", "--minibatches", "8", "--epochs", "2"]
     died = tmp_path / "InvertedPendulum-v4__ppo__0"              # a run that died before its first checkpoint
@@ -129,10 +136,10 @@ def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
     failed, its stdout.txt named, and the sweep exits 1; the other runs go on."""
     (tmp_path / "failing.py").write_text(ENV_MODULE.replace("ENV_ID", "Fine-v0") + '\ngym.register(id="Fails-v0", '
                                          'entry_point=__name__ + ":CountEnv", kwargs={"fail_at": 600})\n')
-    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "failing:Fails-v0", "failing:Fine-v0",
+    cmd = [*tool("sweep"), "--envs", "failing:Fails-v0", "failing:Fine-v0",
            "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path / "root"), "--",
            "--total-steps", "1024", "--n", "512", "--minibatches", "8", "--epochs", "1"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=repo_env(PYTHONPATH=str(tmp_path)))
     bad = tmp_path / "root" / "failing_Fails-v0__ppo__0"
     assert out.returncode == 1, out.stdout + out.stderr
     assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
@@ -152,7 +159,7 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
             (base + ["--", "--gamma", "1.5"], "the runs of Pendulum-v1 geppo: --gamma"),
             (base + ["--", "--n", "512", "--total-steps", "600"], "--total-steps 600 must cover the warm-up batch"),
             (base + ["--jobs", "0"], "--jobs must be at least 1, got 0"),
-            (base + ["--seeds", "-1"], "--seeds must be integers >= 0, got -1"),
+            (base + ["--seeds", "-1"], "'-1' is neither a seed nor a range"),
             (["--envs", "Pendulum-v1", "--root", __file__], "is a file; give a directory")):
         with pytest.raises(SystemExit):
             sweep.main(argv)
@@ -185,10 +192,10 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
 
 
 def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
-    cmd = [sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
+    cmd = [*tool("sweep"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
            "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512",
            "--minibatches", "8"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=repo_env())
     log = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt"
     wait_for(proc, lambda: log.exists() and "\nsteps " in log.read_text(), 120, "print a progress line")
     proc.send_signal(signal.SIGINT)
@@ -229,9 +236,10 @@ def test_a_run_directory_serves_one_sweep_at_a_time(tmp_path):
     d.mkdir()
     with open(d / "sweep.lock", "w") as lock:                      # as a child of another sweep holds it
         sweep.fcntl.flock(lock, sweep.fcntl.LOCK_EX | sweep.fcntl.LOCK_NB)
-        out = subprocess.run([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "InvertedPendulum-v4",
+        out = subprocess.run([*tool("sweep"), "--envs", "InvertedPendulum-v4",
                               "--algos", "ppo", "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1024",
-                              "--n", "512", "--minibatches", "8"], capture_output=True, text=True, timeout=60)
+                              "--n", "512", "--minibatches", "8"], capture_output=True, text=True, timeout=60,
+                             env=repo_env())
     assert out.returncode == 0 and "another sweep is running it" in out.stdout and "1 busy" in out.stdout, out.stdout
     assert not (d / "config.json").exists()
 
@@ -253,9 +261,10 @@ def test_a_sweeps_lock_is_held_while_its_run_is_alive_even_when_the_sweep_is_gon
     beside it, and free once the run has ended."""
     import fcntl
     root = tmp_path / "root"
-    sweep_proc = subprocess.Popen([sys.executable, os.path.join(HERE, "sweep.py"), "--envs", "Hopper-v4", "--algos",
+    sweep_proc = subprocess.Popen([*tool("sweep"), "--envs", "Hopper-v4", "--algos",
                                    "geppo", "--seeds", "0", "--root", str(root), "--jobs", "1", "--", "--n", "256",
-                                   "--minibatches", "8", "--epochs", "2", "--total-steps", "2560"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   "--minibatches", "8", "--epochs", "2", "--total-steps", "2560"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=repo_env())
     d = root / "Hopper-v4__geppo__0"
     deadline = time.time() + 120
     while not (d / "config.json").exists() and time.time() < deadline:

@@ -8,11 +8,11 @@ import os
 import numpy as np
 import pytest
 
-import plot
-import stats
-import tables
+from geppo_lab import plot
+from geppo_lab import stats
+from geppo_lab import tables
 
-from conftest import NAN, PAIRS, brute_force_draws, fake_run, make_fake_sweep, write_run
+from geppo_lab.tests.helpers import NAN, PAIRS, brute_force_draws, fake_run, make_fake_sweep, write_run
 
 
 def test_summarise_and_table_by_hand(tmp_path):
@@ -175,16 +175,16 @@ def test_seed_filter_in_summarise_on_the_command_line_and_in_readme_blocks(tmp_p
     plot.main([str(root), "--table", "--no-plots", "--envs", "Hopper-v4", "--seeds", "0-1", "--md", str(md)])
     assert row in md.read_text().splitlines()
     readme = tmp_path / "R.md"
-    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 --seeds 0-1 : average -->\n<!-- end -->\n"
-                      f"<!-- plot.py {root} --seeds 0 1 : average -->\n<!-- end -->\n"
-                      f"<!-- plot.py {root} --envs Hopper-v4 : average -->\n<!-- end -->\n")
+    readme.write_text(f"<!-- geppo_lab.plot {root} --envs Hopper-v4 --seeds 0-1 : average -->\n<!-- end -->\n"
+                      f"<!-- geppo_lab.plot {root} --seeds 0 1 : average -->\n<!-- end -->\n"
+                      f"<!-- geppo_lab.plot {root} --envs Hopper-v4 : average -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "3 results blocks refilled" in capsys.readouterr().out
     first, second, third = readme.read_text().split("<!-- end -->")[:3]
     assert row in first.splitlines() and row in second.splitlines() and "Swimmer" not in second
     assert "| Hopper-v4 | 3 | 400.0 +- 251.7 | 100.0 +- 28.9 | +300.0 % " in third
     assert tables.readme_blocks(readme.read_text()) == readme.read_text()
-    readme.write_text(f"<!-- plot.py {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
+    readme.write_text(f"<!-- geppo_lab.plot {root} --seeds 0 --seeds 1 : average -->\n<!-- end -->\n")
     with pytest.raises(SystemExit, match="gives --seeds twice"):
         plot.main(["--readme", str(readme)])
 
@@ -223,7 +223,7 @@ def test_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
     assert tables.summarise(str(tmp_path / "1000000"), partial=True)["windows"]["final"] == 50_000
     # a README block of the short run: the same section, its body
     readme = tmp_path / "R.md"
-    readme.write_text(f"<!-- plot.py {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
+    readme.write_text(f"<!-- geppo_lab.plot {tmp_path / '20000'} : tv -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0200 |" in readme.read_text()
 
@@ -266,7 +266,7 @@ def test_headline_mean_improvement_has_a_bootstrap_interval(tmp_path):
     plot.main([root, "--table", "--no-plots", "--extra", "--md", str(tmp_path / "t.md")])
     assert "| average return throughout training, without Ant-v5 | +25.0 % [+0.0, +50.0]" in (tmp_path / "t.md").read_text()
     readme = tmp_path / "R.md"
-    readme.write_text(f"<!-- plot.py {root} --envs Hopper-v4 Walker2d-v4 --seeds 0-1 : headline -->\n<!-- end -->\n")
+    readme.write_text(f"<!-- geppo_lab.plot {root} --envs Hopper-v4 Walker2d-v4 --seeds 0-1 : headline -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "| average return throughout training | +25.0 % [+0.0, +50.0] (2 envs) |" in readme.read_text()
     assert "without" not in readme.read_text()                 # no Ant tabled: no row without it
@@ -442,6 +442,6 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
         assert lines[-1].endswith("for the 400-300 policy." if expect else "no mean improvement for this policy.")
     # in a README block: the section's lines, refilled from the logs
     readme = tmp_path / "R.md"
-    readme.write_text(f"<!-- plot.py {root} : draws -->\n<!-- end -->\n")
+    readme.write_text(f"<!-- geppo_lab.plot {root} : draws -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "needs more than 5 seeds" in readme.read_text() and tables.readme_blocks(readme.read_text()) == readme.read_text()

@@ -1,8 +1,8 @@
 """Run geppo.py for every (env, algo, seed), several at once, one process per core.
 
-    python sweep.py --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt --seeds 0 1 2
-    python sweep.py ... --jobs 4 --root runs/sweep -- --total-steps 500000   # flags after -- go to geppo.py
-    python sweep.py ... --dry-run                                            # list the runs, start nothing
+    python -m geppo_lab.sweep --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt --seeds 0 1 2
+    python -m geppo_lab.sweep ... --jobs 4 --root runs/sweep -- --total-steps 500000   # flags after -- go to geppo.py
+    python -m geppo_lab.sweep ... --dry-run                                            # list the runs, start nothing
 
 Each run lives in ROOT/ENV__ALGO__SEED, its output appended to stdout.txt there.
 Run the same command again to continue: finished runs are skipped, interrupted
@@ -19,7 +19,7 @@ algos x seeds runs; --dry-run prints K). For Slurm, `sbatch --array=0-17 sweep.s
     #SBATCH --cpus-per-task=1
     #SBATCH --time=4:00:00
     #SBATCH --signal=B:INT@300
-    exec python sweep.py --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
+    exec python -m geppo_lab.sweep --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
         --seeds 0 1 2 --root runs/sweep --jobs 1 --index $SLURM_ARRAY_TASK_ID
 
 (`--signal=B:INT@300` lets each run checkpoint 5 minutes before the time limit;
@@ -38,17 +38,17 @@ import time
 import numpy as np
 
 from geppo import ALGOS
-from cli import CLI_ONLY, parse_args, configure
-from envs import CheckedEnv, make_env
-from rundir import busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
-from runs import geppo_command
+from geppo_lab.cli import CLI_ONLY, parse_args, configure
+from geppo_lab.envs import CheckedEnv, make_env
+from geppo_lab.rundir import GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
+from geppo_lab.runs import geppo_command
+from geppo_lab.tables import parse_seeds
 
 try:
     import fcntl                  # POSIX: a lock per run directory, held by its child while it runs
 except ImportError:
     fcntl = None
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 OWN_FLAGS = ("--env", "--algo", "--seed", "--out", "--resume", "--evaluate", "--report")
 
 
@@ -83,7 +83,7 @@ def command(run, out, extra, total=None):
     """The geppo.py command of one run, after run_status's decision (total: --total-steps)."""
     env, algo, seed = run
     status, steps = run_status(out, total)
-    cmd = [sys.executable, os.path.join(HERE, "geppo.py")]
+    cmd = [sys.executable, GEPPO_PY]
     if status == "resume":
         cmd += ["--resume", out] + (["--total-steps", str(total)] if total else [])
     else:
@@ -131,10 +131,11 @@ def other_setting(out, settings):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m geppo_lab.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", nargs="+", required=True, help="Gymnasium env ids, e.g. Hopper-v4 Walker2d-v4")
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS, help="default: all three")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="default: 0 1 2 3 4 (the paper's 5)")
+    p.add_argument("--seeds", nargs="+", default=["0-4"], help="seeds and ranges of them, e.g. 0-9 or 0 2 5-9 "
+                   "(default: 0-4, the paper's 5)")
     p.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                    else os.cpu_count(), help="runs at once (default: one per core this process may use)")
     p.add_argument("--root", default=os.path.join("runs", "sweep"), help="directory of the run directories "
@@ -146,8 +147,10 @@ def main(argv=None):
         p.error(f"the sweep sets {', '.join(OWN_FLAGS)} itself; give only other geppo.py flags after --")
     if args.jobs < 1:
         p.error(f"--jobs must be at least 1, got {args.jobs}")
-    if min(args.seeds) < 0:
-        p.error(f"--seeds must be integers >= 0, got {min(args.seeds)}")
+    try:
+        args.seeds = parse_seeds(args.seeds)
+    except SystemExit as e:
+        p.error(str(e.code).removeprefix("error: "))
     if os.path.exists(args.root) and not os.path.isdir(args.root):
         p.error(f"--root {args.root} is a file; give a directory")
     total = parse_args(extra)[1].total_steps       # None unless given: a resume keeps its own

@@ -12,12 +12,13 @@ import sys
 import numpy as np
 import pytest
 
-import agent
-import cli
+import geppo_lab
+from geppo_lab import agent
+from geppo_lab import cli
 import geppo
-import rundir
+from geppo_lab import rundir
 
-from conftest import HERE, SMOKE, files_of, run, read_log, load
+from geppo_lab.tests.helpers import HERE, SMOKE, files_of, run, read_log, load
 
 
 def earlier_names(run_dir):
@@ -46,10 +47,10 @@ def test_a_run_of_the_earlier_names_resumes_exactly_reports_and_loads(tmp_path, 
     --report and load_policy read them."""
     whole = run(tmp_path, "whole", "--total-steps", "1536")
     part = run(tmp_path, "part", "--total-steps", "1024")
-    act_now = agent.load_policy(part)
+    act_now = geppo_lab.load_policy(part)
     earlier_names(part)
     obs = np.random.default_rng(0).standard_normal(11)
-    np.testing.assert_array_equal(agent.load_policy(part)(obs), act_now(obs))
+    np.testing.assert_array_equal(geppo_lab.load_policy(part)(obs), act_now(obs))
     cli.main(["--report", part])
     assert "TV last B median" in capsys.readouterr().out
     cli.main(["--resume", part, "--total-steps", "1536"])
@@ -300,7 +301,7 @@ def test_damaged_run_files_are_messages_not_tracebacks(tmp_path, capsys):
     for text in ("[1, 2]", "3", json.dumps({**json.loads(good_cfg), "hidden_pi": None})):   # load_policy reads it alone
         open(cfg_path, "w").write(text)
         with pytest.raises(ValueError, match="config.json is unreadable"):
-            agent.load_policy(out)
+            geppo_lab.load_policy(out)
     open(cfg_path, "w").write(good_cfg)
     log = os.path.join(out, "progress.csv")
     text = open(log).read()
@@ -365,7 +366,7 @@ def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
             cli.main(argv)
     os.remove(os.path.join(out, "checkpoint.npz"))
     for argv in (["--evaluate", out], ["--resume", out, "--total-steps", "2048"]):   # as a shipped result
-        with pytest.raises(SystemExit, match="holds a run's logs only .* plot.py and --report read it"):
+        with pytest.raises(SystemExit, match="holds a run's logs only .* geppo_lab.plot and --report read it"):
             cli.main(argv)
     os.remove(os.path.join(out, "progress.csv"))         # config.json alone: a run that stopped in its warm-up
     with pytest.raises(SystemExit, match="stopped before its first checkpoint, so there is nothing to continue"):
@@ -414,7 +415,7 @@ def test_another_seeds_checkpoint_is_refused_by_every_consumer_and_blamed(tmp_pa
                "progress.csv disagrees with it too" in message, argv
         assert "restore this run's checkpoint.npz from a copy" in message and "restore config.json" not in message
     with pytest.raises(ValueError, match=re.escape(f"{ckpt} is of another run: it was made with seed = 4")):
-        agent.load_policy(out)
+        geppo_lab.load_policy(out)
     assert files_of(out) == before
     shutil.copy(os.path.join(other, "config.json"), os.path.join(out, "config.json"))     # now the log disagrees
     with pytest.raises(SystemExit, match="progress.csv and the checkpoint are of different runs"):
@@ -427,7 +428,7 @@ def test_a_resume_checks_every_row_of_the_log_it_keeps(tmp_path):
     would refuse the run later) stops the resume with the line, and changes nothing."""
     import csv
     import io
-    import tables
+    from geppo_lab import tables
     out = run(tmp_path, "e", "--total-steps", "1280")                     # updates 1..4 at 512..1280 steps
     log = os.path.join(out, "progress.csv")
     good = open(log).read()

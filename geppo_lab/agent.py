@@ -3,7 +3,7 @@ and load_policy (a saved run's agent, in your own code). NumPy only; Gymnasium
 is needed only for a checkpoint of an early version, which lacks the action
 bounds (envs.evaluate gives an agent's mean-action return on an env).
 
-    act = agent.load_policy("runs/RUN_DIR")
+    act = geppo_lab.load_policy("runs/RUN_DIR")
     obs, reward, terminated, truncated, _ = env.step(act(obs))
 """
 import os
@@ -11,8 +11,8 @@ import os
 import numpy as np
 
 import nets
-from envs import make_env
-from rundir import check_identity, config_object, load_checkpoint, upgrade_config
+from geppo_lab.envs import make_env
+from geppo_lab.rundir import check_identity, config_object, load_checkpoint, upgrade_config
 
 
 def policy_act(mean_net, log_std, obs_stats, low, high, dict_keys=None, dict_dtypes=None, dict_sizes=None):

@@ -13,8 +13,8 @@ import sys
 import numpy as np
 
 from geppo import ALGOS
-from rundir import upgrade_config, rounded, NOT_SETTINGS
-from stats import (BIN, WINDOW, RESAMPLES, LEVEL, EDGE, DEFAULT_WINDOWS, READ_EVERY, DRAWS, binned_curve,
+from geppo_lab.rundir import upgrade_config, rounded, NOT_SETTINGS
+from geppo_lab.stats import (BIN, WINDOW, RESAMPLES, LEVEL, EDGE, DEFAULT_WINDOWS, READ_EVERY, DRAWS, binned_curve,
                    authors_average, window_bins, run_windows, group_curve, reach_step, improvement, bootstrap,
                    bootstrap_improvement, bootstrap_mean_improvement, mean_se, iqm, improvement_probability,
                    normalised_scores, draw_means)
@@ -494,7 +494,7 @@ def table(s, title=None, extra=False):
     return markdown(out).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- plot\.py (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
+README_BLOCK = re.compile(r"(<!-- geppo_lab\.plot (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
                          r"(.*?)(<!-- end -->)", re.S)
 
 
@@ -505,7 +505,7 @@ def block_options(text):
         if token.startswith("--"):
             flag = token[2:]
             if options[flag] is not None:
-                raise SystemExit(f"error: a README block gives {token} twice: <!-- plot.py ...{text} : ... -->")
+                raise SystemExit(f"error: a README block gives {token} twice: <!-- geppo_lab.plot ...{text} : ... -->")
             options[flag] = []
         else:
             options[flag].append(token)
@@ -515,7 +515,7 @@ def block_options(text):
 
 
 def readme_blocks(text):
-    """text with every block `<!-- plot.py ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
+    """text with every block `<!-- geppo_lab.plot ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
     ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
     envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of

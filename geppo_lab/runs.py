@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from envs import CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record
-from rundir import (COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
+from geppo_lab.envs import CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record
+from geppo_lab.rundir import (GEPPO_PY, COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
                     check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
                     load_checkpoint, lock_run_dir, lost_config, open_log, package_versions, read_progress, run_name,
                     run_settings, save_checkpoint, write_config)
@@ -89,8 +89,7 @@ def geppo_command(*args):
     started, installed = sys.argv[0] if sys.argv else "", shutil.which("geppo")
     if os.path.basename(started) == "geppo" and installed and os.path.abspath(installed) == os.path.abspath(started):
         return shlex.join(["geppo", *args])
-    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "geppo.py")
-    return shlex.join([python_command(), below_cwd(script), *args])
+    return shlex.join([python_command(), below_cwd(GEPPO_PY), *args])
 
 
 def report(run_dir):
