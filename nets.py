@@ -215,7 +215,11 @@ def value(p, s):
 
 
 def value_loss(p, s, target, w, g):
-    """Critic loss 0.5 * mean(w (V_hat - V(s))^2), with its gradient written into g."""
+    """Critic loss 0.5 * mean(w (V_hat - V(s))^2), with its gradient written into g: V(s)
+    regressed on the targets V_hat (target; geppo.update passes eq. (41)'s V-trace targets),
+    each sample weighted by w. geppo.update passes w = M_nu = M nu_i, as the authors' code
+    weighs its critic: the paper says only that V is fitted by minibatch SGD (Appendix D),
+    not how it uses old data."""
     v, h = mlp_forward(p, s)
     err = v[:, 0] - target
     w_err = w * err
