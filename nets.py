@@ -8,7 +8,11 @@ on a single array, and updating the vector in place updates every layer (theta
 is the policy's vector and phi the value network's, as in geppo.py). Gradients live in a flat vector of the same layout.
 
 Shapes: a batch is a 2-D array with one row per sample. mlp_forward also takes
-a single 1-D observation (the rollout's fast path).
+a single 1-D observation (the rollout's).
+
+Names as in geppo.py's table. Where the code is shaped for speed (in-place
+operations, a broadcast outer product, scratch arrays), it gives the numbers of
+the plain form; docs/performance.md says what each shape wins.
 """
 import math
 from types import SimpleNamespace
@@ -22,18 +26,19 @@ LOG_2PI = math.log(2.0 * math.pi)   # a Python float, so float32 arrays stay flo
 # Parameters: one flat vector, layers as views
 # ----------------------------------------------------------------------------
 def layer_shapes(sizes):
-    """[(n0, n1), (n1,), (n1, n2), (n2,), ...] for layer sizes [n0, n1, n2, ...]."""
-    return [s for m, n in zip(sizes[:-1], sizes[1:]) for s in ((m, n), (n,))]
+    """The shapes of each layer's weight matrix and bias, for layer sizes `sizes`:
+    [(sizes[0], sizes[1]), (sizes[1],), (sizes[1], sizes[2]), (sizes[2],), ...]."""
+    return [shape for fan_in, fan_out in zip(sizes[:-1], sizes[1:]) for shape in ((fan_in, fan_out), (fan_out,))]
 
 
 def views(flat, shapes):
     """Split a flat vector into reshaped views (no copies) of the given shapes."""
-    out, i = [], 0
+    out, offset = [], 0
     for shape in shapes:
         size = int(np.prod(shape))
-        out.append(flat[i:i + size].reshape(shape))
-        i += size
-    assert i == flat.size, "shapes do not cover the flat vector"
+        out.append(flat[offset:offset + size].reshape(shape))
+        offset += size
+    assert offset == flat.size, "shapes do not cover the flat vector"
     return out
 
 
@@ -44,8 +49,8 @@ def orthogonal(shape, gain, rng):
     sign fix on diag(R) makes Q uniformly distributed (Mezzadri, 2007).
     """
     rows, cols = shape
-    q, r = np.linalg.qr(rng.standard_normal((max(rows, cols), min(rows, cols))))
-    q *= np.sign(np.diag(r))
+    q, R = np.linalg.qr(rng.standard_normal((max(rows, cols), min(rows, cols))))
+    q *= np.sign(np.diag(R))
     return gain * (q if rows >= cols else q.T)
 
 
@@ -82,7 +87,7 @@ def mlp_forward(p, x):
 def mlp_backward(p, h, dy, g, input_grad=True):
     """Backward of mlp_forward. Given dy = dL/dy (rows), writes dL/dW_l and
     dL/db_l into g (views laid out like p) and returns dL/dx (None when
-    input_grad is False: training needs no input gradient, a matmul saved).
+    input_grad is False: training needs no input gradient).
 
     dW_l = h_{l-1}^T dz_l, db_l = sum_rows dz_l, dh_{l-1} = dz_l W_l^T and,
     through the tanh, dz_{l-1} = dh_{l-1} * (1 - h_{l-1}^2).
@@ -97,8 +102,8 @@ def mlp_backward(p, h, dy, g, input_grad=True):
         # one output column (the value head, or a 1-D action's mean): dz W^T is an outer product,
         # broadcast (same numbers, faster)
         dz = dz * W[:, 0] if W.shape[1] == 1 else dz @ W.T
-        d = h[l] * h[l]
-        dz *= np.subtract(1.0, d, out=d)        # 1 - h^2 in one temporary, not two
+        h2 = h[l] * h[l]
+        dz *= np.subtract(1.0, h2, out=h2)      # 1 - h^2 in one temporary, not two
 
 
 # ----------------------------------------------------------------------------
@@ -162,9 +167,9 @@ def policy_noise(log_std, xi):
     """For standard normal noise xi (one row per step, one column per action dimension), the offsets sigma * xi
     of the actions a = mu(s) + sigma * xi, and their log pi(a|s) = log N(xi; 0, I) - sum(log sigma).
 
-    Neither depends on s, so the rollout computes a whole batch's before it sees
-    the states; each step then only adds mu(s). The caller clips the action for
-    the environment and stores it unclipped, so its log-probability stays exact.
+    Neither depends on s, so the rollout takes a whole batch's before it sees the
+    states, and each step adds mu(s). The caller clips the action for the
+    environment and stores it unclipped, so its log-probability stays exact.
     """
     logp = -0.5 * (xi * xi).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * xi.shape[-1]
     return np.exp(log_std) * xi, logp
@@ -231,41 +236,42 @@ def value_loss(p, s, target, w, g):
 # Adam and the global-norm gradient clip
 # ----------------------------------------------------------------------------
 def adam_init(params):
-    """Adam state: first and second moment estimates, the step count, and room
-    for adam_step's intermediate results (so that a step allocates nothing)."""
+    """Adam state: the first and second moment estimates m and v, the step count t,
+    and scratch space for adam_step's intermediate results."""
     return {"m": np.zeros_like(params), "v": np.zeros_like(params), "t": 0,
             "_work": np.empty_like(params)}          # _: scratch space, not state (a checkpoint leaves it out)
 
 
 def adam_step(params, grad, state, lr, b1=0.9, b2=0.999, eps_adam=1e-8):
-    """One Adam step (Kingma and Ba, 2015, Algorithm 1), params updated in place:
-    m = b1 m + (1 - b1) g, v = b2 v + (1 - b2) g^2,
-    params -= lr * m_hat / (sqrt(v_hat) + eps_adam), m_hat = m / (1 - b1^t), v_hat = v / (1 - b2^t)
-    (the authors' Keras Adam adds its epsilon 1e-7 before the bias correction: docs/departures.md).
-    lr may change between calls (the adaptive learning rate): a number, or one
-    rate per consecutive group of parameters as ((size, rate), ...), e.g. the
-    policy's and the critic's parts of one vector. Every operation writes into m,
-    v or state["_work"], so a step allocates nothing (see docs/performance.md)."""
+    """One Adam step (Kingma and Ba, 2015, Algorithm 1), params updated in place, with
+    g = grad and their m_t, v_t kept as state["m"], state["v"] (here mom1, mom2):
+    mom1 = b1 mom1 + (1 - b1) g, mom2 = b2 mom2 + (1 - b2) g^2, t = t + 1,
+    params -= lr * mom1_hat / (sqrt(mom2_hat) + eps_adam), mom1_hat = mom1 / (1 - b1^t),
+    mom2_hat = mom2 / (1 - b2^t) (the authors' Keras Adam adds its epsilon 1e-7 before the
+    bias correction: docs/departures.md). lr may change between calls (the adaptive
+    learning rate): a number, or one rate per consecutive group of parameters as
+    ((size, rate), ...), e.g. the policy's and the critic's parts of one vector."""
     state["t"] += 1
-    m, v, t, work = state["m"], state["v"], state["t"], state["_work"]
-    m *= b1
-    m += np.multiply(grad, 1.0 - b1, out=work)
-    v *= b2
+    mom1, mom2, t, work = state["m"], state["v"], state["t"], state["_work"]
+    mom1 *= b1
+    mom1 += np.multiply(grad, 1.0 - b1, out=work)
+    mom2 *= b2
     np.multiply(grad, 1.0 - b2, out=work)
-    v += np.multiply(work, grad, out=work)
-    # lr m_hat / (sqrt(v_hat) + eps), the corrections folded into scalars (Kingma and Ba, Section 2)
-    c2 = math.sqrt(1.0 - b2 ** t)
-    step = np.sqrt(v, out=work)
-    step += eps_adam * c2
-    np.divide(m, step, out=step)
+    mom2 += np.multiply(work, grad, out=work)
+    # lr mom1_hat / (sqrt(mom2_hat) + eps_adam), the corrections folded into scalars (Kingma and Ba,
+    # Section 2): lr sqrt(1 - b2^t) / (1 - b1^t) mom1 / (sqrt(mom2) + eps_adam sqrt(1 - b2^t))
+    sqrt_corr2 = math.sqrt(1.0 - b2 ** t)
+    step = np.sqrt(mom2, out=work)
+    step += eps_adam * sqrt_corr2
+    np.divide(mom1, step, out=step)
     if np.ndim(lr) == 0:
-        step *= lr * c2 / (1.0 - b1 ** t)
+        step *= lr * sqrt_corr2 / (1.0 - b1 ** t)
     else:       # each group's scale in params' precision, as one rate per parameter would give it
-        f, i = params.dtype.type, 0
+        cast, offset = params.dtype.type, 0
         for size, rate in lr:
-            step[i:i + size] *= f(rate) * f(c2) / f(1.0 - b1 ** t)
-            i += size
-        assert i == params.size, "the groups of lr do not cover params"
+            step[offset:offset + size] *= cast(rate) * cast(sqrt_corr2) / cast(1.0 - b1 ** t)
+            offset += size
+        assert offset == params.size, "the groups of lr do not cover params"
     params -= step
 
 
@@ -288,35 +294,36 @@ def stats_init(shape=()):
 
 def stats_update(st, x):
     """Merge the rows of x into the running mean and variance (Chan, Golub and
-    LeVeque, 1979): with delta = mean_x - mean and total = count + n,
-    mean += delta n / total, var = (var count + var_x n + delta^2 count n / total) / total.
+    LeVeque, 1979): with shift = mean_x - mean and total = count + rows,
+    mean += shift rows / total,
+    var = (var count + var_x rows + shift^2 count rows / total) / total.
     Exact for any split of the data into chunks."""
-    n = x.shape[0]
-    if n == 0:
+    rows = x.shape[0]
+    if rows == 0:
         return
     mean_x, var_x = x.mean(axis=0), x.var(axis=0)
     count = st["count"]
-    total = count + n
-    delta = mean_x - st["mean"]
-    st["mean"] = st["mean"] + delta * (n / total)
-    st["var"] = (st["var"] * count + var_x * n + delta * delta * (count * n / total)) / total
+    total = count + rows
+    shift = mean_x - st["mean"]
+    st["mean"] = st["mean"] + shift * (rows / total)
+    st["var"] = (st["var"] * count + var_x * rows + shift * shift * (count * rows / total)) / total
     st["count"] = total
 
 
 def normalize(st, x, clip=10.0):
-    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip (the observation normaliser;
-    Appendix D: a running mean and std; the clip at 10 is the authors' code's, not in
-    the paper). The authors divide by max(std, 1e-8) of the unbiased (t - 1) variance, in
-    float32: close to this (the variances differ by t/(t - 1), under 0.1 % after the
-    first batch), far apart only for a dimension whose std is below about 1e-3 (a constant
-    one), where the 1e-8 under the root counts (ours divides by 1.41 times theirs at 1e-4)."""
+    """(x - mean) / sqrt(var + 1e-8), clipped to +-clip: the observation normaliser
+    (Appendix D: a running mean and std; the clip at 10 is the authors' code's, not in
+    the paper, whose Appendix D bases all such choices on Henderson et al.'s PPO). The
+    authors divide by max(std, 1e-8) of the unbiased (count - 1) variance, in float32:
+    close to this (the variances differ by count/(count - 1), under 0.1 % after the first
+    batch), far apart only for a dimension whose std is below about 1e-3 (a constant one),
+    where the 1e-8 under the root counts (ours divides by 1.41 times theirs at 1e-4)."""
     return normalizer(st, clip)(x)
 
 
 def normalizer(st, clip=10.0):
-    """normalize(st, x, clip) as a function of x, with sqrt(var + 1e-8) taken once: the
-    rollout normalises one observation a step, with statistics that hold still until
-    the update, and so saves two of normalize's six NumPy calls a step (a third of its time)."""
+    """normalize(st, x, clip) as a function of x, with sqrt(var + 1e-8) taken once, for
+    statistics that hold still (the rollout's, until the update)."""
     mean, std = st["mean"], np.sqrt(st["var"] + 1e-8)
     return lambda x: np.minimum(np.maximum((x - mean) / std, -clip), clip)
 

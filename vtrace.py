@@ -16,6 +16,8 @@ keeps it (bootstrapped), as in common practice and the authors' code.
 Espeholt et al. truncate the last ratio of each term with rho_bar and the
 others with c_bar; we follow the paper, one c_bar for both (it notes they are
 equal in practice, 1.0), which is also what the authors' code computes.
+In geppo.py's names, A_t is adv (raw, before eq. (43)'s standardisation) and
+V_hat_t is v_target.
 """
 import numpy as np
 
@@ -24,40 +26,40 @@ def vtrace_loop(rewards, values, next_values, terminated, ends, c, gamma, lam):
     """Eqs. (41)-(42) as the plain backward recursion, one sample at a time, on
     Python floats: the reading of the equations that `vtrace` is checked against
     (same arguments and results, float64), and the bench's baseline."""
-    rew, v, nv, term, end, c = (np.asarray(x).tolist() for x in (rewards, values, next_values, terminated, ends, c))
+    rew, v, v2, term, end, c = (np.asarray(x).tolist() for x in (rewards, values, next_values, terminated, ends, c))
     T, adv, nxt = len(rew), [0.0] * len(rew), 0.0
     for t in reversed(range(T)):
-        delta = rew[t] + (0.0 if term[t] else gamma * nv[t]) - v[t]
+        delta = rew[t] + (0.0 if term[t] else gamma * v2[t]) - v[t]
         nxt = delta if end[t] or t == T - 1 else delta + gamma * lam * c[t + 1] * nxt     # A_t, eq. (42)
         adv[t] = nxt
     return np.array(adv), np.array(v) + np.array(c) * np.array(adv)                  # V_hat_t, eq. (41)
 
 
-def _scan(x, g):
-    """Solve x_t <- x_t + g_t x_{t+1} (t < T-1) backwards, in place, by doubling.
+def _scan(x, decay):
+    """Solve x_t <- x_t + decay_t x_{t+1} (t < T-1) backwards, in place, by doubling.
 
-    Invariant: before the pass with offset k, x_t = sum_{j<k} (prod_{i<j}
-    g_{t+i}) delta_{t+j} (terms past T-1 absent) and, for t < T-k (the only
-    entries read), g_t = prod_{i<k} g_{t+i}. The pass x_t += g_t x_{t+k},
-    g_t <- g_t g_{t+k} doubles k, so after ceil(log2 T) passes x holds the same
-    sum as the loop, in tree order: exact up to rounding. Once g[:T-k] is all
-    0, every later pass adds exact zeros, so stopping then is exact. Safe: with
-    gamma lam c_bar <= 1 each product lies in [0, 1]: below the dtype's smallest normal
-    (1e-38 in float32, 2e-308 in float64) it keeps fewer digits, and it becomes an exact
-    0, dropping its term, only below the smallest subnormal (1e-45, 5e-324), far below
-    anything that counts beside |delta|; nothing is divided. Two g buffers
-    and one scratch array avoid temporaries and overlapping writes.
+    Invariant: before the pass with offset span, x_t = sum_{j<span} (prod_{i<j}
+    decay_{t+i}) delta_{t+j} (terms past T-1 absent) and, for t < T-span (the only
+    entries read), decay_t = prod_{i<span} decay_{t+i} (of the decay passed in). The
+    pass x_t += decay_t x_{t+span}, decay_t <- decay_t decay_{t+span} doubles span, so
+    after ceil(log2 T) passes x holds the same sum as the loop, in tree order: exact up
+    to rounding. Once decay[:T-span] is all 0, every later pass adds exact zeros, so
+    stopping then is exact. Safe: with gamma lam c_bar <= 1 each product lies in [0, 1]:
+    below the dtype's smallest normal (1e-38 in float32, 2e-308 in float64) it keeps
+    fewer digits, and it becomes an exact 0, dropping its term, only below the smallest
+    subnormal (1e-45, 5e-324), far below anything that counts beside |delta|; nothing is
+    divided. Two decay buffers and one scratch array avoid overlapping writes.
     """
     T = x.shape[0]
-    g2, tmp = np.empty_like(g), np.empty_like(x)
-    k = 1
-    while k < T and g[:T - k].any():
-        n, m = T - k, max(T - 2 * k, 0)
-        np.multiply(g[:n], x[k:], out=tmp[:n])
-        x[:n] += tmp[:n]
-        np.multiply(g[:m], g[k:k + m], out=g2[:m])
-        g, g2 = g2, g
-        k *= 2
+    spare, tmp = np.empty_like(decay), np.empty_like(x)
+    span = 1
+    while span < T and decay[:T - span].any():
+        len_x, len_decay = T - span, max(T - 2 * span, 0)
+        np.multiply(decay[:len_x], x[span:], out=tmp[:len_x])
+        x[:len_x] += tmp[:len_x]
+        np.multiply(decay[:len_decay], decay[span:span + len_decay], out=spare[:len_decay])
+        decay, spare = spare, decay
+        span *= 2
     return x
 
 
@@ -80,20 +82,20 @@ def vtrace(rewards, values, next_values, terminated, ends, c, gamma, lam):
         each term sets the fixed point, biased toward the behaviour policy's values.
         Here one c_bar plays both roles (see the module docstring).
     """
-    arrays = [np.asarray(a) for a in (rewards, values, next_values, c)]
+    arrays = [np.asarray(x) for x in (rewards, values, next_values, c)]
     dt = np.result_type(*arrays, np.float32)
-    rew, v, nv, c = (a.astype(dt, copy=False) for a in arrays)
+    rew, v, v2, c = (x.astype(dt, copy=False) for x in arrays)
     term = np.asarray(terminated, dtype=bool)
     end = np.asarray(ends, dtype=bool)
-    if any(a.ndim != 1 or a.shape != rew.shape for a in (v, nv, c, term, end)):
+    if any(x.ndim != 1 or x.shape != rew.shape for x in (v, v2, c, term, end)):
         raise ValueError("vtrace: all inputs must be 1-D arrays of one length")
     if np.any(term & ~end):
         raise ValueError("vtrace: set ends[t] wherever terminated[t] is set")
     gamma, lam = dt.type(gamma), dt.type(lam)
-    adv = rew + gamma * np.where(term, dt.type(0), nv) - v      # delta_t
-    g = np.where(end[:-1], dt.type(0), (gamma * lam) * c[1:])   # g_t, t < T-1
-    _scan(adv, g)
-    return adv, v + c * adv
+    adv = rew + gamma * np.where(term, dt.type(0), v2) - v      # delta_t, made A_t by the scan
+    decay = np.where(end[:-1], dt.type(0), (gamma * lam) * c[1:])   # gamma lam c_{t+1}, t < T-1; 0 at an end
+    _scan(adv, decay)                                           # A_t = delta_t + decay_t A_{t+1}, eq. (42)
+    return adv, v + c * adv                                     # V_hat_t = V(s_t) + c_t A_t, eq. (41)
 
 
 def gae(rewards, values, next_values, terminated, ends, gamma, lam):
