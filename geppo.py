@@ -42,22 +42,23 @@ ALGOS = ("geppo", "ppo", "ppo-adapt")
 # ----------------------------------------------------------------------------
 @dataclass
 class Settings:
-    """Every setting the algorithm reads. The defaults are Table 2's where it has one, else
-    Appendix D's text (B = 2, Theorem 5's weights, 64-64 networks) or the authors' code
-    (M_max, prune, max_grad_norm). cli.py makes a flag of each but the derived nu, M and
-    adaptive_lr (lr_actor: --lr-actor, the comment its help); cli.configure sets those,
-    eps (Lemma 4), PPO's n and Ant's and Humanoid's lr_actor and std_mult."""
+    """Every setting the algorithm reads, with its default and, in its comment, its meaning.
+    The defaults are Table 2's where it has one, else Appendix D's text (B = 2, Theorem 5's
+    weights, 64-64 networks) or the authors' code (M_max, prune, max_grad_norm). cli.py
+    makes a flag of each field but the derived nu, M and adaptive_lr (lr_actor: --lr-actor),
+    and the field's comment is the flag's help. cli.configure sets the derived ones, eps
+    (Lemma 4), PPO's n and Ant's and Humanoid's lr_actor and std_mult."""
     algo: str = "geppo"          # geppo; ppo (GePPO with M = 1, n = N = 2048, eps 0.2); ppo-adapt (PPO + adaptive lr)
     seed: int = 0                # seeds env, init, sampling, shuffling (one numpy Generator; evaluations: seed + 10^6 + update)
     n: int = 1024                # new samples per update: n for GePPO (1024); for PPO its batch N = B * 1024 (2048)
     B: int = 2                   # B = N / n: PPO's batch N in B GePPO batches (Theorems 2-5); sets nu and PPO's N
     weights: str = "optimal-ess"  # policy weights nu: Theorem 2, 3, 4 or 5 (optimal-ess, the paper's choice)
-    M_max: int = 10              # largest number M of prior policies the weight programs consider
+    M_max: int = 10              # M-bar (Theorems 4, 5): the most prior policies nu may weigh (Theorem 5's optimum: 3B - 2)
     prune: float = 0.01          # weights nu_i below this are dropped and the rest renormalised (the authors' code)
     nu: tuple = None             # derived: nu_i, the weight of the batch of age i, from weights, B, M_max, prune
     M: int = None                # derived: M = len(nu), the batches kept; 1 for PPO
     eps_ppo: float = 0.2         # PPO's clipping parameter eps^PPO
-    eps: float = None            # clipping parameter eps^GePPO; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31))
+    eps: float = None            # clipping parameter eps^GePPO; default eps^PPO / E_nu[i+1] (Lemma 4, eq. (31); PPO: eps^PPO)
     gamma: float = 0.995         # discount rate gamma
     lam: float = 0.97            # GAE / V-trace parameter lambda
     c_bar: float = 1.0           # V-trace truncation c_bar
@@ -72,7 +73,7 @@ class Settings:
     max_grad_norm: float = 0.5   # global-norm clip of the actor gradient, the authors' code's (inf: no clip)
     hidden_pi: tuple = (64, 64)  # hidden layer sizes of the policy (64 64; Appendix E's wide experiment: 400 300)
     hidden_v: tuple = (64, 64)   # hidden layer sizes of the value network (64 64)
-    dtype: str = "float32"       # precision of the networks and the update (float32: a critic step 2x as fast; stats float64)
+    dtype: str = "float32"       # precision of the networks and the update (the normalisers' statistics stay float64)
     reset_every_batch: bool = False  # start every batch from env.reset(), the cut episode uncounted (the authors' runner)
 
 
