@@ -96,59 +96,74 @@ def age_weights(nu, batches, n):
     """The policy weight M_nu = M nu_i of every sample in a buffer of `batches` batches of
     n, oldest first (the newest batch is i = 0), so that M_nu has mean 1. Why M nu_i: the
     objective is the expectation over i ~ nu of each prior policy's own expectation
-    (Theorem 1), and each age holds 1/M of the buffer, so a plain mean over the buffer
-    of M_nu x takes exactly E_{i~nu} E_{pi_{k-i}}[x]. While fewer than M batches exist,
-    nu is cut to the ages present and renormalised, and M is their number (the
+    (Theorem 1, eq. (23)), and each age holds 1/M of the buffer, so a plain mean over the
+    buffer of M_nu x takes exactly E_{i~nu} E_{pi_{k-i}}[x]. While fewer than M batches
+    exist, nu is cut to the ages present and renormalised, and M is their number (the
     authors' warm-up rule; the paper gives none)."""
-    w_age = batches * nu[:batches] / nu[:batches].sum()
-    return np.repeat(w_age[::-1], n)
+    M_nu_by_age = batches * nu[:batches] / nu[:batches].sum()
+    return np.repeat(M_nu_by_age[::-1], n)
 
 
 def policy_loss(mean_net, log_std, s, a, logp_beh, r_k, adv, M_nu, eps, grad_mean_net, grad_log_std):
-    """GePPO's clipped objective (the paper's main text; the appendix has no number for it)
-    on a minibatch, L = -mean( M_nu min(r A, clip(r, r_k - eps, r_k + eps) A) ), and its
-    gradient, written into grad_mean_net and grad_log_std (mean_net: the layers of the
-    mean action mu(s)). r = pi_theta / pi_{k-i}, r_k = pi_k / pi_{k-i}.
+    """GePPO's clipped objective on a minibatch (the paper's main text; the appendix has no
+    number for it), eq. (23)'s surrogate E_{i~nu} E_{pi_{k-i}}[r A] clipped around r_k:
+        L = -mean( M_nu min(r adv_norm, clip(r, r_k - eps, r_k + eps) adv_norm) ),
+    r = pi_theta / pi_{k-i}, r_k = pi_k / pi_{k-i}, adv_norm the V-trace advantage adv
+    standardised as eq. (43) asks. Returns L and writes its gradient into grad_mean_net and
+    grad_log_std (mean_net: the layers of the mean action mu(s)).
 
     The clip is centred on r_k and additive; with M = 1, r_k = 1 (to round-off) and this
     is PPO's clipped objective. Why r_k and not 1: a sample of an older policy pi_{k-i}
-    has r = 1 at pi_{k-i}, not at the current pi_k, and the trust region is around pi_k;
-    |r - r_k| <= eps bounds how far this update moves pi from pi_k, measured on that
-    sample (Lemma 3's TV step, eq. (27)).
+    has r = 1 at pi_{k-i}, not at the current pi_k, and the trust region is around pi_k.
+    What the clip does: eps says roughly how far pi can move from pi_k on a sample while
+    the move still pays. Past r_k + eps or r_k - eps, in the direction that improves the
+    objective, the clipped term is the smaller and does not depend on r, so the sample
+    stops rewarding the move (its gradient is 0). The clip does not stop pi moving
+    farther: about a third of the samples end an update at or past it (clip_frac 0.25 to
+    0.39 by run, 0.33 on average, in the shipped GePPO runs). The move actually made is
+    Lemma 3's TV step, eq. (27) (tv_step), which adapt_lr steers.
     """
     size = len(adv)
-    # A standardised as eq. (43) asks: centred so that r_k A has mean zero over i ~ nu
-    r_k_w = r_k * M_nu
-    x = r_k_w * adv
+    # Forward: the loss, one quantity a line. First adv standardised as eq. (43) asks:
+    # centred so that r_k adv has mean zero over i ~ nu
+    r_k_M_nu = r_k * M_nu
+    x = r_k_M_nu * adv                                           # eq. (43)'s r_k A, weighted by age
     mean_x = x.sum() / size
-    m_A = mean_x * size / r_k_w.sum()                            # the centre, mean(r_k w A) / mean(r_k w)
-    # the scale is the authors' code's, std(r_k w A) of the raw A (one pass here, two there), which
-    # does not give the centred r_k w A unit spread: we follow the code, whose numbers the paper reports
-    sigma = math.sqrt(max(x @ x / size - mean_x * mean_x, 0.0))
-    A = (adv - m_A) / (sigma + 1e-8)
+    centre = mean_x * size / r_k_M_nu.sum()                      # mean(r_k M_nu adv) / mean(r_k M_nu)
+    # the scale is the authors' code's, std(r_k M_nu adv) of the raw adv (here as E[x^2] - E[x]^2),
+    # which does not give the centred r_k M_nu adv_norm unit spread: we follow the code, whose
+    # numbers the paper reports
+    spread = math.sqrt(max(x @ x / size - mean_x * mean_x, 0.0))
+    adv_norm = (adv - centre) / (spread + 1e-8)
     logp, cache = nets.policy_logp(mean_net, log_std, s, a)
     r = ratio(logp, logp_beh)
     r_clip = np.minimum(np.maximum(r, r_k - eps), r_k + eps)
-    rA, r_clip_A = r * A, r_clip * A
-    surrogate = np.minimum(rA, r_clip_A)                         # per sample: the smaller, pessimistic one
+    r_adv, r_clip_adv = r * adv_norm, r_clip * adv_norm
+    surrogate = np.minimum(r_adv, r_clip_adv)                    # per sample: the smaller, pessimistic one
     loss = -(M_nu @ surrogate) / size
-    # backward: where the min takes r A, the gradient flows through r, and dr/dlog pi = r
-    dlogp = (rA <= r_clip_A) * (M_nu * A) * r / -size
+
+    # Backward: dL/dlog pi per sample, then through the network. Where the min takes
+    # r adv_norm, the gradient flows through r, and dr/dlog pi = r; where it takes the
+    # clipped term, the sample's gradient is 0
+    dlogp = (r_adv <= r_clip_adv) * (M_nu * adv_norm) * r / -size
     nets.policy_backward(mean_net, log_std, cache, dlogp, grad_mean_net, grad_log_std)
     return loss
 
 
 def tv_step(r, r_k, M_nu):
-    """Lemma 3, eq. (27): the TV step of an update, 1/2 E_{i~nu} E_{pi_{k-i}}[|r - r_k|]
-    with r = pi / pi_{k-i} and r_k = pi_k / pi_{k-i}, the weights M_nu taking E_{i~nu}."""
+    """Lemma 3, eq. (27): the TV step of an update, E_{i~nu} E_{d^{pi_{k-i}}}[TV(pi, pi_k)(s)]
+    = 1/2 E_{i~nu} E_{pi_{k-i}}[|r - r_k|], with r = pi / pi_{k-i} and r_k = pi_k / pi_{k-i},
+    the weights M_nu taking E_{i~nu}: how far the update moved the policy."""
     return 0.5 * np.mean(M_nu * np.abs(r - r_k))
 
 
 def adapt_lr(lr, tv, eps, alpha, beta):
     """The paper's adaptive learning rate (main text; Table 2's alpha, beta), once an update
-    as in the authors' code: it keeps the TV step of Lemma 3, eq. (27), inside [beta eps/2,
-    eps/2], dividing lr by 1 + alpha after a step above eps/2 and multiplying it by 1 + alpha
-    after one below beta eps/2."""
+    as in the authors' code: lr / (1 + alpha) after a TV step (Lemma 3, eq. (27)) above
+    eps/2, lr (1 + alpha) after one below beta eps/2, else lr. It steers the TV step toward
+    [beta eps/2, eps/2], by a factor 1 + alpha an update, and does not hold it there:
+    single updates still leave the band (in the shipped runs 2.6 to 9.5 % of GePPO's
+    updates by task, and 0.9 to 12.6 % of PPO-Adapt's, end above eps/2)."""
     if tv > eps / 2:
         return lr / (1 + alpha)
     if tv < beta * eps / 2:
@@ -274,19 +289,22 @@ def rollout(env, S, buf, n, net, gamma, reset_every_batch=False):
 
 
 def update(cfg, S, net, buf, check_finite):
-    """One update on the batches in the buffer: weights, V-trace, epochs of minibatch
-    steps, the TV step with the adaptive learning rate, and the normalisers. Returns
-    the diagnostics of the update for the log."""
+    """Steps 2-6 of an iteration, on the batches in the buffer (step 1, collecting, is
+    learn's): 2. the batches present and their weights, 3. V-trace, 4. epochs of minibatch
+    steps, 5. the TV step with the adaptive learning rate, 6. the normalisers. pi_k, the
+    policy before the update, becomes pi_{k+1}. Returns the diagnostics of the update for
+    the log."""
     n, nu, eps = cfg.n, np.array(cfg.nu), cfg.eps
     size = S.batches * n
-    s, s2, a, logp_beh, rew, term, ends = present(buf, size, S, net.params.dtype)
 
-    # Weights by age, M_nu = M nu_i. While the buffer fills (batches < M) eps stays
+    # 2. The batches present, as the networks see them now, and their weights by age,
+    # M_nu = M nu_i (Theorem 1's E_{i~nu}). While the buffer fills (batches < M) eps stays
     # the full nu's, the smaller clip, as in the authors' code: Lemma 4 with nu cut
     # to the ages present would allow 0.2, 0.14 and 0.11 at first.
+    s, s2, a, logp_beh, rew, term, ends = present(buf, size, S, net.params.dtype)
     M_nu = age_weights(nu, S.batches, n).astype(net.params.dtype)
 
-    # V-trace, eqs. (41)-(42), with c = min(c_bar, pi_k / pi_{k-i}) per sample. c_bar
+    # 3. V-trace, eqs. (41)-(42), with c = min(c_bar, pi_k / pi_{k-i}) per sample. c_bar
     # cuts the trace, so that a product of ratios along an old policy's trajectory
     # cannot grow without bound (variance, at the price of slower contraction); Espeholt
     # et al.'s rho_bar on the last ratio of each term, which sets the bias toward the
@@ -295,9 +313,12 @@ def update(cfg, S, net, buf, check_finite):
     v, v2 = nets.value(net.critic, s), nets.value(net.critic, s2)
     adv, v_target = vtrace.vtrace(rew, v, v2, term, ends, np.minimum(cfg.c_bar, r_k), cfg.gamma, cfg.lam)
 
-    # Epochs of minibatch steps on the clipped objective: both gradients, then one Adam
-    # step for theta and phi (equal to the authors' critic step then actor step: see
-    # nets.actor_critic). Shuffled anew each epoch, so that each minibatch is a slice.
+    # 4. Epochs of minibatch steps, the rows shuffled anew each epoch and cut into
+    # minibatches. Each step: the critic's loss 0.5 mean(M_nu (v_target - V(s))^2), weighted
+    # by M_nu as the authors' code does (the paper says only that V is fitted by minibatch
+    # SGD, not how it uses old data), and the clipped objective (policy_loss); both
+    # gradients, then one Adam step for theta and phi (equal to the authors' critic step
+    # then actor step: see nets.actor_critic).
     data = {"s": s, "a": a, "logp_beh": logp_beh, "r_k": r_k, "adv": adv, "M_nu": M_nu, "v_target": v_target}
     critic_loss = actor_loss = actor_grad_norm = 0.0
     edges = np.arange(cfg.minibatches + 1) * size // cfg.minibatches
@@ -317,8 +338,8 @@ def update(cfg, S, net, buf, check_finite):
     check_finite(f"update {S.update} (step {S.steps})", critic_loss=critic_loss, actor_loss=actor_loss,
                  actor_gradient=actor_grad_norm, policy_parameters=net.theta, value_parameters=net.phi)
 
-    # The TV step of this update, Lemma 3, eq. (27), and the adaptive learning rate
-    # that keeps it inside [beta eps/2, eps/2]
+    # 5. The TV step of this update, Lemma 3, eq. (27), and the adaptive learning rate,
+    # which steers it toward [beta eps/2, eps/2] by a factor 1 + alpha an update (adapt_lr)
     r = ratio(nets.policy_logp(net.mean_net, net.log_std, s, a)[0], logp_beh)     # pi / pi_{k-i}, after the update
     tv = tv_step(r, r_k, M_nu)
     if cfg.adaptive_lr:
@@ -328,9 +349,12 @@ def update(cfg, S, net, buf, check_finite):
     # in the spirit of eq. (29) (not a bound: each step is measured on its own buffer)
     S.tv_hist = (S.tv_hist + [tv])[-(cfg.B if cfg.algo == "geppo" else 1):]
 
-    # The normalisers take in the newest batch
+    # 6. The normalisers take in the newest batch, after the update as in the authors'
+    # code: so pi_k saw that batch in this update as it did when acting (r_k = 1 there)
     nets.stats_update(S.obs_stats, buf["s"][-n:])
     nets.stats_update(S.G_stats, buf["G"][-n:])
+
+    # The diagnostics, for the log
     return {"tv": tv, "tv_target": eps / 2, "lr_actor": S.lr, "entropy": nets.entropy(net.log_std),
             "critic_loss": critic_loss / (cfg.epochs * cfg.minibatches),
             "explained_var": 1 - np.var(v_target - v) / (np.var(v_target) + 1e-12),
@@ -372,13 +396,13 @@ def learn(cfg, run):
     act = lambda o: np.clip(nets.policy_mean(net.mean_net, nets.normalize(S.obs_stats, o)), low, high)
     run.open_log(S, act)                           # evaluations take the mean action, S.obs_stats as it is then
     while run.going(S):                            # stop: the step budget, or a Ctrl-C
-        # The oldest batch leaves the buffer; collect n new samples with pi_k
+        # 1. Collect: the oldest batch leaves the buffer, and pi_k collects n new samples
         drop_oldest(buf, n)
         finished = rollout(env, S, buf, n, net, cfg.gamma, cfg.reset_every_batch)
         run.lap()
         S.steps += n
         S.batches = min(S.batches + 1, M)
-        diagnostics = update(cfg, S, net, buf, run.check_finite)
+        diagnostics = update(cfg, S, net, buf, run.check_finite)        # 2.-6.: pi_k becomes pi_{k+1}
         row = {"steps": S.steps, "update": S.update, "episodes": S.episodes,
                "return_mean": np.mean(finished) if finished else "", **diagnostics}
         run.log(row)
