@@ -7,16 +7,49 @@
 
 The paper's algorithm alone, each function after what it uses: the settings, the
 objective and its bounds, the buffer, then `rollout`, `update` and `learn`, the one
-loop, whose steps are named in this code's order (the appendix lists none). Equation
-numbers are the appendix's; where the authors' code, the paper and common practice
-differ, the comment says which is followed and why. Names: r is the ratio pi / pi_{k-i}
-(PPO's r_t(theta)) and r_k the same at pi_k, the policy before the update; rew is the
-appendix's reward r(s, a); M_nu = M nu_i weighs a sample of age i; obs_stats and
-G_stats are the running statistics of the observations and of G, the episode's running
-discounted sum of rewards G_t = gamma G_{t-1} + rew_t (the reward scale's: the newest
-reward weighs most; the paper's return sums the rewards from t on). This file imports
+loop, whose steps are numbered 1-6 in this code's order (the appendix lists none).
+Equation numbers are the appendix's; where the authors' code, the paper and common
+practice differ, the comment says which is followed and why. This file imports
 only nets.py and vtrace.py; cli.py, the program, imports it, and `python geppo.py` hands
 over to cli.py.
+
+Names. Each has one meaning in geppo.py, nets.py, vtrace.py and weights.py. A sample of
+age i was collected by pi_{k-i}; pi_k is the policy before the update, pi the one trained.
+  code        paper             meaning
+  r           pi / pi_{k-i}     the probability ratio of a sample at the policy being trained (PPO's
+                                r_t(theta)), or just updated; never the reward, which is rew
+  r_k         pi_k / pi_{k-i}   the same ratio at pi_k: the centre of the clip; 1 on the newest batch
+  rew         r(s, a)           the reward (the appendix's r): raw in buf, scaled (nets.scale) in update
+  G           (none)            buf["G"], S.ep["G"], S.G_stats: G_t = gamma G_{t-1} + rew_t, the discounted
+                                sum of the episode's rewards so far (the newest weighs most), whose running
+                                std scales rew (common PPO practice, OpenAI Baselines' VecNormalize). Not the
+                                return: the textbook G_t, and the authors' reward scale, take the rewards from
+                                t on (the reward-to-go)
+  nu          nu_i              the policy weight of the batch of age i, i = 0..M-1 (Theorem 1)
+  M           M                 the batches kept, len(nu): 4 at Table 2's defaults, 1 for PPO
+  B           B = N / n         PPO's batch N in GePPO batches of n (Table 2: 2); sets nu (Theorems 2-5)
+  M_nu        M nu_i            a sample's weight by its age i, mean 1 over the buffer, so that a plain mean of
+                                M_nu x is E_{i~nu} E_{pi_{k-i}}[x]; while only b < M batches exist it is
+                                b nu_i / sum_{j<b} nu_j (age_weights)
+  w           M nu_i            nets.value_loss's name for a per-sample weight: update passes M_nu
+  n           n                 the new samples per update: Table 2's n (1024) for GePPO; for PPO and
+                                PPO-Adapt it holds PPO's batch N (2048), PPO being GePPO with M = 1, n = N
+  N           N = B n           no name in the code: PPO's batch, the n of a PPO run
+  eps         eps^GePPO         the clip of the run's objective: eps^GePPO = eps_ppo / E_nu[i+1] (Lemma 4)
+                                for geppo; for ppo and ppo-adapt (M = 1) that is eps^PPO (cli.configure)
+  eps_ppo     eps^PPO           PPO's clip (Table 2: 0.2), from which Lemma 4 sets eps
+  adv         A^{pi_k}(s, a)    the V-trace advantage estimate, eq. (42) lambda-averaged (vtrace's A_t),
+                                raw; only policy_loss standardises it (eq. (43)), and names that adv_norm
+  c           c_t               V-trace's truncated ratio min(c_bar, r_k), eqs. (41)-(42)
+  rho         (rho_bar)         no name in the code: Espeholt et al.'s second truncation, which the paper
+                                sets equal to c_bar; bound_terms' pi / pi_k is step_ratio
+  v, v2       V(s), V(s')       the critic's values of s and of s2 (Adam's second moment is nets.adam_step's
+                                state["v"], its local mom2)
+  v_target    V_trace(s_t)      the V-trace value target, eq. (41) lambda-averaged (vtrace's V_hat_t)
+  s, s2, a    s, s', a          the observation, the next one and the action as sampled (unclipped): raw in
+                                buf, s and s2 normalised in update
+  theta, phi  (Spinning Up's)   the flat parameter vectors of the policy and of the value network
+  S           (none)            the training state: all that a checkpoint holds
 """
 import math
 import os
@@ -86,9 +119,9 @@ ADDED = {"reset_every_batch": False}
 # The GePPO objective: Theorem 1's surrogate, clipped around r_k (the paper's main text)
 # ----------------------------------------------------------------------------
 def ratio(logp, logp_beh):
-    """pi / pi_beh from log-probabilities; the log-ratio is capped at 80 so that
-    float32 (which overflows past 88) gives a huge but finite ratio (the authors' code
-    has no cap; a sane run never reaches it)."""
+    """The probability ratio pi / pi_beh from log-probabilities: r = pi / pi_{k-i}, or r_k
+    at pi_k. The log-ratio is capped at 80 so that float32 (which overflows past 88) gives
+    a huge but finite ratio (the authors' code has no cap; a sane run never reaches it)."""
     return np.exp(np.minimum(logp - logp_beh, 80.0))
 
 
@@ -184,7 +217,8 @@ def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
       ess         eq. (36), in samples: (sum M_nu)^2 / sum M_nu^2 = n / sum nu_i^2 on a full buffer
       clip_frac, clip_frac_i  the fraction of all samples / of the age-i samples at or beyond the
                   clip, |r - r_k| >= eps (the authors' outside_clip is the first, counted with > eps)
-      approx_kl   KL(pi_k || pi) = E_{pi_k}[rho - 1 - log rho], rho = r / r_k, importance-weighted on the
+      approx_kl   KL(pi_k || pi) = E_{pi_k}[x - 1 - log x] with x = pi / pi_k = r / r_k (step_ratio;
+                  Schulman's k3 estimator, CleanRL's approx_kl), importance-weighted by r_k on the
                   buffer (the authors log the exact Gaussian KL on the buffer's states, unweighted)
     """
     batches = int(age.max()) + 1
@@ -195,8 +229,8 @@ def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
     out["tv_penalty"] = nu_present @ tv_prior
     out["surrogate_before"], out["surrogate_after"] = np.mean(M_nu * r_k * adv), np.mean(M_nu * r * adv)
     out["ess"] = M_nu.sum() ** 2 / (M_nu @ M_nu)
-    rho = r / r_k
-    out["approx_kl"] = np.mean(M_nu * r_k * (rho - 1 - np.log(rho)))
+    step_ratio = r / r_k                    # pi / pi_k: the ratio across this update
+    out["approx_kl"] = np.mean(M_nu * r_k * (step_ratio - 1 - np.log(step_ratio)))
     out["clip_frac"] = np.mean(r_change >= eps)
     for i in range(len(nu)):
         out[f"tv_prior_{i}"] = tv_prior[i] if i < batches else ""
@@ -243,7 +277,7 @@ def present(buf, size, S, dtype):
     V-trace's pieces end: at every episode end, and at the last row, whose episode goes on
     past what was collected, so its target bootstraps from V(s2) as at a time limit (the
     authors reset the env at every batch and so cut the pieces at every batch's end)."""
-    D = {x: v[-size:] for x, v in buf.items()}
+    D = {key: col[-size:] for key, col in buf.items()}
     s, s2 = nets.normalize(S.obs_stats, D["s"]).astype(dtype), nets.normalize(S.obs_stats, D["s2"]).astype(dtype)
     rew = nets.scale(S.G_stats, D["rew"]).astype(dtype)
     ends = D["done"].copy()
@@ -380,7 +414,7 @@ def learn(cfg, run):
                         steps=0, update=0, tv_hist=[], episodes=0, o=None,
                         ep={"ret": 0.0, "G": 0.0},      # the running episode's return and its G
                         rng=rng, obs_stats=nets.stats_init(obs_dim), G_stats=nets.stats_init(),
-                        buf={x: v[n:] for x, v in buf.items()},     # the M - 1 batches the next update keeps
+                        buf={key: col[n:] for key, col in buf.items()},     # the M - 1 batches the next update keeps
                         env=env)
     env.action_space.seed(int(rng.integers(2**31)))
     S.o, _ = env.reset(seed=int(rng.integers(2**31)))
