@@ -69,31 +69,31 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     B = _check_B(B)
     if objective not in ("ess", "tv"):
         raise ValueError(f"objective must be 'ess' (Theorem 5) or 'tv' (Theorem 4), got {objective!r}")
-    ess = objective == "ess"
-    need, rule, theorem = (2 * B - 1, "2B-1", 5) if ess else (B, "B", 4)
+    maximise_ess = objective == "ess"
+    need, rule, theorem = (2 * B - 1, "2B-1", 5) if maximise_ess else (B, "B", 4)
     M_max = _check_int("M_max", M_max, need,
                        f"Theorem {theorem} needs M_max >= {rule} = {need} for B={B}; raise M_max")
     if not 0 <= prune < 1:
         raise ValueError(f"prune must be in [0, 1), got {prune!r}; use e.g. 0.01, or 0 to keep every weight")
     if B == 1:
         return np.array([1.0])  # both programs' optimum is nu = (1, 0, ...): PPO
-    if not ess and M_max == B:
+    if not maximise_ess and M_max == B:
         return uniform_weights(B)  # sum nu_i^2 >= 1/M with equality only at uniform: the one feasible point
-    c, ones = np.arange(1.0, M_max + 1), np.ones(M_max)
+    i_plus_1, ones = np.arange(1.0, M_max + 1), np.ones(M_max)
     x0 = np.pad(uniform_weights(need), (0, M_max - need))  # Theorem 3 / Theorem 2: feasible
     # SLSQP's ftol: Theorem 5 at 1e-12 cycles without end once M_max is past ~60
     # (1e-10 already gives [0.4, 0.3, 0.2, 0.1] to 1e-15, which the rounding below makes
     # exact); Theorem 4 needs 1e-12.
-    ftol = 1e-10 if ess else 1e-12
-    if ess:
+    ftol = 1e-10 if maximise_ess else 1e-12
+    if maximise_ess:
         fun, jac = (lambda nu: nu @ nu), (lambda nu: 2 * nu)
-        con = {"type": "eq", "fun": lambda nu: nu @ c - B, "jac": lambda nu: c}
+        con = {"type": "eq", "fun": lambda nu: nu @ i_plus_1 - B, "jac": lambda nu: i_plus_1}
     else:
         # SLSQP stops on an absolute change of f below ftol; E[i+1] is up to
         # B*M_max times larger than ||nu||^2 and stalls ("positive directional
         # derivative") unless scaled to the same unit range.
-        s = 1.0 / (B * M_max)
-        fun, jac = (lambda nu: s * (nu @ c)), (lambda nu: s * c)
+        shrink = 1.0 / (B * M_max)
+        fun, jac = (lambda nu: shrink * (nu @ i_plus_1)), (lambda nu: shrink * i_plus_1)
         con = {"type": "ineq", "fun": lambda nu: 1.0 / B - nu @ nu, "jac": lambda nu: -2 * nu}
     simplex = {"type": "eq", "fun": lambda nu: nu.sum() - 1, "jac": lambda nu: ones}
     from scipy import optimize           # here: importing this module loads SciPy only for Theorems 4 and 5
@@ -102,7 +102,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     if not res.success:
         raise RuntimeError(f"SLSQP did not solve Theorem {theorem} (B={B}, M_max={M_max}): {res.message}")
     nu = np.asarray(res.x, dtype=np.float64)
-    gap = abs(nu @ c - B) if ess else nu @ nu - 1.0 / B
+    gap = abs(nu @ i_plus_1 - B) if maximise_ess else nu @ nu - 1.0 / B
     violation = max(abs(nu.sum() - 1), -nu.min(), gap)
     if not violation <= TOL:  # also catches NaN
         raise RuntimeError(f"SLSQP result for Theorem {theorem} (B={B}, M_max={M_max}) violates "
@@ -135,12 +135,16 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
 
 
 def clip_epsilon(eps_ppo, nu):
-    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], so that the worst-case penalty
-    per update equals PPO's.
-    Why smaller: a sample of age i was drawn i updates ago, so by the end of this update
-    the policy is up to i + 1 steps of eps_GePPO / 2 in TV from the policy that drew it
-    (eq. (29)); dividing eps by the mean age + 1 keeps Theorem 1's penalty at PPO's
-    eps_PPO / 2 (eqs. (28) and (30))."""
+    """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], so that the approximate
+    bound on Theorem 1's penalty, the worst-case expected performance loss of an update,
+    is PPO's.
+    Why smaller: a sample of age i was drawn i updates ago. By the triangle inequality
+    (eq. (29)) the expected TV distance, over the states of the policy that drew it,
+    between that policy and the one this update makes is at most the sum of the i + 1
+    updates' expected TV steps; GePPO's updates bound each of those only approximately,
+    by eps_GePPO / 2 (Appendix B.4), so the distance is approximately at most
+    (i + 1) eps_GePPO / 2 (eq. (30)). Dividing eps by E[i+1] makes the penalty's bound,
+    E_{i~nu}[(i + 1) eps_GePPO / 2], PPO's eps_PPO / 2 (eq. (28))."""
     if not 0 < eps_ppo < math.inf:
         raise ValueError(f"eps_ppo must be positive and finite (PPO's clip, paper: 0.2), got {eps_ppo!r}")
     return eps_ppo / _E_i_plus_1(_check_nu(nu))
@@ -159,24 +163,25 @@ def tv_change_factor(nu, B):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description="GePPO policy weights (Theorems 2-5) for one B.")
-    p.add_argument("--B", type=int, required=True, help="N / n, PPO's batch in GePPO batches (paper: 2)")
-    p.add_argument("--M-max", type=int, default=10, help="most prior policies for Theorems 4, 5")
-    p.add_argument("--eps-ppo", type=float, default=0.2, help="PPO's clip eps_PPO")
-    p.add_argument("--prune", type=float, default=0.01, help="drop optimal weights below this")
-    a = p.parse_args(argv)
+    parser = argparse.ArgumentParser(description="GePPO policy weights (Theorems 2-5) for one B.")
+    parser.add_argument("--B", type=int, required=True, help="N / n, PPO's batch in GePPO batches (paper: 2)")
+    parser.add_argument("--M-max", type=int, default=10, help="most prior policies for Theorems 4, 5")
+    parser.add_argument("--eps-ppo", type=float, default=0.2, help="PPO's clip eps_PPO")
+    parser.add_argument("--prune", type=float, default=0.01, help="drop optimal weights below this")
+    args = parser.parse_args(argv)
     names = ("Theorem 2 (uniform, M=B)", "Theorem 3 (uniform, M=2B-1)",
              "Theorem 4 (optimal TV)", "Theorem 5 (optimal ESS)")
     try:
-        rows = [(name, policy_weights(s, a.B, a.M_max, a.prune)) for name, s in zip(names, SCHEMES)]
-        eps = [clip_epsilon(a.eps_ppo, nu) for _, nu in rows]
+        results = [(name, policy_weights(scheme, args.B, args.M_max, args.prune))
+                   for name, scheme in zip(names, SCHEMES)]
+        eps = [clip_epsilon(args.eps_ppo, nu) for _, nu in results]
     except (ValueError, RuntimeError) as err:
-        p.error(str(err))
-    print(f"B = {a.B}, M_max = {a.M_max}, eps_PPO = {a.eps_ppo}, prune = {a.prune}")
+        parser.error(str(err))
+    print(f"B = {args.B}, M_max = {args.M_max}, eps_PPO = {args.eps_ppo}, prune = {args.prune}")
     print(f"{'weights':<28}  {'M':>2}  {'eps_GePPO':>9}  {'ESS/n':>6}  {'TV factor':>9}  nu")
-    for (name, nu), e in zip(rows, eps):
+    for (name, nu), e in zip(results, eps):
         print(f"{name:<28}  {nu.size:>2}  {e:>9.4f}  {effective_sample_size(nu):>6.3f}  "
-              f"{tv_change_factor(nu, a.B):>9.4f}  {' '.join(f'{w:.4f}' for w in nu)}")
+              f"{tv_change_factor(nu, args.B):>9.4f}  {' '.join(f'{nu_i:.4f}' for nu_i in nu)}")
     return 0
 
 
