@@ -237,3 +237,64 @@ def test_weights_cli_bad_input_is_an_argparse_error():
     out = subprocess.run([sys.executable, str(script), "--B", "6"], capture_output=True, text=True)
     assert out.returncode == 2
     assert "M_max >= 2B-1 = 11" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("B", range(2, 11))
+def test_uncapped_M_is_the_span_of_the_optimum_over_many_ages(B):
+    """uncapped_M: the ages Theorems 4 and 5's optima span when M_max is large (3B - 2 for
+    Theorem 5), read off the KKT closed forms above over 3B + 8 ages, and the smallest
+    M_max whose SLSQP optimum is that of a larger one."""
+    wide = 3 * B + 8
+    for scheme, closed_form, tol in (("optimal-ess", truncated_linear_ess, 1e-8),
+                                     ("optimal-tv", truncated_linear_tv, 1e-6)):
+        need = weights.uncapped_M(scheme, B)
+        assert np.count_nonzero(closed_form(B, wide) > 1e-12) == need
+        objective = scheme[len("optimal-"):]
+        at_need, wider = (padded(weights.optimal_weights(B, M_max, objective, prune=0), need + 3)
+                          for M_max in (need, need + 3))
+        np.testing.assert_allclose(at_need, wider, rtol=0, atol=tol)
+        assert at_need[need - 1] > 1e-6                             # the last of the ages is used
+    assert weights.uncapped_M("optimal-ess", B) == 3 * B - 2
+    assert weights.uncapped_M("uniform-m-b", B) == B and weights.uncapped_M("uniform-2b-1", B) == 2 * B - 1
+
+
+def test_the_cap_does_not_bind_at_table2s_B():
+    for scheme in weights.SCHEMES:
+        assert weights.cap_note(scheme, 2) is None                   # the defaults: M_max 10, prune 0.01
+    assert weights.uncapped_M("optimal-ess", 2) == 4 and weights.uncapped_M("optimal-tv", 2) == 3
+    assert weights.cap_note("uniform-2b-1", 8, 3) is None            # Theorems 2 and 3 do not read M_max
+
+
+def test_the_cap_binds_theorem5_at_B5_and_the_note_names_its_optimum():
+    """B = 5 with M_max 10: Theorem 5's optimum needs M = 3B - 2 = 13 ages; the note says so,
+    with an ESS larger than the capped weights' (the one a run would use)."""
+    note = weights.cap_note("optimal-ess", 5, 10)
+    assert note.startswith("M_max 10 binds: Theorem 5's optimum has M = 13 ") and note.endswith("raise --M-max to 13")
+    best, capped = (float(x) for x in re.search(r"ESS ([\d.]+) n, against ([\d.]+) n at M = 10;", note).groups())
+    assert best > capped
+    ess = lambda M_max: weights.effective_sample_size(weights.policy_weights("optimal-ess", 5, M_max))
+    assert best == pytest.approx(ess(13), abs=0.05) and capped == pytest.approx(ess(10), abs=0.005)
+    assert weights.cap_note("optimal-ess", 5, 13) is None and weights.cap_note("optimal-tv", 5, 10) is None
+
+
+def test_the_cap_binds_theorem4_at_B8_and_pruning_shows_in_the_note():
+    """Theorem 4 at B = 8 needs 11 ages, which M_max 10 cuts; its TV factor (eq. (37), what it
+    maximises) is then larger than the capped one. Theorem 5 at B = 8, M_max 15 spans 22
+    ages, of which pruning keeps 20."""
+    note = weights.cap_note("optimal-tv", 8, 10)
+    assert note.startswith("M_max 10 binds: Theorem 4's optimum") and note.endswith("raise --M-max to 11")
+    found = re.search(r"TV factor ([\d.]+) and ESS [\d.]+ n, against ([\d.]+) and", note)
+    best, capped = (float(x) for x in found.groups())
+    assert best > capped
+    note = weights.cap_note("optimal-ess", 8, 15)
+    assert "has M = 20 (22 before pruning)" in note and note.endswith("raise --M-max to 22")
+    with pytest.raises(ValueError, match=r"M_max >= 2B-1 = 15"):
+        weights.cap_note("optimal-ess", 8, 10)                     # as policy_weights: below Theorem 5's minimum
+
+
+def test_weights_cli_says_when_the_cap_binds(capsys):
+    assert weights.main(["--B", "5"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == weights.cap_note("optimal-ess", 5) and len(lines) == 7      # the table's 6, then the note
+    assert weights.main(["--B", "2"]) == 0
+    assert "binds" not in capsys.readouterr().out

@@ -65,6 +65,9 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     is the age of a batch, so the array is cut after its last kept weight and
     any zero inside it would stay a zero; the optimum is nu_i = max(0, a - b i),
     decreasing in i, so in practice only the tail is pruned. M = len(nu).
+    M_max caps the program: from uncapped_M(scheme, B) ages on (3B - 2 for "ess") the
+    optimum no longer changes; below, the cap binds and the weights are the best over
+    M_max ages only (cap_note says so; at Table 2's B = 2 "ess" needs 4 and "tv" 3).
     """
     B = _check_B(B)
     if objective not in ("ess", "tv"):
@@ -134,6 +137,62 @@ def policy_weights(scheme, B, M_max=10, prune=0.01):
     raise ValueError(f"unknown weight scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
 
 
+def uncapped_M(scheme, B):
+    """The number of ages the scheme's un-pruned weights span when M_max does not bind:
+    B and 2B - 1 for Theorems 2 and 3; for Theorems 4 and 5 the smallest M_max from which
+    the optimum no longer changes (Appendix C: "by selecting M_max to be large, Theorem 4
+    and Theorem 5 solve for both the optimal choice of M and the corresponding optimal
+    weights"). Both programs' KKT conditions make the optimum a line cut at zero,
+    nu_i = max(0, a - b i), so it spans the L ages before the line reaches 0:
+      Theorem 5, eq. (40): nu_i = (L - i) / sum_j (L - j), whose E[i+1] = (L + 2) / 3 is
+        B at L = 3B - 2 (B = 2: [0.4, 0.3, 0.2, 0.1]; B = 5: 13);
+      Theorem 4, eq. (38): on L ages, sum nu_i = 1 and a binding sum nu_i^2 = 1/B give
+        nu_i = 1/L - slope (i - (L - 1)/2), slope = sqrt(12 (1/B - 1/L) / (L (L^2 - 1)));
+        L is the first, from B + 1 on, whose line is <= 0 at i = L (B = 2: 3; 5: 7; 8: 11)."""
+    B = _check_B(B)
+    if scheme == "uniform-m-b" or (scheme == "optimal-tv" and B == 1):
+        return B
+    if scheme == "uniform-2b-1":
+        return 2 * B - 1
+    if scheme == "optimal-ess":
+        return 3 * B - 2
+    if scheme != "optimal-tv":
+        raise ValueError(f"unknown weight scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
+    L = B
+    while True:
+        L += 1
+        slope = math.sqrt(12 * (1 / B - 1 / L) / (L * (L * L - 1)))
+        if 1 / L - slope * (L + 1) / 2 <= 0:
+            return L
+
+
+def cap_note(scheme, B, M_max=10, prune=0.01):
+    """None when M_max does not bind the scheme's weights (Theorems 2 and 3 never read it),
+    else one sentence that says so, with the M and the ESS (eq. (36)) of the optimum
+    against those of the capped weights, and for Theorem 4 the TV factor (eq. (37)), the
+    quantity it maximises. E.g. at B = 5: "M_max 10 binds: Theorem 5's optimum has M = 13
+    and ESS 10.1 n, against 9.71 n at M = 10; raise --M-max to 13". The cap binds when
+    M_max < uncapped_M(scheme, B); the optimum is then solved with M_max = uncapped_M and
+    pruned alike, so its M may be smaller. Raises as policy_weights does."""
+    capped = policy_weights(scheme, B, M_max, prune)
+    need = uncapped_M(scheme, B)
+    if not scheme.startswith("optimal-") or M_max >= need:
+        return None
+    best = policy_weights(scheme, B, need, prune)
+    if np.array_equal(best, capped):
+        return None
+    ess = [f"{effective_sample_size(nu):.3g} n" for nu in (best, capped)]
+    tv_factor = [f"{tv_change_factor(nu, B):.3g}" for nu in (best, capped)]
+    M_best = f"M = {best.size}" + (f" ({need} before pruning)" if best.size < need else "")
+    if scheme == "optimal-ess":
+        has, against = f"{M_best} and ESS {ess[0]}", ess[1]
+    else:
+        has, against = f"{M_best}, TV factor {tv_factor[0]} and ESS {ess[0]}", f"{tv_factor[1]} and {ess[1]}"
+    theorem = 5 if scheme == "optimal-ess" else 4
+    return (f"M_max {M_max} binds: Theorem {theorem}'s optimum has {has}, against {against} at "
+            f"M = {capped.size}; raise --M-max to {need}")
+
+
 def clip_epsilon(eps_ppo, nu):
     """Lemma 4, eq. (31): eps_GePPO = eps_PPO / E_{i~nu}[i+1], so that the approximate
     bound on Theorem 1's penalty, the worst-case expected performance loss of an update,
@@ -165,7 +224,8 @@ def tv_change_factor(nu, B):
 def main(argv=None):
     parser = argparse.ArgumentParser(description="GePPO policy weights (Theorems 2-5) for one B.")
     parser.add_argument("--B", type=int, required=True, help="N / n, PPO's batch in GePPO batches (paper: 2)")
-    parser.add_argument("--M-max", type=int, default=10, help="most prior policies for Theorems 4, 5")
+    parser.add_argument("--M-max", type=int, default=10, help="most prior policies for Theorems 4, 5 "
+                        "(Theorem 5's optimum needs 3B - 2, Theorem 4's about 4B/3)")
     parser.add_argument("--eps-ppo", type=float, default=0.2, help="PPO's clip eps_PPO")
     parser.add_argument("--prune", type=float, default=0.01, help="drop optimal weights below this")
     args = parser.parse_args(argv)
@@ -175,6 +235,7 @@ def main(argv=None):
         results = [(name, policy_weights(scheme, args.B, args.M_max, args.prune))
                    for name, scheme in zip(names, SCHEMES)]
         eps = [clip_epsilon(args.eps_ppo, nu) for _, nu in results]
+        notes = [cap_note(scheme, args.B, args.M_max, args.prune) for scheme in SCHEMES]
     except (ValueError, RuntimeError) as err:
         parser.error(str(err))
     print(f"B = {args.B}, M_max = {args.M_max}, eps_PPO = {args.eps_ppo}, prune = {args.prune}")
@@ -182,6 +243,9 @@ def main(argv=None):
     for (name, nu), e in zip(results, eps):
         print(f"{name:<28}  {nu.size:>2}  {e:>9.4f}  {effective_sample_size(nu):>6.3f}  "
               f"{tv_change_factor(nu, args.B):>9.4f}  {' '.join(f'{nu_i:.4f}' for nu_i in nu)}")
+    for note in notes:          # after the table, so that its rows stay the table's
+        if note:
+            print(note)
     return 0
 
 
