@@ -29,8 +29,8 @@ age i was collected by pi_{k-i}; pi_k is the policy before the update, pi the on
   M           M                 the batches kept, len(nu): 4 at Table 2's defaults, 1 for PPO
   B           B = N / n         PPO's batch N in GePPO batches of n (Table 2: 2); sets nu (Theorems 2-5)
   M_nu        M nu_i            a sample's weight by its age i, mean 1 over the buffer, so that a plain mean of
-                                M_nu x is E_{i~nu} E_{pi_{k-i}}[x]; while only b < M batches exist it is
-                                b nu_i / sum_{j<b} nu_j (age_weights)
+                                M_nu x is E_{i~nu} E_{pi_{k-i}}[x]; while the buffer holds only batches < M,
+                                batches nu_i / sum_{j<batches} nu_j (age_weights)
   w           M nu_i            nets.value_loss's name for a per-sample weight: update passes M_nu
   n           n                 the new samples per update: Table 2's n (1024) for GePPO; for PPO and
                                 PPO-Adapt it holds PPO's batch N (2048), PPO being GePPO with M = 1, n = N

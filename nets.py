@@ -58,7 +58,7 @@ def mlp_init(sizes, out_gain, rng):
     """The flat vector of a tanh MLP: orthogonal weights, gain sqrt(2) for hidden
     layers and out_gain for the last (0.01 policy mean, 1.0 value), zero biases."""
     shapes = layer_shapes(sizes)
-    flat = np.zeros(sum(int(np.prod(s)) for s in shapes))
+    flat = np.zeros(sum(int(np.prod(shape)) for shape in shapes))
     Ws = views(flat, shapes)[::2]
     for l, W in enumerate(Ws):
         W[...] = orthogonal(W.shape, out_gain if l == len(Ws) - 1 else np.sqrt(2.0), rng)
@@ -69,7 +69,7 @@ def mlp_init(sizes, out_gain, rng):
 # tanh MLP: forward and backward side by side
 # ----------------------------------------------------------------------------
 def mlp_forward(p, x):
-    """y = h_{L-1} W_L + b_L with h_l = tanh(h_{l-1} W_l + b_l), h_0 = x.
+    """y = h_{L-1} W_L + b_L with h_l = tanh(z_l), z_l = h_{l-1} W_l + b_l, h_0 = x.
 
     p = [W_1, b_1, ..., W_L, b_L]. Returns y and the list h = [h_0, ..., h_{L-1}]
     that mlp_backward needs.
@@ -129,37 +129,38 @@ def initial_std(low, high, mult):
 
 
 def gaussian_logp(mean, log_std, a):
-    """log pi(a|s) = -1/2 |z|^2 - sum(log sigma) - d/2 log(2 pi), z = (a - mu(s)) / sigma,
-    for the mean actions mean = mu(s) (one row per sample).
+    """log pi(a|s) = -1/2 |xi|^2 - sum(log sigma) - d/2 log(2 pi), xi = (a - mu(s)) / sigma
+    (the standard normal noise of a = mu(s) + sigma xi, as in policy_noise), for the mean
+    actions mean = mu(s) (one row per sample).
 
-    Returns log pi (one per row) and z, which gaussian_logp_backward needs.
+    Returns log pi (one per row) and xi, which gaussian_logp_backward needs.
     """
-    z = (a - mean) * np.exp(-log_std)
-    return -0.5 * (z * z).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * a.shape[-1], z
+    xi = (a - mean) * np.exp(-log_std)
+    return -0.5 * (xi * xi).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * a.shape[-1], xi
 
 
-def gaussian_logp_backward(z, log_std, dlogp):
+def gaussian_logp_backward(xi, log_std, dlogp):
     """Backward of gaussian_logp: dL/dmean and dL/dlog_std from dL/dlog pi.
 
-    d log pi / d mu(s) = z / sigma and d log pi / d log sigma = z^2 - 1.
+    d log pi / d mu(s) = xi / sigma and d log pi / d log sigma = xi^2 - 1.
     """
-    dmean = dlogp[:, None] * z * np.exp(-log_std)
-    return dmean, dlogp @ (z * z - 1.0)
+    dmean = dlogp[:, None] * xi * np.exp(-log_std)
+    return dmean, dlogp @ (xi * xi - 1.0)
 
 
 def policy_logp(p, log_std, s, a):
     """log pi_theta(a|s) for a batch (p: the layers of the mean network), and the
     cache policy_backward needs."""
     mean, h = mlp_forward(p, s)
-    logp, z = gaussian_logp(mean, log_std, a)
-    return logp, (h, z)
+    logp, xi = gaussian_logp(mean, log_std, a)
+    return logp, (h, xi)
 
 
 def policy_backward(p, log_std, cache, dlogp, g, g_log_std):
     """Gradient of any loss written in terms of log pi, given dL/dlog pi per row:
     writes dL/dtheta of the mean network into g and of log std into g_log_std."""
-    h, z = cache
-    dmean, g_log_std[...] = gaussian_logp_backward(z, log_std, dlogp)
+    h, xi = cache
+    dmean, g_log_std[...] = gaussian_logp_backward(xi, log_std, dlogp)
     mlp_backward(p, h, dmean, g, input_grad=False)
 
 
