@@ -1,28 +1,15 @@
-"""geppo_lab: the program and the study tools around the reference GePPO, whose
-algorithm is the four modules beside this package (geppo.py, nets.py, vtrace.py,
-weights.py). Imports run one way: this package imports those, never the reverse.
-
-    geppo --env Hopper-v4                              # installed: the same as python geppo.py --env Hopper-v4
-    run_dir = geppo_lab.train(env="Hopper-v4", total_steps=200_000, seed=0)
-    act = geppo_lab.load_policy(run_dir)               # the trained agent, NumPy only: action = act(obs)
-    python -m geppo_lab.sweep --envs Hopper-v4 --seeds 0-4    # and geppo_lab.plot, geppo_lab.bench
-
-cli (the command line, train), envs (the env and its checks), rundir (a run
-directory's files), runs (the run as the training loop sees it), agent
-(load_policy), sweep, tables, stats, plot (the results) and bench (speed).
-"""
+"""The program and the study tools around the algorithm's four modules (geppo.py,
+nets.py, vtrace.py, weights.py), which this package imports and is never imported by:
+`geppo_lab.train(env="Hopper-v4", ...)` runs what `python geppo.py` runs and returns the
+run directory; `geppo_lab.load_policy(run_dir)` is its agent; the tools run as
+`python -m geppo_lab.sweep`, `geppo_lab.plot` and `geppo_lab.bench`."""
 import geppo            # first: it keeps BLAS to one thread, which numpy reads as it loads
-
-__all__ = ["train", "load_policy"]
 
 
 def __getattr__(name):
-    """geppo_lab.train and geppo_lab.load_policy, imported on first use (PEP 562): `python
-    geppo.py` runs geppo_lab.cli as its main module, which must not be imported before."""
-    if name == "train":
-        from geppo_lab.cli import train
-        return train
-    if name == "load_policy":
-        from geppo_lab.agent import load_policy
-        return load_policy
+    """train and load_policy, imported on first use (PEP 562): `python geppo.py` runs
+    geppo_lab.cli as its main module, which must not be imported before."""
+    if name in ("train", "load_policy"):
+        from geppo_lab import agent, cli
+        return getattr(cli if name == "train" else agent, name)
     raise AttributeError(f"module 'geppo_lab' has no attribute {name!r}")

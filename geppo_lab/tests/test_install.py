@@ -262,7 +262,7 @@ def test_imports_run_one_way_and_the_algorithm_imports_only_its_own():
         assert graph[low] == set(), f"{low}.py is at the bottom and imports {graph[low]}"
     assert not any("geppo" in graph[m] for m in ("geppo_lab.envs", "geppo_lab.runs", "geppo_lab.agent"))
     assert "geppo" in graph["geppo_lab.cli"] and "geppo_lab.runs" in graph["geppo_lab.cli"]     # the graph sees both kinds
-    assert graph["geppo_lab"] == {"geppo", "geppo_lab.cli", "geppo_lab.agent"}
+    assert graph["geppo_lab"] == {"geppo", "geppo_lab.cli", "geppo_lab.agent"}     # train and load_policy
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="counts threads in /proc")
