@@ -27,7 +27,7 @@ age i was collected by pi_{k-i}; pi_k is the policy before the update, pi the on
                                 t on (the reward-to-go)
   nu          nu_i              the policy weight of the batch of age i, i = 0..M-1 (Theorem 1)
   M           M                 the batches kept, len(nu): 4 at Table 2's defaults, 1 for PPO
-  B           B = N / n         PPO's batch N in GePPO batches of n (Table 2: 2); sets nu (Theorems 2-5)
+  B           B = N / n         PPO's batch N in GePPO batches of n (Appendix D: 2048 / 1024 = 2); sets nu (Theorems 2-5)
   M_nu        M nu_i            a sample's weight by its age i, mean 1 over the buffer, so that a plain mean of
                                 M_nu x is E_{i~nu} E_{pi_{k-i}}[x]; while the buffer holds only batches < M,
                                 batches nu_i / sum_{j<batches} nu_j (age_weights)
@@ -77,7 +77,8 @@ ALGOS = ("geppo", "ppo", "ppo-adapt")
 class Settings:
     """Every setting the algorithm reads, with its default and, in its comment, its meaning.
     The defaults are Table 2's where it has one, else Appendix D's text (B = 2, Theorem 5's
-    weights, 64-64 networks) or the authors' code (M_max, prune, max_grad_norm).
+    weights, 64-64 networks) or the authors' code (M_max, prune, max_grad_norm); but
+    reset_every_batch, off here, where the authors' runner always resets (docs/departures.md).
     geppo_lab/cli.py makes a flag of each field but the derived nu, M and adaptive_lr (lr_actor: --lr-actor),
     and the field's comment is the flag's help. cli.configure sets the derived ones, eps
     (Lemma 4), PPO's n and Ant's and Humanoid's lr_actor and std_mult."""
@@ -131,8 +132,8 @@ def age_weights(nu, batches, n):
     objective is the expectation over i ~ nu of each prior policy's own expectation
     (Theorem 1, eq. (23)), and each age holds 1/M of the buffer, so a plain mean over the
     buffer of M_nu x takes exactly E_{i~nu} E_{pi_{k-i}}[x]. While fewer than M batches
-    exist, nu is cut to the ages present and renormalised, and M is their number (the
-    authors' warm-up rule; the paper gives none)."""
+    exist, nu is cut to the ages present and renormalised, and the factor is `batches`,
+    their number, in place of M (the authors' warm-up rule; the paper gives none)."""
     M_nu_by_age = batches * nu[:batches] / nu[:batches].sum()
     return np.repeat(M_nu_by_age[::-1], n)
 
@@ -244,8 +245,9 @@ def bound_terms(r, r_k, adv, M_nu, age, nu, eps):
 def buffer(M, n, obs_dim, act_dim):
     """The newest M batches of n samples: M n rows in the order they were collected,
     so the batch of age i (collected by pi_{k-i}; the newest is i = 0) fills rows
-    (M - 1 - i) n to (M - i) n - 1. A row holds one env step, raw (an update
-    normalises it with the statistics of the moment):
+    (M - 1 - i) n to (M - i) n - 1. A row holds one env step, raw: an update normalises
+    it with the statistics of the moment (the authors store each batch normalised with
+    the statistics of its collection and never normalise it again: docs/departures.md):
       s, a, s2    the observation, the action as sampled (unclipped: its log-probability
                   stays exact) and the observation the env returned (at a time limit the
                   final one, not the reset's)
@@ -421,7 +423,8 @@ def learn(cfg, run):
     run.restore(S)                                 # a resume: S as the checkpoint left it
     if S.steps == 0:
         # Warm-up: one batch with the initial policy, only to start the normalisers (the
-        # authors' code discards one batch too; the paper has none); its steps count.
+        # authors' code discards one batch too; the paper has none); its steps count here,
+        # not in the authors' step budget (docs/departures.md).
         rollout(env, S, buf, n, net, cfg.gamma, cfg.reset_every_batch)
         nets.stats_update(S.obs_stats, buf["s"][-n:])
         nets.stats_update(S.G_stats, buf["G"][-n:])

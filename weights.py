@@ -67,7 +67,7 @@ def optimal_weights(B, M_max=10, objective="ess", prune=0.01):
     decreasing in i, so in practice only the tail is pruned. M = len(nu).
     M_max caps the program: from uncapped_M(scheme, B) ages on (3B - 2 for "ess") the
     optimum no longer changes; below, the cap binds and the weights are the best over
-    M_max ages only (cap_note says so; at Table 2's B = 2 "ess" needs 4 and "tv" 3).
+    M_max ages only (cap_note says so; at Appendix D's B = 2 "ess" needs 4 and "tv" 3).
     """
     B = _check_B(B)
     if objective not in ("ess", "tv"):
@@ -200,7 +200,8 @@ def clip_epsilon(eps_ppo, nu):
     Why smaller: a sample of age i was drawn i updates ago. By the triangle inequality
     (eq. (29)) the expected TV distance, over the states of the policy that drew it,
     between that policy and the one this update makes is at most the sum of the i + 1
-    updates' expected TV steps; GePPO's updates bound each of those only approximately,
+    updates' TV steps, each an expectation over that same policy's states d^{pi_{k-i}}
+    (not over each update's own data); GePPO's updates bound each of those only approximately,
     by eps_GePPO / 2 (Appendix B.4), so the distance is approximately at most
     (i + 1) eps_GePPO / 2 (eq. (30)). Dividing eps by E[i+1] makes the penalty's bound,
     E_{i~nu}[(i + 1) eps_GePPO / 2], PPO's eps_PPO / 2 (eq. (28))."""
