@@ -93,8 +93,9 @@ def geppo_command(*args):
 
 
 def report(run_dir):
-    """A plain-text summary of a run: weights, eps, how well the TV step kept to
-    its target, the ESS and the learning-rate trajectory (no plotting library)."""
+    """A plain-text summary of a run: weights, eps (and weights.cap_note when M_max binds
+    Theorem 4's or 5's optimum), the audit of the four bounds (bound_audit: the TV step's band,
+    eq. (37), Lemma 4, the ESS), the learning-rate trajectory and the return (no plotting library)."""
     cfg = json.load(open(os.path.join(run_dir, "config.json")))
     path = os.path.join(run_dir, "progress.csv")
     rows = read_progress(path)
@@ -104,25 +105,18 @@ def report(run_dir):
     if lacking:
         raise SystemExit(f"error: {path} has no column {lacking[0]}: it is not a log geppo.py wrote")
     col = lambda c: np.array([float(r[c]) for r in rows if r.get(c, "") != ""])
-    tv, lr, eps = col("tv"), col("lr_actor"), cfg["eps"]
-    band = (tv >= cfg["beta"] * eps / 2) & (tv <= eps / 2)
+    lr, eps = col("lr_actor"), cfg["eps"]
     returns = col("return_mean")
     q = np.linspace(0, len(lr) - 1, 5).astype(int)
     kwargs = f" {json.dumps(cfg['env_kwargs'])}" if cfg.get("env_kwargs") else ""
+    note = run_cap_note(cfg)
     lines = [
         f"{cfg['env']}{kwargs} {cfg['algo']} seed {cfg['seed']}: {int(rows[-1]['steps']):,} of {cfg['total_steps']:,} steps, "
         f"{len(rows)} updates, {float(rows[-1]['time']) / 60:.1f} min",
         f"weights   nu = {np.round(cfg['nu'], 4).tolist()} (M = {cfg['M']}, {cfg['weights'] if cfg['algo'] == 'geppo' else 'PPO'}), "
         f"eps = {eps:.4g} (eps_PPO = {cfg['eps_ppo']}, Lemma 4)",
-        f"TV step   median {np.median(tv):.4f} against the target eps/2 = {eps / 2:.4f} (eq. (27)); "
-        f"inside [beta eps/2, eps/2] in {band.mean():.0%} of updates, above {np.mean(tv > eps / 2):.0%}, "
-        f"below {np.mean(tv < cfg['beta'] * eps / 2):.0%}",
-        f"TV last B median {np.median(col('tv_sum_B')):.4f}, the sum of the last B TV steps "
-        f"(eq. (29)'s proxy, not a bound), against PPO's eps_PPO/2 = {cfg['eps_ppo'] / 2:.4f} "
-        f"(eq. (37); (33), (35) for uniform weights)"
-        if "tv_sum_B" in rows[0] else "TV last B not logged by this run",
-        f"ESS       mean {col('ess').mean():,.0f} samples = {col('ess').mean() / cfg['n']:.2f} n (eq. (36))"
-        if "ess" in rows[0] else "ESS       not logged by this run",
+        *([f"note      {note}"] if note else []),
+        *bound_audit(cfg, rows),
         f"lr        {' -> '.join(f'{x:.2e}' for x in lr[q])} (at 0, 25, 50, 75, 100% of updates); "
         f"min {lr.min():.2e}, max {lr.max():.2e}" + ("" if cfg["adaptive_lr"] else " (fixed: no adaptive lr)"),
         f"return    {returns.mean():.1f} averaged over training, {returns[-10:].mean():.1f} over the last 10 "
@@ -130,6 +124,81 @@ def report(run_dir):
     ]
     print("\n".join(lines))
     return lines
+
+
+def run_cap_note(cfg):
+    """weights.cap_note for a GePPO run of Theorem 4's or 5's weights (cfg: config.json's dict
+    or the run's settings), None otherwise or when M_max does not bind."""
+    get = cfg.get if isinstance(cfg, dict) else lambda k, d=None: getattr(cfg, k, d)
+    if get("algo") != "geppo" or get("weights") not in ("optimal-tv", "optimal-ess"):
+        return None
+    import weights
+    try:
+        return weights.cap_note(get("weights"), get("B"), get("M_max", 10), get("prune", 0.01))
+    except (ValueError, RuntimeError):       # settings the run could not have had: no note to give
+        return None
+
+
+def bound_audit(cfg, rows):
+    """report's four audit lines, one per bound, each in one unit: the measured column
+    against the scheme's own target, its median and maximum (the ESS's minimum, a lower
+    bound's side) and the share of updates beyond the target, the first M - 1 updates (the
+    buffer still filling, fewer than M batches in it) counted apart. The targets:
+      TV step     `tv` (eq. (27)) in the adaptive rate's band [beta eps/2, eps/2] (Figure 5);
+      TV last B   `tv_sum_B`, the sum of the last B TV steps (B = 1 for PPO), against eq. (37)'s
+                  B eps/2, beside PPO's eps_PPO/2 (they differ under Theorems 2 and 4);
+      penalty     `tv_penalty`, E_{i~nu}[TV(pi, pi_{k-i})], against eps_PPO/2 (Lemma 4, eqs. (29)-(31));
+      ESS         `ess` (eq. (36)) in samples against N = B n (PPO: its n), and as a multiple of N."""
+    geppo = cfg["algo"] == "geppo"
+    eps, eps_ppo, beta, M = cfg["eps"], cfg["eps_ppo"], cfg["beta"], cfg["M"] if geppo else 1
+    B = cfg["B"] if geppo else 1
+    N = B * cfg["n"]
+    fill = min(M - 1, len(rows))
+    pct = lambda x: f"{100 * np.mean(x):.1f} %"
+
+    def col(c):
+        return np.array([float(r[c]) if r.get(c, "") != "" else np.nan for r in rows])
+
+    def parts(c, say):
+        """say(x, full) for the updates on a full buffer and, apart, for the filling ones."""
+        x = col(c)
+        full, filling = x[fill:], x[:fill]
+        text = say(full, True) if full.size else "no update on a full buffer yet"
+        if fill:
+            text += f"; filling buffer (updates 1-{fill}" if fill > 1 else "; filling buffer (update 1"
+            text += f", fewer than M = {M} batches): {say(filling, False)}"
+        return text
+
+    def of(x, full):
+        return f" of {x.size:,} update{'s' * (x.size != 1)}" if full else ""
+
+    def tv_step(x, full):
+        lo, hi = beta * eps / 2, eps / 2
+        return (f"median {np.median(x):.4f}, max {x.max():.4f}; inside {pct((x >= lo) & (x <= hi))}, "
+                f"above {pct(x > hi)}, below {pct(x < lo)}{of(x, full)}")
+
+    def above(target):
+        return lambda x, full: f"median {np.median(x):.4f}, max {x.max():.4f}; above {pct(x > target)}{of(x, full)}"
+
+    def ess(x, full):
+        return (f"median {np.median(x):,.0f} samples = {np.median(x) / N:.2f} N, min {x.min():,.0f} = "
+                f"{x.min() / N:.2f} N; below N {pct(x < N * (1 - 1e-9))}{of(x, full)}")
+
+    have = lambda c: c in rows[0]
+    own = B * eps / 2
+    ppo = "the same" if abs(own - eps_ppo / 2) < 1e-12 else f"{eps_ppo / 2:.4f}, above it in {pct(col('tv_sum_B')[fill:] > eps_ppo / 2)}"
+    return [
+        f"TV step   tv (eq. (27)) in the band [beta eps/2, eps/2] = [{beta * eps / 2:.4f}, {eps / 2:.4f}] "
+        f"(Figure 5): {parts('tv', tv_step)}",
+        f"TV last B tv_sum_B, the sum of the last B = {B} TV step{'s' * (B != 1)}, against eq. (37)'s B eps/2 = {own:.4f} "
+        f"(PPO's eps_PPO/2: {ppo}): {parts('tv_sum_B', above(own))}"
+        if have("tv_sum_B") else "TV last B tv_sum_B not logged by this run",
+        f"penalty   tv_penalty, E_{{i~nu}}[TV(pi, pi_{{k-i}})] (eq. (23)), against Lemma 4's eps_PPO/2 = "
+        f"{eps_ppo / 2:.4f} (eqs. (29)-(31)): {parts('tv_penalty', above(eps_ppo / 2))}"
+        if have("tv_penalty") else "penalty   tv_penalty not logged by this run",
+        f"ESS       ess (eq. (36)) against N = B n = {B} x {cfg['n']:,} = {N:,} samples (eq. (37) needs ESS >= N): "
+        f"{parts('ess', ess)}" if have("ess") else "ESS       ess not logged by this run",
+    ]
 
 
 def record_inexact_resume(cfg, steps):
@@ -452,6 +521,7 @@ def new_run_dir(parser, cfg, argv):
     except BaseException:
         os.close(lock)
         raise
-    print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}, eps {cfg.eps:.4g}; "
-          f"logging to {out}")
+    note = run_cap_note(cfg)          # Theorem 4's or 5's optimum cut by M_max: said before anything runs
+    print(f"{cfg.algo} on {cfg.env}: n {cfg.n}, M {cfg.M}, nu {np.round(cfg.nu, 4).tolist()}"
+          + (f" ({note})" if note else "") + f", eps {cfg.eps:.4g}; logging to {out}")
     return out, lock

@@ -52,7 +52,7 @@ def test_a_run_of_the_earlier_names_resumes_exactly_reports_and_loads(tmp_path, 
     obs = np.random.default_rng(0).standard_normal(11)
     np.testing.assert_array_equal(geppo_lab.load_policy(part)(obs), act_now(obs))
     cli.main(["--report", part])
-    assert "TV last B median" in capsys.readouterr().out
+    assert "TV last B tv_sum_B, the sum of the last B = 2 TV steps" in capsys.readouterr().out
     cli.main(["--resume", part, "--total-steps", "1536"])
     assert read_log(part) == read_log(whole)
     a, b = load(whole), load(part)

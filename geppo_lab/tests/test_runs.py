@@ -238,26 +238,45 @@ def test_report_when_no_episode_has_finished(tmp_path):
     assert cli.main(["--report", out])[-1] == "return    no episode has finished yet"
 
 
-def test_report_summarises_a_run(tmp_path, capsys):
+def test_report_summarises_a_run_and_audits_each_bound_in_one_unit(tmp_path, capsys):
+    """--report's four audit lines, one per bound, each its column against the scheme's own
+    target: median, max (the ESS's min) and the share beyond, the first M - 1 updates (the
+    buffer filling) apart; the ESS in samples and as a multiple of N = B n."""
     out = run(tmp_path, "rep", "--total-steps", "2048")
     lines = cli.main(["--report", out])
     rows = read_log(out)
-    tv = np.array([float(r["tv"]) for r in rows])
-    inside = np.mean((tv >= 0.5 * 0.1 / 2) & (tv <= 0.1 / 2))
-    assert f"inside [beta eps/2, eps/2] in {inside:.0%} of updates" in lines[2]
-    assert f"median {np.median(tv):.4f}" in lines[2]
-    ess = np.mean([float(r["ess"]) for r in rows])
-    assert f"mean {ess:,.0f} samples" in lines[4]
+    col = lambda c, part: np.array([float(r[c]) for r in rows])[slice(3, None) if part else slice(0, 3)]
+    tv, fill = col("tv", True), col("tv", False)            # M = 4: updates 1-3 fill the buffer
+    assert lines[2].startswith("TV step   tv (eq. (27)) in the band [beta eps/2, eps/2] = [0.0250, 0.0500] (Figure 5): "
+                               f"median {np.median(tv):.4f}, max {tv.max():.4f}; inside "
+                               f"{100 * np.mean((tv >= 0.025) & (tv <= 0.05)):.1f} %, above "
+                               f"{100 * np.mean(tv > 0.05):.1f} %, below {100 * np.mean(tv < 0.025):.1f} % "
+                               f"of {len(rows) - 3} updates; filling buffer (updates 1-3, fewer than M = 4 batches): "
+                               f"median {np.median(fill):.4f}, max {fill.max():.4f}; inside ")
+    tv_sum = col("tv_sum_B", True)
+    assert lines[3] == ("TV last B tv_sum_B, the sum of the last B = 2 TV steps, against eq. (37)'s B eps/2 = 0.1000 "
+                        f"(PPO's eps_PPO/2: the same): median {np.median(tv_sum):.4f}, max {tv_sum.max():.4f}; above "
+                        f"{100 * np.mean(tv_sum > 0.1):.1f} % of 4 updates; filling buffer (updates 1-3, fewer than "
+                        f"M = 4 batches): median {np.median(col('tv_sum_B', False)):.4f}, "
+                        f"max {col('tv_sum_B', False).max():.4f}; above 0.0 %")
+    pen = col("tv_penalty", True)
+    assert lines[4].startswith("penalty   tv_penalty, E_{i~nu}[TV(pi, pi_{k-i})] (eq. (23)), against Lemma 4's "
+                               f"eps_PPO/2 = 0.1000 (eqs. (29)-(31)): median {np.median(pen):.4f}, max {pen.max():.4f}; "
+                               "above 0.0 % of 4 updates; filling buffer")
+    ess = col("ess", True)
+    assert ess.min() == pytest.approx(256 / 0.3) and np.all(col("ess", False) < 853)   # n / sum nu_i^2 = 3.33 n, full
+    assert lines[5] == ("ESS       ess (eq. (36)) against N = B n = 2 x 256 = 512 samples (eq. (37) needs ESS >= N): "
+                        "median 853 samples = 1.67 N, min 853 = 1.67 N; below N 0.0 % of 4 updates; filling buffer "
+                        "(updates 1-3, fewer than M = 4 batches): median 502 samples = 0.98 N, min 256 = 0.50 N; "
+                        "below N 66.7 %")
     assert lines[0].startswith(f"Hopper-v4 geppo seed 3: 2,048 of 2,048 steps, {len(rows)} updates")
-    assert f"median {np.median([float(r['tv_sum_B']) for r in rows]):.4f}, the sum of the last B TV steps" in lines[3]
-    assert "against PPO's eps_PPO/2 = 0.1000" in lines[3]
     lr = [float(r["lr_actor"]) for r in rows]
-    assert lines[5].startswith(f"lr        {lr[0]:.2e} -> ") and f"{lr[-1]:.2e} (at 0, 25" in lines[5]
-    assert f"min {min(lr):.2e}, max {max(lr):.2e}" in lines[5] and lr[-1] != lr[0]
+    assert lines[6].startswith(f"lr        {lr[0]:.2e} -> ") and f"{lr[-1]:.2e} (at 0, 25" in lines[6]
+    assert f"min {min(lr):.2e}, max {max(lr):.2e}" in lines[6] and lr[-1] != lr[0]
     returns = [float(r["return_mean"]) for r in rows if r["return_mean"]]
-    assert lines[6] == f"return    {np.mean(returns):.1f} averaged over training, {np.mean(returns[-10:]):.1f} " \
+    assert lines[7] == f"return    {np.mean(returns):.1f} averaged over training, {np.mean(returns[-10:]):.1f} " \
                        "over the last 10 updates with finished episodes"
-    assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out
+    assert "nu = [0.4, 0.3, 0.2, 0.1]" in capsys.readouterr().out and len(lines) == 8      # M_max does not bind: no note
     with open(os.path.join(out, "progress.csv")) as f:          # a run stopped before its first update
         header = f.readline()
     with open(os.path.join(out, "progress.csv"), "w") as f:
@@ -272,6 +291,48 @@ def test_report_summarises_a_run(tmp_path, capsys):
     open(log, "w").write(rows_text.replace("lr_actor", "lr", 1))
     with pytest.raises(SystemExit, match="has no column lr_actor: it is not a log geppo.py wrote"):
         cli.main(["--report", str(tmp_path / "rep2")])
+
+
+def test_bound_audit_takes_the_schemes_own_targets():
+    """eq. (37)'s target is the run's own B eps/2, beside PPO's eps_PPO/2 when they differ
+    (Theorem 2 at B = 2: 0.1333); PPO's sum is over its last update (B = 1) against its eps/2,
+    its N its n, and no update of it fills a buffer."""
+    rows = [{"tv": f"{x:g}", "tv_sum_B": f"{2 * x:g}", "tv_penalty": f"{x:g}", "ess": "2048"}
+            for x in (0.04, 0.06, 0.062, 0.064, 0.05)]
+    theorem2 = {"algo": "geppo", "eps": 0.2 / 1.5, "eps_ppo": 0.2, "beta": 0.5, "M": 2, "B": 2, "n": 1024}
+    band, tv_sum, penalty, ess = runs.bound_audit(theorem2, rows)
+    assert band.startswith("TV step   tv (eq. (27)) in the band [beta eps/2, eps/2] = [0.0333, 0.0667] (Figure 5): "
+                           "median 0.0610, max 0.0640; inside 100.0 %, above 0.0 %, below 0.0 % of 4 updates; "
+                           "filling buffer (update 1, fewer than M = 2 batches): median 0.0400")
+    assert tv_sum.startswith("TV last B tv_sum_B, the sum of the last B = 2 TV steps, against eq. (37)'s B eps/2 = "
+                             "0.1333 (PPO's eps_PPO/2: 0.1000, above it in 75.0 %): median 0.1220, max 0.1280; "
+                             "above 0.0 % of 4 updates")
+    assert penalty.startswith("penalty   tv_penalty, E_{i~nu}[TV(pi, pi_{k-i})] (eq. (23)), against Lemma 4's "
+                              "eps_PPO/2 = 0.1000 (eqs. (29)-(31)): median 0.0610, max 0.0640; above 0.0 % of 4")
+    assert "N = B n = 2 x 1,024 = 2,048 samples" in ess and "median 2,048 samples = 1.00 N" in ess
+    ppo = {"algo": "ppo", "eps": 0.2, "eps_ppo": 0.2, "beta": 0.5, "M": 1, "B": 2, "n": 2048}
+    band, tv_sum, penalty, ess = runs.bound_audit(ppo, rows)
+    assert "[0.0500, 0.1000]" in band and "inside 80.0 %, above 0.0 %, below 20.0 % of 5 updates" in band
+    assert tv_sum.startswith("TV last B tv_sum_B, the sum of the last B = 1 TV step, against eq. (37)'s B eps/2 = "
+                             "0.1000 (PPO's eps_PPO/2: the same): median 0.1200, max 0.1280; above 60.0 % of 5 updates")
+    assert ess.endswith("against N = B n = 1 x 2,048 = 2,048 samples (eq. (37) needs ESS >= N): median 2,048 "
+                        "samples = 1.00 N, min 2,048 = 1.00 N; below N 0.0 % of 5 updates")
+    assert not any("filling" in line for line in (band, tv_sum, penalty, ess))
+
+
+@pytest.mark.parametrize("name, updates, ess", [("Hopper-v4__geppo__0", 975, "1.67 N"), ("Hopper-v4__ppo__0", 487, "1.00 N"),
+                                                ("Ant-v5__geppo__0", 975, "1.67 N"), ("Ant-v5__ppo-adapt__0", 487, "1.00 N")])
+def test_report_audits_the_shipped_runs_of_earlier_column_names(name, updates, ess):
+    """The shipped logs name tv_sum_B tv_per_N (an earlier version's name): their report
+    still audits every bound."""
+    d = os.path.join(HERE, "results", "runs", name)
+    assert "tv_per_N," in open(os.path.join(d, "progress.csv")).readline()
+    lines = cli.main(["--report", d])
+    audit = [line for line in lines if line.split()[0] in ("TV", "penalty", "ESS")]
+    assert len(audit) == 4 and not any("not logged" in line for line in audit)
+    full = updates - (3 if "geppo" in name else 0)
+    assert all(f"of {full} updates" in line for line in audit) and f"median {ess}" not in audit[3]
+    assert f"samples = {ess}, min" in audit[3]
 
 
 @pytest.mark.parametrize("key, value", [("gamma", 0.99), ("seed", 7), ("lr_actor", 1e-3), ("dtype", "float64"),
@@ -409,3 +470,21 @@ def test_a_resume_checks_the_run_before_it_imports_the_envs_module_and_names_it(
             assert printed.index(note) < printed.index("the module was imported"), argv
     finally:
         sys.modules.pop(module, None)
+
+
+def test_a_run_whose_M_max_cap_binds_says_so_in_its_first_line_and_its_report(tmp_path, capsys):
+    """weights.cap_note, when M_max cuts Theorem 5's optimum (B = 5 needs 13 ages, M_max is 10),
+    in the run's first line beside nu and in --report after the weights; none when it does not
+    bind (B = 2) or for PPO."""
+    note = __import__("weights").cap_note("optimal-ess", 5, 10, 0.01)
+    assert note.startswith("M_max 10 binds: Theorem 5's optimum has M = 13")
+    out = str(tmp_path / "capped")
+    cli.main(["--env", "Hopper-v4", "--B", "5", "--n", "64", "--minibatches", "2", "--epochs", "1",
+              "--total-steps", "128", "--out", out])
+    first = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("geppo on "))
+    assert f"0.0727] ({note}), eps 0.04; logging to {out}" in first
+    lines = cli.main(["--report", out])
+    assert lines[2] == f"note      {note}" and lines[3].startswith("TV step   ")
+    assert runs.run_cap_note({"algo": "geppo", "weights": "optimal-ess", "B": 2, "M_max": 10, "prune": 0.01}) is None
+    assert runs.run_cap_note({"algo": "ppo", "weights": "optimal-ess", "B": 5, "M_max": 10, "prune": 0.01}) is None
+    assert runs.run_cap_note({"algo": "geppo", "weights": "uniform-2b-1", "B": 5, "M_max": 10, "prune": 0.01}) is None
