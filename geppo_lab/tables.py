@@ -58,12 +58,22 @@ def load_run(d):
                          "move it out from under the root, or plot a root that holds runs only")
     upgrade_config(cfg)
     steps = int(col["steps"][-1]) if rows else 0
+    beta, M = cfg.get("beta", 0.5), cfg.get("M", len(cfg.get("nu", [1.0])))
     settings = {k: json.dumps(rounded(v), sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
     return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
             "total": cfg["total_steps"], "n": cfg["n"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
-            "minutes": minutes, "curve": curve, "tv": tv,
+            "minutes": minutes, "curve": curve, "tv": tv, "beta": beta,
+            "in_band": in_band(col["tv"][M - 1:], beta, cfg["eps"]),     # the updates on a full buffer
             "updates": (col["steps"], col["return_mean"])}      # per update: its steps and its batch's return
+
+
+def in_band(tv, beta, eps):
+    """The share of TV steps tv (eq. (27), one per update) inside the adaptive rate's band
+    [beta eps/2, eps/2] (Figure 5), NaN for none; --report gives it per run, with the shares
+    above and below."""
+    tv = tv[np.isfinite(tv)]
+    return float(np.mean((tv >= beta * eps / 2) & (tv <= eps / 2))) if tv.size else np.nan
 
 
 def parse_seeds(tokens):
@@ -249,16 +259,28 @@ def section(s, kind):
                 for env in names]
         return (f"## Final return (last {w['final']:,} steps)" if kind == "final"
                 else "## Peak and end of the smoothed return"), out
-    if kind == "tv":
-        out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " |",
-                "|---" * (3 + len(algos)) + "|"]
+    if kind == "tv":       # the early -> late means, then each algorithm's share of updates in its band
+        share = lambda g: f"{100 * np.nanmean([r['in_band'] for r in g['runs']]):.1f} %"
+        out += ["| env | eps_PPO/2 | eps_GePPO/2 | " + " | ".join(label(a) for a in algos) + " | "
+                + " | ".join(f"{label(a)} in band" for a in algos) + " |", "|---" * (3 + 2 * len(algos)) + "|"]
         for env in names:
             runs = env_runs(groups, env)
             geppo = [r["eps"] / 2 for r in runs if r["algo"] == "geppo"]
             out.append(f"| {env} | {runs[0]['eps_ppo'] / 2:g} | {f'{geppo[0]:.4f}' if geppo else ''} | "
                        + " | ".join(tv_edges(groups[env, a]["runs"], w["edge"]) if (env, a) in groups else ""
-                                    for a in algos) + " |")
-        return f"## TV step per update (first and last {w['edge']:,} steps)", out
+                                    for a in algos) + " | "
+                       + " | ".join(share(groups[env, a]) if (env, a) in groups else "" for a in algos) + " |")
+        if len(names) > 1:
+            means = [[np.nanmean([r["in_band"] for r in groups[env, a]["runs"]]) for env in names if (env, a) in groups]
+                     for a in algos]
+            out.append("| **mean over envs** | | |" + " |" * len(algos)
+                       + "".join(f" **{100 * np.mean(m):.1f} %** |" for m in means))
+        betas = sorted({r["beta"] for g in groups.values() for r in g["runs"]})
+        out += ["", "In band: the share of the updates on a full buffer whose TV step lies in the adaptive rate's "
+                f"band [beta eps/2, eps/2] (Figure 5; beta = {', '.join(f'{b:g}' for b in betas)}), each algorithm's "
+                "own eps (plain PPO, which has no adaptive rate, against PPO-Adapt's band), mean over seeds; "
+                "`python geppo.py --report RUN_DIR` gives a run's, with the shares above and below."]
+        return f"## TV step per update (first and last {w['edge']:,} steps) and its share in the band", out
     extra = {"headline": (f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline),
              "draws": (f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws),
              "reach": (f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach),
