@@ -60,6 +60,25 @@ def test_tv_edges_and_peak_end_by_hand(tmp_path):
     assert "| Hopper-v4 | peak 210.0 at 0.06M; end 210.0 | peak 100.0 at 0.01M; end 100.0 |" in text
 
 
+def test_tv_table_gives_each_algorithms_share_of_updates_in_its_band(tmp_path):
+    """The TV table's in-band share per env and algorithm, mean over seeds, and its mean over envs:
+    the TV step in [beta eps/2, eps/2] (Figure 5) with the algorithm's own eps, over the updates
+    on a full buffer (from update M on)."""
+    make_fake_sweep(str(tmp_path / "sweep"))
+    text = tables.table(tables.summarise(str(tmp_path / "sweep")))
+    # tv 0.01 ... 0.06: GePPO's band (eps 0.1) [0.025, 0.05] holds 0.03-0.05, PPO's (eps 0.2) [0.05, 0.1] 0.05, 0.06
+    assert "| Hopper-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 50.0 % | 33.3 % | 33.3 % |" in text
+    assert "| HalfCheetah-v4 | 0.1 | 0.0500 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 0.0100 -> 0.0600 | 50.0 % | 33.3 % | 33.3 % |" in text
+    assert "| **mean over envs** | | | | | | **50.0 %** | **33.3 %** | **33.3 %** |" in text
+    assert "| env | eps_PPO/2 | eps_GePPO/2 | GePPO | PPO | PPO-Adapt | GePPO in band | PPO in band | PPO-Adapt in band |" in text
+    d = fake_run(str(tmp_path / "full"), "Hopper-v4", "geppo", 0, [1.0] * 6)
+    cfg = json.load(open(os.path.join(d, "config.json")))
+    json.dump(dict(cfg, M=4, beta=0.7), open(os.path.join(d, "config.json"), "w"))
+    # band [0.035, 0.05]; updates 4-6 (a full buffer of M = 4): 0.04, 0.05, 0.06; over all six it would be 2 of 6
+    assert tables.load_run(d)["in_band"] == pytest.approx(2 / 3)
+    assert tables.in_band(np.array([0.01, np.nan, 0.05]), 0.5, 0.1) == 0.5 and np.isnan(tables.in_band(np.array([]), 0.5, 0.1))
+
+
 def test_results_tables_are_markdown_with_intervals_and_means_without_ant(tmp_path, capsys):
     root = str(tmp_path)
     make_fake_sweep(root)
