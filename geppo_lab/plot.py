@@ -53,6 +53,30 @@ def steps_label(x, pos=None):
     return f"{x:g}"
 
 
+def band_edges(runs):
+    """The TV figure's lines (Figure 5), {value: ([symbols], upper)}: both edges of each algorithm's
+    band [beta eps/2, eps/2], eps_PPO/2 always (PPO's target, and Lemma 4's for GePPO) and GePPO's
+    eps_GePPO/2 and beta eps_GePPO/2 when it is there, PPO's and PPO-Adapt's lower edge beta eps_PPO/2
+    when they are (plain PPO has no adaptive rate, and is drawn against PPO-Adapt's band); edges of
+    one value share a line, dotted when it is an upper edge, dashed when a lower one alone."""
+    edges = {}
+    def add(value, symbol, upper):
+        symbols, was_upper = edges.setdefault(round(value, 12), ([], False))
+        if symbol not in symbols:
+            symbols.append(symbol)
+        edges[round(value, 12)] = (symbols, was_upper or upper)
+    for r in runs:
+        add(r["eps_ppo"] / 2, "$\\epsilon_{PPO}/2$", True)
+    for r in runs:
+        if r["algo"] == "geppo":
+            add(r["eps"] / 2, "$\\epsilon_{GePPO}/2$", True)
+    for r in runs:
+        geppo = r["algo"] == "geppo"
+        add(r.get("beta", 0.5) * (r["eps"] if geppo else r["eps_ppo"]) / 2,
+            f"$\\beta\\epsilon_{{{'GePPO' if geppo else 'PPO'}}}/2$", False)
+    return edges
+
+
 def plot(s, out, window=None):
     """One PNG per env of the training return and one of the TV step per update, smoothed as the
     module's docstring says (group_curve; window None: WINDOW cut by run_window to the env's shortest
@@ -84,15 +108,14 @@ def plot(s, out, window=None):
                     if h is not None:
                         ax.fill_between(x, m - h, m + h, color=line.get_color(), alpha=0.25, lw=0)
             if what == "tv":
-                targets = {r["eps_ppo"] / 2: "$\\epsilon_{PPO}/2$" for r in runs}
-                targets.update({r["eps"] / 2: "$\\epsilon_{GePPO}/2$" for r in runs if r["algo"] == "geppo"})
-                for t, symbol in targets.items():
-                    ax.axhline(t, ls=":", color="0.25", lw=1.2)
+                targets = band_edges(runs)
+                for t, (symbols, upper) in targets.items():
+                    ax.axhline(t, ls=":" if upper else "--", color="0.25", lw=1.2)
                     # at the right end, just above its line, on a white ground: the curves start near the targets
                     # (where the legend is too) and may cross the label
-                    ax.annotate(f"{symbol} = {t:g}", (1, t), xycoords=("axes fraction", "data"), fontsize=10,
-                                xytext=(-4, 3), textcoords="offset points", ha="right", va="bottom", color="0.2",
-                                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
+                    ax.annotate(f"{' = '.join(symbols)} = {t:g}", (1, t), xycoords=("axes fraction", "data"),
+                                fontsize=10, xytext=(-4, 3), textcoords="offset points", ha="right", va="bottom",
+                                color="0.2", bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
                 lo, hi = ax.get_ylim()
                 ax.set_ylim(lo, max(hi, max(targets) + 0.08 * (hi - lo)))    # room for the top label inside
             if bins > 1:       # the trailing mean's window still filling: the curve's slope changes where it is full

@@ -38,7 +38,8 @@ def test_plot_table_cli_needs_no_matplotlib(tmp_path):
 
 def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
     """Each env's two figures, the return and the TV step (eq. (27)) with the targets
-    eps_PPO/2 and eps_GePPO/2 as lines, each curve the group's smoothed one; a policy
+    eps_PPO/2 and eps_GePPO/2 and the band's lower edge beta eps_GePPO/2 as lines, each curve
+    the group's smoothed one; a policy
     other than 64-64 named in the title."""
     figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
     titles, drawn = [], {}
@@ -51,7 +52,7 @@ def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
     s = tables.summarise(str(tmp_path / "default"))
     plot.plot(s, str(tmp_path), window=20000)
     (g,) = s["groups"].values()
-    for name, what, targets in (("return", "curve", []), ("tv", "tv", [0.1, 0.05])):
+    for name, what, targets in (("return", "curve", []), ("tv", "tv", [0.1, 0.05, 0.025])):
         x, m, _ = stats.group_curve(g["runs"], what, 20000)
         curve, *lines = drawn[str(tmp_path / f"Hopper-v4_{name}.png")]
         assert curve == (tuple(x), tuple(m)) and [y[0] for _, y in lines] == targets     # axhline: y twice
@@ -101,7 +102,8 @@ def test_plot_figures_follow_a_short_run_and_read_at_a_glance(tmp_path, monkeypa
     assert full["tick"] == "250k" and full["size"] >= (6.4, 4.4) and full["dpi"] >= 150
     tv = seen["r1000000/Hopper-v4_tv.png"]
     assert [(text, y) for text, _, y in tv["notes"]] == [("$\\epsilon_{PPO}/2$ = 0.1", 0.1),
-                                                         ("$\\epsilon_{GePPO}/2$ = 0.05", 0.05)]
+                                                         ("$\\epsilon_{GePPO}/2$ = 0.05", 0.05),
+                                                         ("$\\beta\\epsilon_{GePPO}/2$ = 0.025", 0.025)]
     assert min(size for _, size, _ in tv["notes"]) >= 9
     lo, hi = seen["r20000/Hopper-v4_tv.png"]["ylim"]
     assert hi - 0.1 > 0.07 * (hi - lo)                  # room above the top target for its label, inside the axes
@@ -145,3 +147,40 @@ def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
         bands, legend = seen[f"r1000000/Hopper-v4_{name}.png"]
         assert bands == [(0.0, 200_000.0)] and legend == ["GePPO (n=2)", "to 200k: mean of all steps so far"]
         assert seen[f"r20000/Hopper-v4_{name}.png"] == ([], ["GePPO (n=2)"])
+
+
+def test_tv_figure_draws_both_edges_of_each_band(tmp_path, monkeypatch):
+    """Figure 5's band [beta eps/2, eps/2]: the TV figure draws its upper edges dotted and its
+    lower edges dashed, GePPO's [0.025, 0.05] and PPO-Adapt's [0.05, 0.1] (whose lower edge is
+    GePPO's upper one at beta = 0.5: one line, both names), each labelled; in the saved figure too."""
+    figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
+    seen, save = {}, figure.Figure.savefig
+    def savefig(fig, path):
+        ax = fig.axes[0]
+        seen[os.path.basename(path)] = ([(line.get_ydata()[0], line.get_linestyle()) for line in ax.get_lines()
+                                         if len(set(line.get_ydata())) == 1 and line.get_xdata()[0] == 0],
+                                        [t.get_text() for t in ax.texts])
+        save(fig, path)
+    monkeypatch.setattr(figure.Figure, "savefig", savefig)
+    root = str(tmp_path / "runs")
+    fake_run(root, "Hopper-v4", "geppo", 0, [1.0] * 6)
+    fake_run(root, "Hopper-v4", "ppo-adapt", 0, [1.0] * 6, eps=0.2)
+    plot.plot(tables.summarise(root), str(tmp_path))
+    lines, notes = seen["Hopper-v4_tv.png"]
+    assert lines == [(0.1, ":"), (0.05, ":"), (0.025, "--")]
+    assert notes == ["$\\epsilon_{PPO}/2$ = 0.1", "$\\epsilon_{GePPO}/2$ = $\\beta\\epsilon_{PPO}/2$ = 0.05",
+                     "$\\beta\\epsilon_{GePPO}/2$ = 0.025"]
+    assert (tmp_path / "Hopper-v4_tv.png").stat().st_size > 0
+    d = fake_run(str(tmp_path / "beta"), "Hopper-v4", "ppo-adapt", 0, [1.0] * 6, eps=0.2)
+    cfg = json.load(open(os.path.join(d, "config.json")))
+    json.dump(dict(cfg, beta=0.6), open(os.path.join(d, "config.json"), "w"))
+    assert plot.band_edges(tables.summarise(str(tmp_path / "beta"))["groups"]["Hopper-v4", "ppo-adapt"]["runs"]) == \
+        {0.1: (["$\\epsilon_{PPO}/2$"], True), 0.06: (["$\\beta\\epsilon_{PPO}/2$"], False)}
+
+
+def test_ci_runs_the_figure_tests_in_its_lock_file_venv():
+    """.ci/run's second venv (the lock file's packages) installs matplotlib, so that the figure
+    tests above run in CI instead of skipping in every venv."""
+    script = open(os.path.join(HERE, ".ci", "run")).read()
+    (lock,) = [line for line in script.splitlines() if line.startswith("lock=") and "requirements-lock.txt" in line]
+    assert lock.rstrip('"').split()[-1] == "matplotlib" and "pytest" in lock
