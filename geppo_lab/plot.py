@@ -111,13 +111,16 @@ def plot(s, out, window=None):
                 targets = band_edges(runs)
                 for t, (symbols, upper) in targets.items():
                     ax.axhline(t, ls=":" if upper else "--", color="0.25", lw=1.2)
-                    # at the right end, just above its line, on a white ground: the curves start near the targets
-                    # (where the legend is too) and may cross the label
+                    # at the right end, just above its line (a lower edge alone: just below, so that labels of
+                    # close edges part), on a white ground: the curves start near the targets (where the legend
+                    # is too) and may cross the label
                     ax.annotate(f"{' = '.join(symbols)} = {t:g}", (1, t), xycoords=("axes fraction", "data"),
-                                fontsize=10, xytext=(-4, 3), textcoords="offset points", ha="right", va="bottom",
-                                color="0.2", bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
+                                fontsize=10, xytext=(-4, 3 if upper else -3), textcoords="offset points", ha="right",
+                                va="bottom" if upper else "top", color="0.2",
+                                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
                 lo, hi = ax.get_ylim()
-                ax.set_ylim(lo, max(hi, max(targets) + 0.08 * (hi - lo)))    # room for the top label inside
+                ax.set_ylim(min(lo, min(targets) - 0.08 * (hi - lo)),      # room for the labels inside
+                            max(hi, max(targets) + 0.08 * (hi - lo)))
             if bins > 1:       # the trailing mean's window still filling: the curve's slope changes where it is full
                 ax.axvspan(0, bins * BIN, color="0.5", alpha=0.12, lw=0,
                            label=f"to {steps_label(bins * BIN)}: mean of all steps so far")
@@ -127,7 +130,7 @@ def plot(s, out, window=None):
             ax.set_ylabel(ylabel, fontsize=11)
             ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(steps_label))   # 250k, 1M: no 1e6 offset
             ax.grid(alpha=0.25)
-            ax.legend(fontsize=9)
+            ax.legend(fontsize=9, loc="upper left" if what == "tv" else "best")   # tv: clear of the edges' labels, right
             fig.tight_layout()
             path = os.path.join(out, f"{file_name(env)}_{name}.png")
             fig.savefig(path)

@@ -152,21 +152,24 @@ def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
 def test_tv_figure_draws_both_edges_of_each_band(tmp_path, monkeypatch):
     """Figure 5's band [beta eps/2, eps/2]: the TV figure draws its upper edges dotted and its
     lower edges dashed, GePPO's [0.025, 0.05] and PPO-Adapt's [0.05, 0.1] (whose lower edge is
-    GePPO's upper one at beta = 0.5: one line, both names), each labelled; in the saved figure too."""
+    GePPO's upper one at beta = 0.5: one line, both names), each labelled (a lower edge alone under
+    its line, so that close labels part; the legend upper left, clear of them); saved too."""
     figure = pytest.importorskip("matplotlib.figure", reason="drawing needs matplotlib")
     seen, save = {}, figure.Figure.savefig
     def savefig(fig, path):
         ax = fig.axes[0]
         seen[os.path.basename(path)] = ([(line.get_ydata()[0], line.get_linestyle()) for line in ax.get_lines()
                                          if len(set(line.get_ydata())) == 1 and line.get_xdata()[0] == 0],
-                                        [t.get_text() for t in ax.texts])
+                                        [t.get_text() for t in ax.texts], [t.get_va() for t in ax.texts],
+                                        ax.get_legend()._loc)
         save(fig, path)
     monkeypatch.setattr(figure.Figure, "savefig", savefig)
     root = str(tmp_path / "runs")
     fake_run(root, "Hopper-v4", "geppo", 0, [1.0] * 6)
     fake_run(root, "Hopper-v4", "ppo-adapt", 0, [1.0] * 6, eps=0.2)
     plot.plot(tables.summarise(root), str(tmp_path))
-    lines, notes = seen["Hopper-v4_tv.png"]
+    lines, notes, where, legend = seen["Hopper-v4_tv.png"]
+    assert where == ["bottom", "bottom", "top"] and legend == 2     # a lower edge's label under it; legend upper left
     assert lines == [(0.1, ":"), (0.05, ":"), (0.025, "--")]
     assert notes == ["$\\epsilon_{PPO}/2$ = 0.1", "$\\epsilon_{GePPO}/2$ = $\\beta\\epsilon_{PPO}/2$ = 0.05",
                      "$\\beta\\epsilon_{GePPO}/2$ = 0.025"]
