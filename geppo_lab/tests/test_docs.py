@@ -42,7 +42,7 @@ def test_readme_paper_map_names_existing_code_and_tests():
     table = re.split(r"\n#{1,3} ", text.split("## The paper map")[1])[0]      # up to the next heading
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| paper")]
     modules = {"geppo": geppo, "nets": nets, "vtrace": vtrace, "weights": weights, "cli": cli, "agent": agent,
-               "runs": runs, "envs": envs}
+               "runs": runs, "envs": envs, "tables": tables, "plot": plot}
     tests = {node.name for f in glob.glob(os.path.join(HERE, "test_*.py")) + glob.glob(os.path.join(HERE, "geppo_lab", "tests", "test_*.py"))
              for node in ast.parse(open(f).read()).body if isinstance(node, ast.FunctionDef)}
     for row in rows:
