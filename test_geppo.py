@@ -694,6 +694,8 @@ def test_weights_pruning_keeps_a_weight_at_the_threshold(monkeypatch):
     (lambda: weights.clip_epsilon(-0.2, [1.0]), r"eps_ppo must be positive and finite"),
     (lambda: weights.clip_epsilon(math.inf, [1.0]), r"eps_ppo must be positive and finite"),
     (lambda: weights.effective_sample_size([0.5, 0.6]), r"sum nu_i = 1"),
+    (lambda: weights.effective_sample_size([0.5, 0.4]), r"sum nu_i = 1"),      # short of 1 as past it
+    (lambda: weights.clip_epsilon(0.2, [0.5, 0.4]), r"sum nu_i = 1"),
     (lambda: weights.tv_change_factor([1.0], 0), r"B must be an integer >= 1"),
     (lambda: weights.uniform_weights(0), r"M must be an integer >= 1"),
     (lambda: weights.policy_weights("optimal", 2),

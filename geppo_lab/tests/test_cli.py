@@ -52,6 +52,14 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
     assert not os.path.exists(tmp_path / "bad")
 
 
+
+def test_gamma_and_lambda_of_one_are_in_the_range():
+    """gamma = 1 and lambda = 1 lie in (0, 1]: accepted, as the message says."""
+    p, args = cli.parse_args(["--gamma", "1", "--lam", "1"])
+    cfg = cli.configure(p, args)
+    assert (cfg.gamma, cfg.lam) == (1.0, 1.0)
+    assert cli.check_settings({**vars(cfg), "gamma": 1, "lam": 1}) is None
+
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = cli.parse_args(["--env", "Ant-v4"])
     cfg = cli.configure(p, args)

@@ -459,6 +459,25 @@ def test_the_checks_fast_path_passes_what_the_full_checks_pass():
         with pytest.raises(FloatingPointError, match=f"Plain-v0 returned a non-finite {what} at environment step"):
             env.step(np.zeros(1))
 
+    env.env.o, env.env.rew = np.zeros(1), 0.0          # float64, as the fast path takes, but of another shape
+    with pytest.raises(SystemExit, match=re.escape("an observation of shape (1,), where its observation_space has (2,)")):
+        env.step(np.zeros(1))
+
+
+def test_a_failure_after_a_resume_is_named_at_the_runs_environment_step(tmp_path, count_env, monkeypatch):
+    """A resume at step 512 counts on from there: an env failing 100 steps later is named
+    at environment step 612, not at 100."""
+    out = run(tmp_path, "r", "--env", count_env, "--total-steps", "512")
+    module = sys.modules[count_env.split(":")[0]]
+    init = module.CountEnv.__init__
+
+    def failing(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.fail_at = 100                              # the 100th step of the env the resume makes
+    monkeypatch.setattr(module.CountEnv, "__init__", failing)
+    with pytest.raises(SystemExit, match="failed at environment step 612: RuntimeError"):
+        cli.main(["--resume", out, "--total-steps", "1024"])
+
 
 def test_each_known_warning_of_making_an_env_is_printed_once_a_run(tmp_path):
     """A HalfCheetah-v4 run makes its env three times (checked, trained on, evaluated on):

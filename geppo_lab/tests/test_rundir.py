@@ -354,6 +354,29 @@ def test_files_reach_the_disk_before_their_rename_and_the_log_before_the_checkpo
     assert files == ["checkpoint.npz.tmp"] + ["progress.csv", "checkpoint.npz.tmp"] * 3    # warm-up; 768, 1,280, the end
 
 
+
+def test_a_stale_longer_tmp_leaves_exactly_the_new_bytes(tmp_path):
+    """A .tmp left by a crash, longer than what is written now, is truncated: the file
+    holds the new bytes alone, and no .tmp stays."""
+    path = str(tmp_path / "f.txt")
+    open(path + ".tmp", "wb").write(b"x" * 1000)
+    rundir.write_atomic(path, lambda f: f.write(b"new"))
+    assert open(path, "rb").read() == b"new" and os.listdir(tmp_path) == ["f.txt"]
+
+
+def test_a_log_row_with_extra_fields_is_damage(tmp_path):
+    """read_progress sees a row with more fields than the header, as one cut short: a
+    resume that needs the row stops naming its line."""
+    part = run(tmp_path, "part", "--total-steps", "1280", "--checkpoint-every", "100000")
+    log = os.path.join(part, "progress.csv")
+    lines = open(log).read().splitlines(keepends=True)
+    for i in (2, 4):                                            # a middle row, and the checkpoint's own
+        open(log, "w").write("".join(lines[:i] + [lines[i].rstrip("\n") + ",7\n"] + lines[i + 1:]))
+        with pytest.raises(SystemExit, match=f"line {i + 1} is cut short or has extra fields"):
+            cli.main(["--resume", part, "--total-steps", "1536"])
+        with pytest.raises(SystemExit, match=f"line {i + 1} is cut short or has extra fields"):
+            rundir.read_progress(log, 4)
+
 def test_missing_or_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["--resume", str(tmp_path)])
