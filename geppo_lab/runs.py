@@ -158,17 +158,22 @@ def check_memory(parser, cfg, obs_dim, act_dim):
 class Interrupt:
     """The first Ctrl-C (or SIGTERM, as a scheduler sends before a time limit)
     asks the loop to stop after the current update, then it checkpoints and
-    exits (with status 130); a second Ctrl-C stops at once."""
+    exits (with status 130); a second Ctrl-C stops at once. A SIGTERM, however
+    many, only asks: a scheduler or a service manager signals every process of a
+    job, so a run gets a SIGTERM and its sweep's forwarded Ctrl-C together, and
+    the two are one request to checkpoint and stop."""
     requested = stopped_early = False
     run_dir = None
 
     @classmethod
     def handler(cls, signum, frame):
         cls.requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        ctrl_c = signum == signal.SIGINT
+        if ctrl_c:                 # only a Ctrl-C arms the next Ctrl-C's abort
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         try:              # os.write: a print could land inside the console line's own, and raise
             os.write(sys.stdout.fileno(), b"\ninterrupt: finishing this update, then saving a checkpoint "
-                                          b"(Ctrl-C again to abort)\n")
+                     + (b"(Ctrl-C again to abort)\n" if ctrl_c else b"(Ctrl-C twice to abort)\n"))
         except (OSError, ValueError, AttributeError):
             pass
 

@@ -8,7 +8,8 @@ Each run lives in ROOT/ENV__ALGO__SEED, its output appended to stdout.txt there.
 Run the same command again to continue: finished runs are skipped, interrupted
 ones resume from their checkpoint, runs that died before their first one start
 afresh (geppo.py replaces what they left; any other files are left alone).
-Ctrl-C (or SIGTERM) asks every run to checkpoint and stop; twice: stop at once.
+Ctrl-C (or SIGTERM) asks every run to checkpoint and stop; a second Ctrl-C:
+stop at once (a SIGTERM, however many, only asks).
 The queue is seed-major (for seed: for env: for algo), so a sweep cut short stays
 balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
 
@@ -173,12 +174,15 @@ def main(argv=None):
                 p.error(f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
                         "sweep the new setting under another --root, or give the flags the root's runs were "
                         "started with")
-    stops = [0]                   # Ctrl-C / SIGTERM count; the loop forwards each as one SIGINT
-    for sig in (signal.SIGINT, signal.SIGTERM) if not args.dry_run else ():
-        signal.signal(sig, lambda *_: stops.__setitem__(0, stops[0] + 1))
-    running, results, forwarded = {}, {}, 0
-    while (queue and not stops[0]) or running:
-        while queue and not stops[0] and len(running) < max(args.jobs, 1):
+    # the signals heard, by kind; the loop forwards each to every run as the same signal, so
+    # that a run counts as geppo.py does: a SIGTERM (however many, the run's own one
+    # too) asks it to checkpoint and stop, and only a second Ctrl-C aborts it
+    stops = {signal.SIGINT: 0, signal.SIGTERM: 0}
+    for sig in stops if not args.dry_run else ():
+        signal.signal(sig, lambda signum, _: stops.__setitem__(signum, stops[signum] + 1))
+    running, results, forwarded = {}, {}, dict(stops)
+    while (queue and not any(stops.values())) or running:
+        while queue and not any(stops.values()) and len(running) < max(args.jobs, 1):
             i, run = queue.pop(0)
             out, lock = os.path.join(args.root, run_name(*run)), None     # named as geppo.py names its own
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
@@ -217,12 +221,17 @@ def main(argv=None):
             lock.close()
             running[i] = (proc, log, time.time(), out)
             print(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
-        if stops[0] > forwarded:
-            print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)"
-                  if stops[0] == 1 else f"sweep: stopping {len(running)} runs at once", flush=True)
-            for proc, *_ in running.values():
-                proc.send_signal(signal.SIGINT)
-            forwarded = stops[0]
+        if stops != forwarded:
+            if stops[signal.SIGINT] > 1 >= forwarded[signal.SIGINT]:
+                print(f"sweep: stopping {len(running)} runs at once", flush=True)
+            elif not any(forwarded.values()):
+                print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)",
+                      flush=True)
+            for sig in stops:
+                for _ in range(stops[sig] - forwarded[sig]):
+                    for proc, *_ in running.values():
+                        proc.send_signal(sig)
+            forwarded = dict(stops)
         for i, (proc, log, t0, out) in list(running.items()):
             if proc.poll() is not None:
                 log.close()
@@ -231,7 +240,7 @@ def main(argv=None):
                 # geppo.py exits 130 when asked to stop (a checkpointed run, not a failure), and
                 # non-zero when a second Ctrl-C aborts it (the user's doing, not a failure either)
                 rc = proc.returncode
-                results[i] = status if rc in (0, 130) else "aborted" if stops[0] > 1 else \
+                results[i] = status if rc in (0, 130) else "aborted" if stops[signal.SIGINT] > 1 else \
                     f"failed: see {os.path.join(out, 'stdout.txt')}"
                 print(f"[{i}] end {out}: exit {proc.returncode} after {(time.time() - t0) / 60:.2f} min, "
                       f"{'finished' if status == 'done' else f'stopped at {steps:,} steps'}", flush=True)
@@ -244,7 +253,7 @@ def main(argv=None):
           f"finished, {count('left')} left alone (their skip lines say why), {count('busy')} busy in another "
           f"process, {count('aborted')} aborted, {len(failed)} failed, {len(queue)} not started")
     print("".join(f"  {r}\n" for r in failed), end="")
-    return 1 if failed else (130 if stops[0] else 0)
+    return 1 if failed else (130 if any(stops.values()) else 0)
 
 
 if __name__ == "__main__":

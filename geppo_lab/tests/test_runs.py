@@ -140,6 +140,25 @@ def test_second_ctrl_c_aborts_at_once_and_leaves_the_last_checkpoint(tmp_path):
     assert int(c["update"]) == 0 and int(c["steps"]) == 256 and read_log(out) == []
 
 
+
+@pytest.mark.parametrize("signals", [(signal.SIGTERM, signal.SIGINT), (signal.SIGTERM, signal.SIGTERM),
+                                     (signal.SIGINT, signal.SIGTERM)])
+def test_a_sigterm_never_counts_as_a_second_ctrl_c(tmp_path, signals):
+    """A SIGTERM and a Ctrl-C together (a scheduler signals the run and its sweep, which
+    forwards a Ctrl-C), or SIGTERM twice, are one request: the update ends, a checkpoint
+    is saved, exit 130; only a second Ctrl-C aborts."""
+    out = str(tmp_path / "term")
+    proc = subprocess.Popen([sys.executable, "geppo.py", *SMOKE, "--epochs", "300", "--total-steps", "10000000",
+                             "--out", out], cwd=HERE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for(proc, lambda: os.path.exists(os.path.join(out, "progress.csv")), 120, "finish its warm-up")
+    time.sleep(0.3)
+    for sig in signals:                                      # inside the first update
+        proc.send_signal(sig)
+        time.sleep(0.2)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "aborted" not in stdout, stdout
+    assert int(load(out)["update"]) == len(read_log(out)) >= 1
+
 def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeypatch):
     """The check before every checkpoint covers all it holds, here the learning rate."""
     out = run(tmp_path, "ok", "--total-steps", "768")

@@ -191,14 +191,24 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
     assert f"{done} was started with --eps 0.1999999998" in capsys.readouterr().err
 
 
-def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
+@pytest.mark.parametrize("both", [False, True])
+def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path, both):
+    """Ctrl-C to the sweep, or (both) a SIGTERM to the sweep and to its run at once, as a
+    scheduler or a service manager sends one to every process of a job: each run
+    checkpoints and stops, none aborts."""
     cmd = [*tool("sweep"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
            "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512",
            "--minibatches", "8"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=repo_env())
     log = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt"
     wait_for(proc, lambda: log.exists() and "\nsteps " in log.read_text(), 120, "print a progress line")
-    proc.send_signal(signal.SIGINT)
+    if both:
+        children = open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split()
+        assert len(children) == 1
+        proc.send_signal(signal.SIGTERM)
+        os.kill(int(children[0]), signal.SIGTERM)
+    else:
+        proc.send_signal(signal.SIGINT)
     out = proc.communicate(timeout=30)[0]
     assert proc.returncode == 130 and "stopped at" in out and "1 stopped early" in out, out
     status, steps = sweep.run_status(str(log.parent))
