@@ -32,8 +32,8 @@ from geppo_lab.agent import load_policy
 from geppo_lab.envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
 from geppo_lab.rundir import (GEPPO_PY, busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
-                    upgrade_config)
-from geppo_lab.runs import Interrupt, Run, new_run_dir, report, geppo_command
+                    upgrade_config, write_atomic)
+from geppo_lab.runs import Interrupt, Run, memory_limit, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that configure sets, no flag's
@@ -332,11 +332,18 @@ def evaluate_run(parser, args):
     check_spaces(ckpt, spaces_record(env), args.evaluate, cfg.env)
     checked, frames, every, progress = CheckedEnv(env, cfg.env, evaluation=True), None, 1, None
     if args.video:
-        check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))
+        frame = check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--episodes",
+                                                              str(args.episodes), "--video", args.video))
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
         limit = time_limit(env)
-        progress = video_progress(args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every))
+        most = args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every)
+        need, have = 2 * most * frame.nbytes, memory_limit()     # the frames, and the writer's stacked copy
+        if have and need > have:
+            parser.error(f"--video: {args.episodes} episode{'s' * (args.episodes != 1)} of at most {most:,} frames of "
+                         f"{frame.shape} need about {need / 2**30:,.1f} GiB, and this process may use "
+                         f"{have / 2**30:,.1f} GiB: give fewer --episodes")
+        progress = video_progress(most)
     mean, std, capped = evaluate(checked, act, args.episodes, 10**9, frames, every, progress)
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
@@ -347,7 +354,9 @@ def evaluate_run(parser, args):
             raise SystemExit(f"error: {cfg.env}'s render() gave frames of {len(shapes)} sizes ({shapes[0]} and "
                              f"{shapes[1]}, ...); a GIF's frames are of one size: make the env render at a fixed size")
         print(f"writing {len(frames):,} frames to {args.video}", flush=True)
-        iio.imwrite(args.video, np.stack(frames), duration=1000 * every / fps, loop=0)     # ms a frame, looping
+        # written aside and renamed, as the run's files are: an interruption leaves the old file or the new one
+        write_atomic(args.video, lambda f: iio.imwrite(f, np.stack(frames), extension=".gif",
+                                                       duration=1000 * every / fps, loop=0))     # ms a frame, looping
         # the GIF writer merges a frame identical to the one before into it (shown for longer): count what it kept
         kept = iio.improps(args.video, index=...).shape[0]
         chosen = {"camera_name", "camera_id"} & set(cfg.env_kwargs)          # the user's camera, else make_env's

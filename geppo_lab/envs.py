@@ -212,9 +212,10 @@ def tracking_camera(env):
 
 
 def check_renders(env, env_id, command):
-    """Stop, saying what to set, unless env.render() gives an image; MuJoCo without a
-    display has no OpenGL context unless MUJOCO_GL names a headless one. env: a
-    CheckedEnv (its reset checked) or any env; render() is guarded here, with that advice."""
+    """Stop, saying what to set, unless env.render() gives an image a GIF can hold (uint8,
+    RGB or grey); MuJoCo without a display has no OpenGL context unless MUJOCO_GL names a
+    headless one. env: a CheckedEnv (its reset checked) or any env; render() is guarded
+    here, with that advice. Returns the frame."""
     import gc
     env.reset(seed=0)
     hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
@@ -235,6 +236,12 @@ def check_renders(env, env_id, command):
                   "is installed (e.g. libegl1 or libosmesa6)" if gl else
                   f"without a display set MUJOCO_GL=egl (or osmesa): MUJOCO_GL=egl {command}")
         raise SystemExit(f"error: could not render {env_id} ({frame}); {advice}")
+    if frame.dtype != np.uint8 or not (frame.ndim == 2 or frame.ndim == 3 and frame.shape[2] in (3, 4)):
+        raise SystemExit(f"error: {env_id}'s render() gives frames of dtype {frame.dtype} and shape {frame.shape}; a "
+                         "GIF's frames are uint8 images (height x width x 3 for RGB, or height x width for grey): "
+                         "make the env's render() return those (e.g. (255 * frame).astype(np.uint8) for floats in "
+                         "[0, 1])")
+    return frame
 
 
 def dict_layout(env):

@@ -140,12 +140,28 @@ def record_inexact_resume(cfg, steps):
     cfg.inexact_resumes = [*getattr(cfg, "inexact_resumes", []), steps]
 
 
-def check_memory(parser, cfg, obs_dim, act_dim):
-    """Refuse a buffer larger than the machine's memory before anything is written."""
-    need = cfg.M * cfg.n * (2 * obs_dim + act_dim + 4) * 8 * 2      # the buffer, and the update's copies of it
+def memory_limit():
+    """The bytes of memory this process may use: the machine's, or less where a cgroup
+    (v2's memory.max, v1's memory.limit_in_bytes) caps it; None where it cannot tell."""
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (AttributeError, ValueError, OSError):         # not POSIX: let the allocation say it
+        return None
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = open(path).read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            have = min(have, int(text))
+    return have
+
+
+def check_memory(parser, cfg, obs_dim, act_dim):
+    """Refuse a buffer larger than the machine's memory before anything is written."""
+    need = cfg.M * cfg.n * (2 * obs_dim + act_dim + 4) * 8 * 2      # the buffer, and the update's copies of it
+    have = memory_limit()
+    if have is None:
         return
     if need > have:
         parser.error(f"a buffer of M n = {cfg.M} x {cfg.n:,} samples needs about {need / 2**30:,.1f} GiB and this "

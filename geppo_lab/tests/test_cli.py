@@ -19,6 +19,7 @@ import geppo
 import nets
 from geppo_lab import plot
 from geppo_lab import rundir
+from geppo_lab import runs
 import weights
 
 from geppo_lab.tests.helpers import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
@@ -285,6 +286,45 @@ def test_wrong_advice_warm_up_message(tmp_path, capsys):
         os.close(fd)
     assert "has no checkpoint yet: a geppo.py process is running that run" in capsys.readouterr().err
 
+
+
+def test_a_video_is_written_aside_and_checked_before_it_renders(tmp_path, count_env, monkeypatch, capsys):
+    """--video over a GIF, interrupted while writing, leaves the GIF that was there and no
+    .tmp; render() frames that are not uint8 images are refused before rendering, and a
+    video whose frames cannot fit in memory before anything is rendered; the MUJOCO_GL
+    advice repeats the user's command, --episodes included."""
+    iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20}', "--total-steps", "768")
+    gif = str(tmp_path / "agent.gif")
+    cli.main(["--evaluate", out, "--episodes", "1", "--video", gif])
+    good = open(gif, "rb").read()
+    real = iio.imwrite
+
+    def cut(f, frames, **kwargs):                   # a Ctrl-C halfway through the file
+        real(f, frames[:2], **kwargs)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(iio, "imwrite", cut)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    assert open(gif, "rb").read() == good and not [f for f in os.listdir(tmp_path) if "tmp" in f]
+    monkeypatch.setattr(iio, "imwrite", real)
+    monkeypatch.setattr(cli, "memory_limit", lambda: 10**6)
+    with pytest.raises(SystemExit):
+        cli.main(["--evaluate", out, "--episodes", "3", "--video", gif])
+    assert "3 episodes of at most 3,000 frames of (16, 16, 3) need about" in capsys.readouterr().err
+    monkeypatch.undo()
+    module = sys.modules[count_env.split(":")[0]]
+    monkeypatch.setattr(module.CountEnv, "render", lambda self: np.full((4, 4, 3), 0.5))
+    with pytest.raises(SystemExit, match=re.escape("render() gives frames of dtype float64 and shape (4, 4, 3); "
+                                                   "a GIF's frames are uint8 images")):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", gif])
+    monkeypatch.setattr(module.CountEnv, "render", lambda self: (_ for _ in ()).throw(RuntimeError("no OpenGL")))
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--evaluate", out, "--episodes", "3", "--video", gif])
+    assert f"MUJOCO_GL=egl {runs.geppo_command('--evaluate', out, '--episodes', '3', '--video', gif)}" in \
+        str(e.value.code)
+    assert open(gif, "rb").read() == good
 
 def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path, count_env):
     pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
