@@ -519,7 +519,17 @@ def readme_blocks(text):
     ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
     envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of
-    the same runs (ROOT, --envs and --seeds) share one summarise()."""
+    the same runs (ROOT, --envs and --seeds) share one summarise(). A block without its end
+    marker (or a header it does not parse) is refused, naming its line, before anything is refilled."""
+    blocks = list(README_BLOCK.finditer(text))
+    heads = [h.start() for h in re.finditer(r"<!-- geppo_lab\.plot ", text)]
+    whole = {m.start() for m in blocks if "<!-- geppo_lab.plot " not in m.group(5)}
+    for start in heads:            # a block cut short would be refilled over the prose and blocks after it
+        if start not in whole:
+            line = text.count("\n", 0, start) + 1
+            raise SystemExit(f"error: the results block at line {line} ({text[start:].splitlines()[0]}) is not whole: "
+                             "it has no <!-- end --> before the next block or the end of the file, or its header is "
+                             "not one geppo_lab.plot writes; mend it (the file is left as it was)")
     summaries = {}
     def fill(m):
         options = block_options(m.group(3))

@@ -189,6 +189,25 @@ def test_seed_filter_in_summarise_on_the_command_line_and_in_readme_blocks(tmp_p
         plot.main(["--readme", str(readme)])
 
 
+
+def test_a_readme_block_without_its_end_marker_is_refused_and_the_file_left(tmp_path):
+    """A results block whose <!-- end --> is missing would be refilled over the prose
+    and the next block up to that block's end: --readme refuses it, naming its line,
+    and the file stays as it was; so does a block at the end of the file."""
+    root = tmp_path / "runs"
+    fake_run(str(root), "Hopper-v4", "geppo", 0, [100.0] * 6)
+    fake_run(str(root), "Hopper-v4", "ppo", 0, [50.0] * 6, eps=0.2)
+    readme = tmp_path / "R.md"
+    for text in (f"# R\n\n<!-- geppo_lab.plot {root} : average -->\nold table\n\nprose\n\n"
+                 f"<!-- geppo_lab.plot {root} : headline -->\n<!-- end -->\n",
+                 f"# R\n\n<!-- geppo_lab.plot {root} : average -->\n<!-- end -->\n\n"
+                 f"<!-- geppo_lab.plot {root} : headline -->\nold\n"):
+        readme.write_text(text)
+        line = 3 if "old table" in text else 6
+        with pytest.raises(SystemExit, match=f"the results block at line {line} .* is not whole"):
+            plot.main(["--readme", str(readme)])
+        assert readme.read_text() == text and sorted(os.listdir(tmp_path)) == ["R.md", "runs"]
+
 def test_short_runs_tables_windows_and_headings_follow_their_length(tmp_path):
     """The windows follow the run's length (stats.run_window), and the headings and the text say
     the window used; full-length runs keep every default."""
