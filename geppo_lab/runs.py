@@ -421,12 +421,31 @@ class Run:
                 ] + ([f"  continue with  {geppo_command('--resume', out)}"] if Interrupt.stopped_early else [])
 
 
+def default_run_dir(parser, cfg):
+    """A new directory runs/ENV__ALGO__SEED__TIME of its own, made here: runs started in
+    the same second (a loop, or two processes at once) each get one, the later ones
+    with a suffix -2, -3, ..., as a directory is made by one process only."""
+    base = os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    try:
+        os.makedirs("runs", exist_ok=True)
+        for i in range(1, 10**6):
+            out = base if i == 1 else f"{base}-{i}"
+            try:
+                os.mkdir(out)
+                return out
+            except FileExistsError:
+                continue
+    except OSError as e:
+        parser.error(f"cannot create a run directory under runs/: {e.strerror}; give --out a directory you can write")
+    parser.error(f"every name {base}-N is taken; give --out")
+
+
 def new_run_dir(parser, cfg, argv):
     """The directory of a new run, checked, locked and holding its config.json: cfg.out,
     or runs/ENV__ALGO__SEED__TIME. The env is made, reset, stepped and closed once first
     (checked: a CheckedEnv), so that an unknown env or one that cannot step fails before
-    anything is written. Returns the directory and its lock (a descriptor: closing it
-    releases the directory). parser.error(message) reports a problem (and does not return)."""
+    anything is written. A default directory is one no other run has (default_run_dir).
+    Returns the directory and its lock (a descriptor: closing it releases the directory). parser.error(message) reports a problem (and does not return)."""
     env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env,
                      lambda: "nothing was written: fix the env or its --env-kwargs, then run the command again")
     env.reset(seed=0)
@@ -434,7 +453,12 @@ def new_run_dir(parser, cfg, argv):
     check_memory(parser, cfg, env.observation_space.shape[0], env.action_space.shape[0])
     cfg.resume_exact = env.saveable
     env.close()
-    out = cfg.out or os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    if cfg.out == "":         # an unset $DIR in a script, or train(out=""): never the default directory
+        parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
+    out = cfg.out if cfg.out is not None else default_run_dir(parser, cfg)
+    if os.path.islink(out) and not os.path.exists(out):
+        parser.error(f"--out {out} is a symlink to a missing directory ({os.readlink(out)}); create that "
+                     "directory first, or give another --out")
     if os.path.exists(out) and not os.path.isdir(out):
         parser.error(f"--out {out} is a file; give a directory")
     try:

@@ -61,6 +61,30 @@ def test_gamma_and_lambda_of_one_are_in_the_range():
     assert (cfg.gamma, cfg.lam) == (1.0, 1.0)
     assert cli.check_settings({**vars(cfg), "gamma": 1, "lam": 1}) is None
 
+
+def test_default_directories_are_never_shared_and_out_is_checked_as_on_the_command_line(tmp_path, monkeypatch, capsys):
+    """Runs started in the same second without out each get a default directory of their
+    own (a suffix -2, ...), never 'in use' or 'holds a run already'; out="" is refused as
+    --out "" is, and an out that is a symlink to a missing directory is named as one."""
+    import time
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(time, "strftime", lambda *a: "20260101-000000")
+    small = dict(env="Pendulum-v1", total_steps=512, n=256, minibatches=1, epochs=1, hidden=[4])
+    outs = [geppo_lab.train(**small, lr_actor=lr) for lr in (1e-4, 3e-4)]
+    base = os.path.join("runs", "Pendulum-v1__geppo__0__20260101-000000")
+    assert outs == [base, base + "-2"]
+    assert [json.load(open(os.path.join(o, "config.json")))["lr_actor"] for o in outs] == [1e-4, 3e-4]
+    with pytest.raises(ValueError, match="--out got an empty directory name"):
+        geppo_lab.train(**small, out="")
+    os.symlink(tmp_path / "nowhere", "dl")
+    said = f"--out dl is a symlink to a missing directory ({tmp_path / 'nowhere'})"
+    with pytest.raises(ValueError, match=re.escape(said)):
+        geppo_lab.train(**small, out="dl")
+    with pytest.raises(SystemExit):
+        cli.main(["--env", "Pendulum-v1", "--total-steps", "512", "--n", "256", "--out", "dl"])
+    assert said in capsys.readouterr().err
+    assert sorted(os.listdir("runs")) == [os.path.basename(o) for o in outs]
+
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = cli.parse_args(["--env", "Ant-v4"])
     cfg = cli.configure(p, args)
