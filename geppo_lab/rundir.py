@@ -377,13 +377,21 @@ def open_log(path, fields, rows, dir_fd=None):
 
 
 def file_name(env_id):
-    """An env id as part of a file name: module:EnvId and namespace/EnvId with _."""
+    """An env id as part of a file name, one to one: module:EnvId's ':' as '+' and
+    namespace/EnvId's '/' as '~', characters no env id holds, so that two ids never
+    share a name (earlier versions wrote both as '_', which ids hold: legacy_file_name)."""
+    return env_id.replace(":", "+").replace("/", "~")
+
+
+def legacy_file_name(env_id):
+    """file_name of earlier versions: ':' and '/' both as '_' (a run directory of a sweep
+    made then is found under it, if its config.json names the env)."""
     return env_id.replace(":", "_").replace("/", "_")
 
 
-def run_name(env_id, algo, seed):
-    """A run directory's name, env__algo__seed."""
-    return f"{file_name(env_id)}__{algo}__{seed}"
+def run_name(env_id, algo, seed, name=file_name):
+    """A run directory's name, env__algo__seed (name: file_name, or legacy_file_name)."""
+    return f"{name(env_id)}__{algo}__{seed}"
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting

@@ -39,9 +39,11 @@ import time
 import numpy as np
 
 from geppo import ALGOS
+from geppo_lab import rundir
 from geppo_lab.cli import CLI_ONLY, parse_args, configure
 from geppo_lab.envs import CheckedEnv, make_env
-from geppo_lab.rundir import GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
+from geppo_lab.rundir import (GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint,
+                             legacy_file_name, NOT_SETTINGS)
 from geppo_lab.runs import geppo_command
 from geppo_lab.tables import parse_seeds
 
@@ -78,6 +80,23 @@ def run_status(run_dir, total=None):
     except Exception:             # unreadable: geppo.py --resume says so and what to do
         return "resume", 0
     return ("done" if steps + n > total else "resume"), steps
+
+
+def env_of(out):
+    """The env config.json in out names, or None (no such file, or not a run's)."""
+    try:
+        env = config_object(os.path.join(out, "config.json")).get("env")
+    except (OSError, ValueError):
+        return None
+    return env if isinstance(env, str) else None
+
+
+def run_dir(root, run):
+    """The directory of run (env, algo, seed) under root, named as geppo.py names its own
+    (rundir.run_name); a sweep's directory of an earlier version, whose name mapped ':'
+    and '/' to '_', when only it exists and its config.json names this env."""
+    out, old = (os.path.join(root, run_name(*run, name=name)) for name in (rundir.file_name, legacy_file_name))
+    return old if old != out and not os.path.exists(out) and env_of(old) == run[0] else out
 
 
 def command(run, out, extra, total=None):
@@ -168,7 +187,9 @@ def main(argv=None):
     made = set()
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
         setting = run_settings(p, env, algo, extra, made)
-        for out in sorted(glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*")))):
+        outs = {out for name in (rundir.file_name, legacy_file_name)
+                for out in glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*", name)))}
+        for out in sorted(out for out in outs if env_of(out) in (None, env)):    # not another env's of that name
             other = other_setting(out, setting)
             if other:
                 p.error(f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
@@ -184,7 +205,7 @@ def main(argv=None):
     while (queue and not any(stops.values())) or running:
         while queue and not any(stops.values()) and len(running) < max(args.jobs, 1):
             i, run = queue.pop(0)
-            out, lock = os.path.join(args.root, run_name(*run)), None     # named as geppo.py names its own
+            out, lock = run_dir(args.root, run), None
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
                 os.makedirs(out, exist_ok=True)
                 if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
@@ -200,10 +221,14 @@ def main(argv=None):
                     lock.close()
                     continue
             status, steps, cmd = command(run, out, extra, total)
+            if status in ("done", "resume") and env_of(out) not in (None, run[0]):
+                status = "other env"       # never skip or resume another env's run as this one's
             skip = {"done": f"finished at {steps:,} steps",
                     "logs": "it holds a log but no checkpoint; move it away to run it again",
                     "damaged": "it holds a checkpoint but no config.json; restore config.json, or move the "
                                "directory away to run it again",
+                    "other env": f"it holds a run of {env_of(out)}, not of {run[0]}; move it away to run "
+                                 "this one there",
                     "foreign": "it holds a config.json that geppo.py did not leave there for a run of this "
                                "directory that died before its first checkpoint (written by hand, or for "
                                "another directory, or resumed); move the directory away to run it again"}

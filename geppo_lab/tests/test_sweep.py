@@ -341,3 +341,31 @@ def test_a_run_another_process_holds_is_busy_whether_new_or_resumed(tmp_path, ca
     assert code == 0 and f"[0] skip {d}: a geppo.py process is writing to it" in out, out
     assert "1 busy in another process" in out and "0 failed" in out
     assert sorted(os.listdir(d)) == before
+
+
+def test_two_envs_never_share_a_run_directory(tmp_path, capsys, monkeypatch):
+    """namespace/Name and namespace_Name (or module:Name and module_Name) are two envs with
+    two run directories: file_name is one to one. A sweep directory of an earlier version,
+    named with '_' for both, is found again for the env its config.json names, and never
+    skipped or resumed as another env's run."""
+    ids = ("colenv:NS/Col-v0", "colenv:NS_Col-v0", "colenv_NS:Col-v0")
+    assert len({rundir.file_name(e) for e in ids}) == 3 and len({rundir.legacy_file_name(e) for e in ids}) == 1
+    (tmp_path / "colenv.py").write_text(ENV_MODULE.replace('gym.register(id="ENV_ID", entry_point=__name__ + ":CountEnv")',
+                                                           'gym.register(id="NS/Col-v0", entry_point=__name__ + ":CountEnv")\n'
+                                                           'gym.register(id="NS_Col-v0", entry_point=__name__ + ":CountEnv")'))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), HERE]))
+    root = str(tmp_path / "col")
+    flags = ["--", "--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    assert sweep.main(["--envs", *ids[:2], "--algos", "ppo", "--seeds", "0", "--root", root, *flags]) == 0
+    assert sorted(os.listdir(root)) == sorted(rundir.run_name(e, "ppo", 0) for e in ids[:2])
+    for e in ids[:2]:
+        assert json.load(open(os.path.join(root, rundir.run_name(e, "ppo", 0), "config.json")))["env"] == e
+    old = os.path.join(root, rundir.run_name(ids[0], "ppo", 0, name=rundir.legacy_file_name))
+    os.rename(os.path.join(root, rundir.run_name(ids[0], "ppo", 0)), old)      # as an earlier version named it
+    assert sweep.run_dir(root, (ids[0], "ppo", 0)) == old
+    assert sweep.run_dir(root, (ids[2], "ppo", 0)) == os.path.join(root, rundir.run_name(ids[2], "ppo", 0))
+    shutil.rmtree(os.path.join(root, rundir.run_name(ids[1], "ppo", 0)))
+    capsys.readouterr()
+    lines = dry_run(capsys, "--envs", *ids[:2], "--algos", "ppo", "--seeds", "0", "--root", root, *flags)
+    assert lines[0].startswith(f"[0] skip {old}: finished") and " new: " in lines[1]
