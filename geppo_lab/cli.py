@@ -255,7 +255,9 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     """A new run from Python. The settings are the command line's flags by
     name (lr_actor=1e-4, hidden_pi=[400, 300], env_kwargs={...}), read as the command
     line reads them, with its defaults and checks: a setting the command line refuses,
-    or an env it cannot make, raises a ValueError with the same message. Returns the run
+    or an env it cannot make, raises a ValueError with the same message, and an env that
+    fails mid-run a RuntimeError with the message the command line prints (never a
+    SystemExit, which a thread swallows and `except Exception` misses). Returns the run
     directory; config.json's command is the command line that makes the same run."""
     given = {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}
     names = [k for k in vars(parse_args([])[1]) if k not in ("resume", "evaluate", "report", "video")]
@@ -285,7 +287,10 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
         out, lock = new_run_dir(parser, cfg, argv)
     except SystemExit as e:          # make_env's refusals speak to the command line
         raise ValueError(str(e.code).removeprefix("error: ")) from None
-    learn_in(cfg, out, lock)
+    try:
+        learn_in(cfg, out, lock)
+    except SystemExit as e:          # the env failed mid-run: an exception a caller's `except Exception` sees
+        raise RuntimeError(str(e.code).removeprefix("error: ")) from None
     return out
 
 

@@ -85,6 +85,21 @@ def test_default_directories_are_never_shared_and_out_is_checked_as_on_the_comma
     assert said in capsys.readouterr().err
     assert sorted(os.listdir("runs")) == [os.path.basename(o) for o in outs]
 
+
+def test_an_env_failing_mid_run_in_train_is_an_exception(tmp_path, count_env):
+    """train() of an env that fails mid-run raises a RuntimeError with the command line's
+    message (the step, the checkpoint, how to go on), which `except Exception` catches and
+    a thread reports, never a SystemExit."""
+    out = str(tmp_path / "tf")
+    try:
+        geppo_lab.train(env=count_env, env_kwargs={"fail_at": 600}, total_steps=1536, n=256, minibatches=8,
+                        epochs=1, checkpoint_every=256, out=out)
+    except Exception as e:
+        assert isinstance(e, RuntimeError) and "failed at environment step 600: RuntimeError" in str(e)
+        assert f"the last good checkpoint is {out}/checkpoint.npz" in str(e) and not str(e).startswith("error:")
+    else:
+        pytest.fail("no exception")
+
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = cli.parse_args(["--env", "Ant-v4"])
     cfg = cli.configure(p, args)
