@@ -104,6 +104,11 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         discard(env)
         raise SystemExit(f"error: '{env_id}' has the action space {act}; GePPO here needs continuous (Box) actions "
                          "in one vector, a 1-D Box of at least one action (its policy is a Gaussian over that vector)")
+    if not np.issubdtype(act.dtype, np.floating):     # the Gaussian's actions are real: the env would get floats
+        discard(env)
+        raise SystemExit(f"error: '{env_id}' has the action space {act}, of {act.dtype} actions; GePPO here needs "
+                         "continuous actions, a Box of floats (its policy is a Gaussian, whose actions are not "
+                         "whole numbers): give the env a float Box and round inside it, if it needs integers")
     width = np.asarray(act.high, np.float64) - np.asarray(act.low, np.float64)
     if not np.all(width >= 1e-6):     # the initial std is half the width: log-probabilities would overflow
         discard(env)

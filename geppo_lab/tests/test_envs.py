@@ -285,6 +285,21 @@ def test_envs_it_cannot_train_are_refused_before_anything_is_written(tmp_path, c
     assert not os.path.exists(tmp_path / "bad")
 
 
+
+def test_an_integer_box_action_space_is_refused(tmp_path):
+    """A Box of integers would be sent the Gaussian's float actions: refused like a
+    discrete space, before anything is written."""
+    class IntActions(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        action_space = gym.spaces.Box(-3, 3, (1,), np.int64)
+    gym.register(id="R5IntActions-v0", entry_point=IntActions)
+    try:
+        with pytest.raises(SystemExit, match="of int64 actions; GePPO here needs continuous actions, a Box of floats"):
+            cli.main(["--env", "R5IntActions-v0", "--n", "256", "--total-steps", "512", "--out", str(tmp_path / "i")])
+        assert not os.path.exists(tmp_path / "i")
+    finally:
+        gym.registry.pop("R5IntActions-v0", None)
+
 @pytest.mark.filterwarnings("ignore:.*is out of date")
 def test_a_video_films_through_the_models_tracking_camera():
     """HalfCheetah's default view stays where the cheetah started, which leaves it within
