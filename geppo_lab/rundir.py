@@ -9,6 +9,7 @@ training loop sees it, is built on these; tables.py and sweep.py read runs with 
 import csv
 import io
 import json
+import math
 import os
 import sys
 import zipfile
@@ -431,13 +432,19 @@ def upgrade_config(c):
         c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
     c.setdefault("env_kwargs", {})       # from before --env-kwargs
     c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    if c.get("max_grad_norm") == "inf":   # write_config's "inf": no clip
+        c["max_grad_norm"] = math.inf
     for k, v in ADDED.items():           # a setting added since: the value the run was made with
         c.setdefault(k, v)
     return c
 
 
 def write_config(out, config, dir_fd=None):
-    """config.json, strict JSON (a NaN or infinity has no place in it)."""
+    """config.json, strict JSON (a NaN or infinity has no place in it): the one setting
+    that may be infinite, --max-grad-norm inf (no clip), is written as the string "inf",
+    which upgrade_config reads back as the number."""
+    if config.get("max_grad_norm") == math.inf:
+        config = {**config, "max_grad_norm": "inf"}
     write_atomic(os.path.join(out, "config.json"),
                  lambda f: f.write(json.dumps(config, indent=2, allow_nan=False).encode()), dir_fd)
 

@@ -100,6 +100,24 @@ def test_an_env_failing_mid_run_in_train_is_an_exception(tmp_path, count_env):
     else:
         pytest.fail("no exception")
 
+
+def test_max_grad_norm_inf_trains_and_resumes(tmp_path, capsys):
+    """--max-grad-norm inf, which --help names as no clip: config.json stays strict JSON
+    (the string "inf"), and --resume, --evaluate, --report and the sweep read it back."""
+    out = run(tmp_path, "mgn", "--total-steps", "512", "--max-grad-norm", "inf")
+    text = open(os.path.join(out, "config.json")).read()
+    strict = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in config.json"))
+    assert strict["max_grad_norm"] == "inf"
+    cli.main(["--resume", out, "--total-steps", "768"])
+    assert json.load(open(os.path.join(out, "config.json")))["max_grad_norm"] == "inf"
+    cli.main(["--evaluate", out, "--episodes", "1"])
+    cli.main(["--report", out])
+    assert read_log(out)[-1]["steps"] == "768"
+    assert cli.read_config(cli.parse_args([])[0], out).max_grad_norm == math.inf
+    python = geppo_lab.train(env="Hopper-v4", total_steps=512, n=256, minibatches=8, epochs=2, seed=3,
+                             max_grad_norm=math.inf, out=str(tmp_path / "py"))
+    assert json.load(open(os.path.join(python, "config.json")))["max_grad_norm"] == "inf"
+
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = cli.parse_args(["--env", "Ant-v4"])
     cfg = cli.configure(p, args)
