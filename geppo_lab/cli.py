@@ -151,7 +151,10 @@ INTEGERS = {"n": 1, "epochs": 1, "minibatches": 1, "total_steps": 1, "checkpoint
             "M_max": 1, "seed": 0, "eval_every": 0}                        # the smallest value allowed
 # each number that is no count, with what it must be: 'NAME must ..., got x'
 NUMBERS = ([(name, lambda x: 0 < x < math.inf, "be positive and finite")
-            for name in ("eps_ppo", "eps", "lr_actor", "lr_critic", "c_bar", "std_mult")]
+            for name in ("eps_ppo", "eps", "lr_actor", "lr_critic", "c_bar")]
+           + [("std_mult", lambda x: 1e-6 <= x < math.inf, "be finite and at least 1e-6 (the initial std is std_mult "
+               "times half the action range, and a std that small overflows the log-probabilities, as action "
+               "bounds narrower than 1e-6 do; Table 2: 1.0, Ant and Humanoid 0.5)")]
            + [(name, lambda x: 0 < x <= 1, "lie in (0, 1]") for name in ("gamma", "lam")]
            + [("alpha", lambda x: 0 <= x <= 1, "be in [0, 1] (lr changes by the factor 1 + alpha an update; "
                "Table 2: 0.03)"), ("beta", lambda x: 0 <= x <= 1, "be in [0, 1]"),

@@ -174,7 +174,10 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--hidden", "64", "--hidden-pi", "400", "300"], "--hidden sets both networks"),
     (["--algo", "ppo", "--weights", "uniform-2b-1"], "--weights chooses GePPO's weights"),
     *[([flag, bad], f"{flag} must be positive and finite, got {bad}")
-      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar", "--std-mult") for bad in ("nan", "inf")],
+      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar") for bad in ("nan", "inf")],
+    *[(["--std-mult", bad], f"--std-mult must be finite and at least 1e-6 (the initial std is std_mult times half the "
+       f"action range, and a std that small overflows the log-probabilities, as action bounds narrower than 1e-6 do; "
+       f"Table 2: 1.0, Ant and Humanoid 0.5), got {bad}") for bad in ("nan", "inf", "1e-300", "1e-30", "0")],
     (["--alpha", "nan"], "--alpha must be in [0, 1]"), (["--alpha", "inf"], "--alpha must be in [0, 1]"),
     (["--alpha", "1e300"], "--alpha must be in [0, 1] (lr changes by the factor 1 + alpha an update"),
     (["--algo", "ppo", "--alpha", "0.5"], "--alpha sets the adaptive learning rate, which --algo ppo does not use"),
