@@ -39,6 +39,7 @@ blocks are tables.py's, the statistics stats.py's.
 """
 import argparse
 import os
+import sys
 
 from geppo_lab.rundir import file_name
 from geppo_lab.stats import BIN, WINDOW, window_bins, run_window, group_curve
@@ -175,5 +176,18 @@ def main(argv=None):
         plot(s, args.out or args.root, args.window)
 
 
+def run(argv=None):
+    """main, with a Ctrl-C said as one line (--readme's file is written whole or not at
+    all, and --md's is the tables' own), and a console pipe that closed (`| head`) quiet."""
+    try:
+        return main(argv)
+    except KeyboardInterrupt:
+        sys.exit("\ninterrupted")
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())     # Python's own flush at exit must not fail either
+        sys.exit(1)
+
+
 if __name__ == "__main__":
-    main()
+    run()

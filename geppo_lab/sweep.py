@@ -82,6 +82,17 @@ def run_status(run_dir, total=None):
     return ("done" if steps + n > total else "resume"), steps
 
 
+def say(*args, **kwargs):
+    """print, for the console: when the reader of a pipe has gone (`--dry-run | head`), the
+    rest goes to /dev/null, quietly, and the sweep goes on (its runs log to their own files)."""
+    try:
+        print(*args, **kwargs)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())     # Python's own flush at exit must not fail either
+        os.close(devnull)
+
+
 def env_of(out):
     """The env config.json in out names, or None (no such file, or not a run's)."""
     try:
@@ -173,6 +184,14 @@ def main(argv=None):
         p.error(str(e.code).removeprefix("error: "))
     if os.path.exists(args.root) and not os.path.isdir(args.root):
         p.error(f"--root {args.root} is a file; give a directory")
+    if os.path.islink(args.root) and not os.path.exists(args.root):
+        p.error(f"--root {args.root} is a symlink to a missing directory ({os.readlink(args.root)}); create that "
+                "directory first, or give another --root")
+    if not args.dry_run:
+        try:
+            os.makedirs(args.root, exist_ok=True)
+        except OSError as e:
+            p.error(f"cannot create --root {args.root}: {e.strerror}")
     total = parse_args(extra)[1].total_steps       # None unless given: a resume keeps its own
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
     if args.index is not None:
@@ -180,7 +199,7 @@ def main(argv=None):
             p.error(f"--index {args.index} is outside the queue of {len(queue)} runs (0..{len(queue) - 1})")
         queue = [queue[args.index]]          # a job array's task checks its own run only
     elif args.dry_run:
-        print(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
+        say(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
     # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
     # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
     # must have the settings this sweep gives
@@ -207,16 +226,27 @@ def main(argv=None):
             i, run = queue.pop(0)
             out, lock = run_dir(args.root, run), None
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
-                os.makedirs(out, exist_ok=True)
-                if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
-                    print(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
-                    results[i] = "busy"
+                try:
+                    os.makedirs(out, exist_ok=True)
+                    lock = open(os.path.join(out, "sweep.lock"), "a")
+                except OSError as e:     # a file in its place, a read-only root: a finished run needs nothing
+                    status, steps = run_status(out, total) if os.path.isdir(out) else ("new", 0)
+                    if status == "done":
+                        say(f"[{i}] skip {out}: finished at {steps:,} steps", flush=True)
+                        results[i] = "skipped"
+                    else:
+                        say(f"[{i}] skip {out}: cannot write there ({e.strerror})", flush=True)
+                        results[i] = f"failed: cannot write in {out}: {e.strerror}"
                     continue
-                lock = open(os.path.join(out, "sweep.lock"), "w")
+                if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
+                    say(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
+                    results[i] = "busy"
+                    lock.close()
+                    continue
                 try:
                     fcntl and fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 except OSError:
-                    print(f"[{i}] skip {out}: another sweep is running it", flush=True)
+                    say(f"[{i}] skip {out}: another sweep is running it", flush=True)
                     results[i] = "busy"
                     lock.close()
                     continue
@@ -233,7 +263,7 @@ def main(argv=None):
                                "directory that died before its first checkpoint (written by hand, or for "
                                "another directory, or resumed); move the directory away to run it again"}
             if status in skip or args.dry_run:
-                print(f"[{i}] skip {out}: {skip[status]}" if status in skip else
+                say(f"[{i}] skip {out}: {skip[status]}" if status in skip else
                       f"[{i}] {status}: {geppo_command(*cmd[2:])}", flush=True)
                 results[i] = "skipped" if status == "done" or args.dry_run else "left"
                 lock and lock.close()
@@ -245,12 +275,12 @@ def main(argv=None):
                                     env=dict(os.environ, OMP_NUM_THREADS="1"))   # new session: Ctrl-C comes via us
             lock.close()
             running[i] = (proc, log, time.time(), out)
-            print(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
+            say(f"[{i}] start {out} ({status}{f' at {steps:,} steps' if steps > 0 else ''})", flush=True)
         if stops != forwarded:
             if stops[signal.SIGINT] > 1 >= forwarded[signal.SIGINT]:
-                print(f"sweep: stopping {len(running)} runs at once", flush=True)
+                say(f"sweep: stopping {len(running)} runs at once", flush=True)
             elif not any(forwarded.values()):
-                print(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)",
+                say(f"sweep: asking {len(running)} runs to checkpoint and stop (Ctrl-C again: stop at once)",
                       flush=True)
             for sig in stops:
                 for _ in range(stops[sig] - forwarded[sig]):
@@ -267,19 +297,29 @@ def main(argv=None):
                 rc = proc.returncode
                 results[i] = status if rc in (0, 130) else "aborted" if stops[signal.SIGINT] > 1 else \
                     f"failed: see {os.path.join(out, 'stdout.txt')}"
-                print(f"[{i}] end {out}: exit {proc.returncode} after {(time.time() - t0) / 60:.2f} min, "
+                say(f"[{i}] end {out}: exit {proc.returncode} after {(time.time() - t0) / 60:.2f} min, "
                       f"{'finished' if status == 'done' else f'stopped at {steps:,} steps'}", flush=True)
         time.sleep(0.05 if running else 0)
     if args.dry_run:
         return 0
     failed = [r for r in results.values() if r.startswith("failed")]
     count = list(results.values()).count
-    print(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
+    say(f"sweep: {count('done')} finished, {count('resume')} stopped early, {count('skipped')} skipped as already "
           f"finished, {count('left')} left alone (their skip lines say why), {count('busy')} busy in another "
           f"process, {count('aborted')} aborted, {len(failed)} failed, {len(queue)} not started")
-    print("".join(f"  {r}\n" for r in failed), end="")
+    say("".join(f"  {r}\n" for r in failed), end="")
     return 1 if failed else (130 if any(stops.values()) else 0)
 
 
+def run(argv=None):
+    """main, with a Ctrl-C that comes before the sweep's own handlers (while it checks the
+    settings and makes each env once) said as what it is: nothing was started."""
+    try:
+        return main(argv)
+    except KeyboardInterrupt:
+        say("", flush=True)
+        sys.exit("sweep: aborted; no run was started")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run())

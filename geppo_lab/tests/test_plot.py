@@ -145,3 +145,11 @@ def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
         bands, legend = seen[f"r1000000/Hopper-v4_{name}.png"]
         assert bands == [(0.0, 200_000.0)] and legend == ["GePPO (n=2)", "to 200k: mean of all steps so far"]
         assert seen[f"r20000/Hopper-v4_{name}.png"] == ([], ["GePPO (n=2)"])
+
+
+def test_a_ctrl_c_in_plot_is_one_line(tmp_path, monkeypatch):
+    """A Ctrl-C while plot reads many runs: 'interrupted', no traceback."""
+    make_fake_sweep(str(tmp_path))
+    monkeypatch.setattr(plot, "summarise", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(SystemExit, match="interrupted"):
+        plot.run([str(tmp_path), "--table", "--no-plots"])

@@ -369,3 +369,49 @@ def test_two_envs_never_share_a_run_directory(tmp_path, capsys, monkeypatch):
     capsys.readouterr()
     lines = dry_run(capsys, "--envs", *ids[:2], "--algos", "ppo", "--seeds", "0", "--root", root, *flags)
     assert lines[0].startswith(f"[0] skip {old}: finished") and " new: " in lines[1]
+
+
+def test_the_sweeps_file_operations_and_an_early_ctrl_c_are_messages(tmp_path, capsys, monkeypatch):
+    """A --root that cannot be made (under a file, a dangling symlink), a file where a run
+    directory goes, a read-only root whose runs are finished, a Ctrl-C while the settings
+    are checked, and a console pipe closed (`--dry-run | head -1`): each a message or a
+    quiet exit, never a traceback."""
+    import builtins
+    import errno
+    (tmp_path / "afile").write_text("")
+    os.symlink(tmp_path / "nowhere", tmp_path / "dangling")
+    base = ["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0"]
+    flags = ["--", "--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    for root, message in ((tmp_path / "afile" / "sub", f"cannot create --root {tmp_path / 'afile' / 'sub'}: Not a directory"),
+                          (tmp_path / "dangling", "is a symlink to a missing directory")):
+        with pytest.raises(SystemExit):
+            sweep.main([*base, "--root", str(root), *flags])
+        assert message in capsys.readouterr().err
+    root = tmp_path / "r"
+    root.mkdir()
+    (root / "Pendulum-v1__ppo__0").write_text("")          # a file where the run directory goes
+    assert sweep.main([*base, "--root", str(root), *flags]) == 1
+    assert "skip" in (said := capsys.readouterr().out) and "cannot write there (File exists)" in said
+    os.remove(root / "Pendulum-v1__ppo__0")
+    assert sweep.main([*base, "--root", str(root), *flags]) == 0
+    real_open = builtins.open
+
+    def read_only(path, *args, **kwargs):
+        if str(path).endswith("sweep.lock"):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, *args, **kwargs)
+    monkeypatch.setattr(builtins, "open", read_only)
+    capsys.readouterr()
+    assert sweep.main([*base, "--root", str(root), *flags]) == 0
+    assert "skip " in (said := capsys.readouterr().out) and "finished at 512 steps" in said
+    monkeypatch.undo()
+    monkeypatch.setattr(sweep, "make_env", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(SystemExit, match="sweep: aborted; no run was started"):
+        sweep.run([*base, "--root", str(tmp_path / "k"), *flags])
+    proc = subprocess.Popen([*tool("sweep"), "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0-3000", "--root",
+                             str(tmp_path / "bx"), "--dry-run"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=repo_env(), text=True)
+    assert proc.stdout.readline().startswith("3001 runs")
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
