@@ -401,11 +401,14 @@ NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "co
 
 
 def rounded(x):
-    """A setting with its floats to 12 significant digits, the one rule by which runs are
-    of one setting (tables.py groups them, sweep.py refuses another): an eps that Lemma 4
+    """A setting with its floats to 12 significant digits and its numbers compared as
+    numbers (9 and 9.0 alike, as floats), the one rule by which runs are of one setting
+    (tables.py groups them by its JSON, sweep.py refuses another): an eps that Lemma 4
     set from an earlier version's nu differs from today's in its last digits."""
     if isinstance(x, float):
         return float(f"{x:.12g}")
+    if isinstance(x, int) and not isinstance(x, bool) and abs(x) < 2**53:     # exactly a float
+        return float(x)
     if isinstance(x, list):
         return [rounded(v) for v in x]
     if isinstance(x, dict):

@@ -144,10 +144,10 @@ def run_settings(p, env, algo, extra, made):
 def other_setting(out, settings):
     """The first flag's setting (run_settings) that the run in out was not started with,
     as (flag, its value there, the value now), or None; floats are compared as tables.py
-    groups them (runs.rounded). Runs with a checkpoint or a logged update count: one
-    with neither starts afresh anyway."""
+    groups them (runs.rounded). Runs with a checkpoint or a logged update count, and a
+    run that a geppo.py holds in its warm-up: one with neither starts afresh anyway."""
     status = run_status(out)[0]
-    if status == "new":
+    if status == "new" and not busy(out):     # a live run in its warm-up (another sweep's) counts: it will go on
         return None
     try:
         cfg = upgrade_config(config_object(os.path.join(out, "config.json")))
@@ -156,6 +156,20 @@ def other_setting(out, settings):
     for k, v in settings.items():
         if k in cfg and rounded(cfg[k]) != rounded(v):
             return "--" + k.replace("_", "-"), cfg[k], v
+    return None
+
+
+def root_conflict(root, env, algo, setting):
+    """The first run of (env, algo) under root that was started with another setting than
+    `setting` (run_settings'), as the message that says so; None when there is none."""
+    outs = {out for name in (rundir.file_name, legacy_file_name)
+            for out in glob.glob(os.path.join(glob.escape(root), run_name(env, algo, "[0-9]*", name)))}
+    for out in sorted(out for out in outs if env_of(out) in (None, env)):    # not another env's of that name
+        other = other_setting(out, setting)
+        if other:
+            return (f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
+                    "sweep the new setting under another --root, or give the flags the root's runs were "
+                    "started with")
     return None
 
 
@@ -187,11 +201,6 @@ def main(argv=None):
     if os.path.islink(args.root) and not os.path.exists(args.root):
         p.error(f"--root {args.root} is a symlink to a missing directory ({os.readlink(args.root)}); create that "
                 "directory first, or give another --root")
-    if not args.dry_run:
-        try:
-            os.makedirs(args.root, exist_ok=True)
-        except OSError as e:
-            p.error(f"cannot create --root {args.root}: {e.strerror}")
     total = parse_args(extra)[1].total_steps       # None unless given: a resume keeps its own
     queue = list(enumerate(dict.fromkeys((e, a, s) for s in args.seeds for e in args.envs for a in args.algos)))
     if args.index is not None:
@@ -203,17 +212,17 @@ def main(argv=None):
     # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
     # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
     # must have the settings this sweep gives
-    made = set()
+    made, settings = set(), {}
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
-        setting = run_settings(p, env, algo, extra, made)
-        outs = {out for name in (rundir.file_name, legacy_file_name)
-                for out in glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*", name)))}
-        for out in sorted(out for out in outs if env_of(out) in (None, env)):    # not another env's of that name
-            other = other_setting(out, setting)
-            if other:
-                p.error(f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
-                        "sweep the new setting under another --root, or give the flags the root's runs were "
-                        "started with")
+        settings[env, algo] = run_settings(p, env, algo, extra, made)
+        conflict = root_conflict(args.root, env, algo, settings[env, algo])
+        if conflict:
+            p.error(conflict)
+    if not args.dry_run:
+        try:
+            os.makedirs(args.root, exist_ok=True)
+        except OSError as e:
+            p.error(f"cannot create --root {args.root}: {e.strerror}")
     # the signals heard, by kind; the loop forwards each to every run as the same signal, so
     # that a run counts as geppo.py does: a SIGTERM (however many, the run's own one
     # too) asks it to checkpoint and stop, and only a second Ctrl-C aborts it
@@ -228,7 +237,8 @@ def main(argv=None):
             if not args.dry_run:     # lock, then decide: a run directory serves one child at a time
                 try:
                     os.makedirs(out, exist_ok=True)
-                    lock = open(os.path.join(out, "sweep.lock"), "a")
+                    held = busy(out)     # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
+                    lock = None if held else open(os.path.join(out, "sweep.lock"), "a")
                 except OSError as e:     # a file in its place, a read-only root: a finished run needs nothing
                     status, steps = run_status(out, total) if os.path.isdir(out) else ("new", 0)
                     if status == "done":
@@ -238,10 +248,9 @@ def main(argv=None):
                         say(f"[{i}] skip {out}: cannot write there ({e.strerror})", flush=True)
                         results[i] = f"failed: cannot write in {out}: {e.strerror}"
                     continue
-                if busy(out):        # a geppo.py of its own holds it (new or resumed by hand): nothing goes in
+                if held:
                     say(f"[{i}] skip {out}: a geppo.py process is writing to it", flush=True)
                     results[i] = "busy"
-                    lock.close()
                     continue
                 try:
                     fcntl and fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -250,6 +259,13 @@ def main(argv=None):
                     results[i] = "busy"
                     lock.close()
                     continue
+            # again as each run starts: another sweep with other flags may have started runs here since
+            conflict = None if args.dry_run else root_conflict(args.root, *run[:2], settings[run[:2]])
+            if conflict:
+                say(f"[{i}] skip {out}: {conflict}", flush=True)
+                results[i] = f"failed: {conflict}"
+                lock.close()
+                continue
             status, steps, cmd = command(run, out, extra, total)
             if status in ("done", "resume") and env_of(out) not in (None, run[0]):
                 status = "other env"       # never skip or resume another env's run as this one's

@@ -47,6 +47,10 @@ def load_run(d):
         if rows and None in rows[-1].values():      # a last line cut short by a crash: not yet logged
             rows.pop()
         col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+        for c in ("return_mean", "tv"):        # empty (NaN) is no episode or no update; infinite is no log of geppo.py's
+            if np.isinf(col[c]).any():
+                i = int(np.flatnonzero(np.isinf(col[c]))[0])
+                raise ValueError(f"progress.csv's line {i + 2} has {c} {rows[i][c]}, not a finite number")
         steps = col["steps"]
         if not (np.isfinite(steps).all() and (steps == np.round(steps)).all() and (np.diff(steps) > 0).all()
                 and steps.max(initial=0) < 1e15):

@@ -140,11 +140,11 @@ def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
            "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path / "root"), "--",
            "--total-steps", "1024", "--n", "512", "--minibatches", "8", "--epochs", "1"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=repo_env(PYTHONPATH=str(tmp_path)))
-    bad = tmp_path / "root" / "failing_Fails-v0__ppo__0"
+    bad = tmp_path / "root" / rundir.run_name("failing:Fails-v0", "ppo", 0)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
     assert "failed at environment step 600: RuntimeError: the simulation diverged" in (bad / "stdout.txt").read_text()
-    assert sweep.run_status(str(tmp_path / "root" / "failing_Fine-v0__ppo__0"))[0] == "done"
+    assert sweep.run_status(str(tmp_path / "root" / rundir.run_name("failing:Fine-v0", "ppo", 0)))[0] == "done"
 
 
 def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys):
@@ -415,3 +415,40 @@ def test_the_sweeps_file_operations_and_an_early_ctrl_c_are_messages(tmp_path, c
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
+
+
+def test_one_setting_under_a_root_for_sweep_and_plot_alike(tmp_path, capsys, monkeypatch):
+    """{"g": 9} and {"g": 9.0} are one setting for the sweep and for plot alike (numbers
+    compared as numbers). A sweep checks the root's settings again as it starts each run,
+    so that a second sweep with other flags, started beside it on the same root, never
+    mixes settings there: a run of the other setting that appeared since is refused."""
+    from geppo_lab.tests.helpers import write_run
+    root = str(tmp_path / "kw")
+    for seed, g in ((0, 9), (1, 9.0)):
+        d = write_run(root, "Pendulum-v1", "ppo", seed, [1.0, 2.0])
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        json.dump({**cfg, "env_kwargs": {"g": g}}, open(os.path.join(d, "config.json"), "w"))
+    s = tables.summarise(root)
+    assert [r["seed"] for r in s["groups"]["Pendulum-v1", "ppo"]["runs"]] == [0, 1]
+    assert sweep.other_setting(os.path.join(root, "Pendulum-v1__ppo__0"), {"env_kwargs": {"g": 9.0}}) is None
+    assert sweep.other_setting(os.path.join(root, "Pendulum-v1__ppo__0"), {"env_kwargs": {"g": 9.5}})
+    flags = ["--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    first = str(tmp_path / "a")
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", first, "--",
+                       *flags, "--gamma", "0.9"]) == 0
+    race = str(tmp_path / "race")
+    real, calls = sweep.root_conflict, []
+
+    def beside(*args):            # the other sweep starts its seed 1 just after this one's check of the root
+        calls.append(args)
+        if len(calls) == 1:
+            shutil.copytree(os.path.join(first, "Pendulum-v1__ppo__1"), os.path.join(race, "Pendulum-v1__ppo__1"))
+            return None
+        return real(*args)
+    monkeypatch.setattr(sweep, "root_conflict", beside)
+    capsys.readouterr()
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", race, "--",
+                       *flags, "--gamma", "0.99"]) == 1
+    said = capsys.readouterr().out
+    assert "was started with --gamma 0.9, and the flags after -- make it 0.99" in said and " start " not in said
+    assert not os.path.exists(os.path.join(race, "Pendulum-v1__ppo__0", "config.json"))
