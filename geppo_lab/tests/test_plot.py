@@ -153,3 +153,19 @@ def test_a_ctrl_c_in_plot_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(plot, "summarise", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
     with pytest.raises(SystemExit, match="interrupted"):
         plot.run([str(tmp_path), "--table", "--no-plots"])
+
+
+def test_an_infinite_return_in_a_log_is_named_not_taken_for_no_episode(tmp_path):
+    """A log with return_mean inf is no log geppo.py writes: plot names its line, where it
+    said the run had no finished episode."""
+    d = write_run(str(tmp_path), "Pendulum-v1", "geppo", 0, [1.0, 2.0, 3.0])
+    write_run(str(tmp_path), "Pendulum-v1", "ppo", 0, [1.0, 2.0, 3.0])
+    log = os.path.join(d, "progress.csv")
+    rows = list(csv.DictReader(open(log)))
+    rows[1]["return_mean"] = "inf"
+    with open(log, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(SystemExit, match="progress.csv's line 3 has return_mean inf, not a finite number"):
+        tables.summarise(str(tmp_path))
