@@ -94,6 +94,23 @@ def seeds_text(seeds):
     return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
 
 
+def run_dirs(root):
+    """The run directories (config.json and progress.csv) under root, sorted, symlinked
+    directories followed (a root of links to runs elsewhere); each directory once, however
+    many links lead to it, and a link back up the tree is not followed round."""
+    seen, out = set(), []
+    for d, subdirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(d)
+        if real in seen:
+            subdirs[:] = []
+            continue
+        seen.add(real)
+        subdirs.sort()
+        if {"config.json", "progress.csv"} <= set(files):
+            out.append(d)
+    return sorted(out)
+
+
 def summarise(root, partial=False, only=None, seeds=None):
     """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
     GePPO's relative improvement in average return throughout training over each baseline and
@@ -104,7 +121,7 @@ def summarise(root, partial=False, only=None, seeds=None):
     seeds it has), but seeds none of which has a run are."""
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} is not a directory")
-    runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    runs = [load_run(d) for d in run_dirs(root)]
     if seeds is not None:
         kept = [r for r in runs if r["seed"] in seeds]
         if runs and not kept:

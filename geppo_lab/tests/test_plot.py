@@ -169,3 +169,25 @@ def test_an_infinite_return_in_a_log_is_named_not_taken_for_no_episode(tmp_path)
         w.writerows(rows)
     with pytest.raises(SystemExit, match="progress.csv's line 3 has return_mean inf, not a finite number"):
         tables.summarise(str(tmp_path))
+
+
+def test_symlinked_run_directories_are_read_each_once(tmp_path):
+    """A root of symlinks to runs (relative or absolute), a symlinked folder of runs, and
+    a link back up the tree: every run is read, each once."""
+    base = str(tmp_path / "base")
+    for seed in (0, 1, 2):
+        write_run(base, "Pendulum-v1", "geppo", seed, [1.0, 2.0])
+        write_run(base, "Pendulum-v1", "ppo", seed, [1.0, 2.0])
+    links = tmp_path / "links"
+    links.mkdir()
+    for i, name in enumerate(sorted(os.listdir(base))):
+        os.symlink(os.path.join("..", "base", name) if i % 2 else os.path.join(base, name), links / name)
+    groups = lambda root: sorted(len(g["runs"]) for g in tables.summarise(str(root))["groups"].values())
+    assert groups(links) == [3, 3]
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for name in sorted(os.listdir(base))[:4]:
+        os.rename(os.path.join(base, name), mixed / name)
+    os.symlink(base, mixed / "more")                 # the other runs, through a linked folder
+    os.symlink(mixed, mixed / "loop")                # back up the tree
+    assert groups(mixed) == [3, 3]
