@@ -465,3 +465,12 @@ def test_every_table2_default_is_the_runs_setting_and_config_json_says_so(tmp_pa
     parser, args = cli.parse_args(["--algo", "ppo"])
     ppo = cli.configure(parser, args)
     assert (ppo.n, ppo.M, ppo.eps, ppo.nu) == (2048, 1, 0.2, [1.0])
+
+
+def test_geppo_py_runs_in_safe_path_mode(tmp_path):
+    """python -P geppo.py (PYTHONSAFEPATH: no script directory on sys.path) finds the
+    modules beside it, from any working directory."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-P", os.path.join(HERE, "geppo.py"), "--help"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: geppo.py"), proc.stderr
