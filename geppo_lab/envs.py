@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 SAID = set()        # the warnings that making an env has printed in this process (make_env says each once)
+HERE = os.path.dirname(os.path.abspath(__file__))      # the package; the algorithm's modules lie beside it
 
 
 def gym_make(env_id, **kwargs):
@@ -79,9 +80,13 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         # an id another package registers (shimmy's dm_control/...) needs that package imported in a new process
         imports = lambda c: prefix or ("" if (top := home(gym.registry[c]).split(".")[0]) in ("gymnasium", "__main__")
                                        else f"{top}:")
+        imported = getattr(sys.modules.get(module), "__file__", None) if module else None
+        own = imported and os.path.dirname(os.path.abspath(imported)) in (HERE, os.path.dirname(HERE))
         hint = (f" Did you mean {', '.join(imports(c) + c for c in close)}?" if close else
-                f" The module {module} was imported, but registers no env of that name: give the id it passes to "
-                "gym.register" if module else f" ({e})")
+                f" {module} is the name of one of geppo's own modules ({imported}), which was imported instead of "
+                "yours: rename your module" if own else
+                f" The module {module}{f' ({imported})' if imported else ''} was imported, but registers no env of "
+                "that name: give the id it passes to gym.register" if module else f" ({e})")
         if not module and isinstance(e, gym.error.NamespaceNotFound):
             hint = namespace_hint(name) or hint
         raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")

@@ -116,11 +116,16 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
 
 def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, capsys):
     """module:EnvId where the module imports but registers no EnvId: the ids it does
-    register are suggested, never Gymnasium's own under the module's name."""
+    register are suggested, never Gymnasium's own under the module's name; the file
+    imported is named, and one of geppo's own modules (nets, weights, ...), which
+    shadows a user's module of that name, is said to be one."""
     module = count_env.split(":")[0]
     for env_id, message in ((f"{module}:CountEnvv-v0", f"Did you mean {count_env}?"),
-                            (f"{module}:Nothing-v0", f"The module {module} was imported, but registers no env of "
-                                                     "that name")):
+                            (f"{module}:Nothing-v0", f"The module {module} ({tmp_path / module}.py) was imported, "
+                                                     "but registers no env of that name"),
+                            ("nets:MyEnv-v0", f"nets is the name of one of geppo's own modules "
+                                              f"({os.path.join(HERE, 'nets.py')}), which was imported instead of "
+                                              "yours: rename your module")):
         with pytest.raises(SystemExit, match=re.escape(message)):
             cli.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
 
