@@ -32,7 +32,7 @@ from geppo_lab.agent import load_policy
 from geppo_lab.envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
 from geppo_lab.rundir import (GEPPO_PY, busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
-                    upgrade_config, write_atomic)
+                    upgrade_config, write_atomic, check_time_limit)
 from geppo_lab.runs import Interrupt, Run, memory_limit, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
@@ -338,6 +338,8 @@ def evaluate_run(parser, args):
     say_import(cfg.env, os.path.join(args.evaluate, "config.json"))
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
     check_spaces(ckpt, spaces_record(env), args.evaluate, cfg.env)
+    limit = time_limit(env)
+    check_time_limit(ckpt, int(limit._max_episode_steps or 0) if limit else 0, args.evaluate, cfg.env)
     checked, frames, every, progress = CheckedEnv(env, cfg.env, evaluation=True), None, 1, None
     if args.video:
         frame = check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--episodes",

@@ -396,7 +396,7 @@ def run_name(env_id, algo, seed, name=file_name):
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
-NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every",
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "blas_threads", "code", "checkpoint_every", "eval_every",
                 "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
@@ -417,7 +417,7 @@ def rounded(x):
 
 
 # what a resume may change in config.json (--total-steps), and what only records the run's history
-RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code", "resumes", "inexact_resumes",
+RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "blas_threads", "code", "resumes", "inexact_resumes",
                      "resume_note", "resume", "evaluate", "report", "video")
 
 
@@ -486,6 +486,57 @@ def blas_kernels():
             out[lib] = f().decode()
             break
     return out
+
+
+def blas_threads():
+    """{library: threads} of each OpenBLAS this process has loaded, as blas_kernels: the
+    thread count splits a matrix product's sums, so it sets the round-off as the kernel
+    does (geppo.py asks for one thread, but only where the environment sets none). {}
+    where it cannot tell."""
+    import ctypes
+    try:
+        paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+    except OSError:
+        return {}
+    out = {}
+    for path in sorted(p for p in paths if ".so" in p):
+        for symbol in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                       "openblas_get_num_threads64_", "openblas_get_num_threads"):
+            try:
+                f = getattr(ctypes.CDLL(path), symbol)
+            except (OSError, AttributeError):
+                continue
+            f.restype = ctypes.c_int
+            out[os.path.basename(os.path.dirname(path)).removesuffix(".libs")] = int(f())
+            break
+    return out
+
+
+def session_differs(before, now):
+    """What of the package versions, the OpenBLAS kernel and threads and the code (a
+    config.json's or a resume's record) differs between two sessions of a run, as
+    'numpy 1.26.4 -> 2.4.6' texts; a record either lacks is not compared."""
+    out = []
+    for key in ("versions", "blas", "blas_threads", "code"):
+        a, b = before.get(key), now.get(key)
+        if a is None or b is None:
+            continue
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                out.append(f"{key} {k} {a.get(k)} -> {b.get(k)}")
+    return out
+
+
+def check_time_limit(st, limit, run_dir, env_id):
+    """The env's time limit now (its TimeLimit's max_episode_steps, 0 for none) must be
+    the one the run was made with (the checkpoint's time_limit; a checkpoint of an
+    earlier version records none): another one makes other episodes, another run."""
+    if "time_limit" in st and int(st["time_limit"]) != limit:
+        text = lambda x: f"a time limit of {x:,} steps" if x else "no time limit"
+        raise SystemExit(f"error: {env_id} has {text(limit)}, and the run in {run_dir} was made with "
+                         f"{text(int(st['time_limit']))} (its checkpoint records it): the env changed since (its "
+                         "registration, or what it reads it from); restore the env as the run had it, or start a "
+                         "new run")
 
 
 def code_version(here=os.path.dirname(os.path.abspath(__file__))):

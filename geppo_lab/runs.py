@@ -12,8 +12,10 @@ import time
 
 import numpy as np
 
-from geppo_lab.envs import CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record
-from geppo_lab.rundir import (GEPPO_PY, COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
+from geppo_lab.envs import (CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record,
+                            time_limit)
+from geppo_lab.rundir import (GEPPO_PY, COUNTERS, RUN_FILES, blas_kernels, blas_threads, check_time_limit, session_differs,
+                    check_counters, check_identity, check_like, check_log,
                     check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
                     load_checkpoint, lock_run_dir, lost_config, open_log, package_versions, read_progress, run_name,
                     run_settings, save_checkpoint, write_config)
@@ -262,10 +264,13 @@ class Run:
         # the env's position is saved only when config.json says so: a resume must find what the run saved
         self.env.saveable = self.env.saveable and getattr(cfg, "resume_exact", True)
         spaces = spaces_record(env)           # part of what the run is: a resume on other spaces is another run
+        limit = time_limit(env)
+        limit = int(limit._max_episode_steps or 0) if limit else 0       # and on another time limit
         if resume:
             check_spaces(self.st, spaces, out, cfg.env)
+            check_time_limit(self.st, limit, out, cfg.env)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
-                      "spaces": json.dumps(spaces), **dict_layout(env)}
+                      "spaces": json.dumps(spaces), "time_limit": limit, **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
 
     def go_on(self):
@@ -316,8 +321,15 @@ class Run:
                 S.buf["done"][-1] = True
         if self.room(S.steps):                       # it goes on: from which step, under which code and packages
             print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
-            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
-                                                            "blas": blas_kernels(), "code": code_version()}]
+            now = {"steps": S.steps, "versions": package_versions(), "blas": blas_kernels(),
+                   "blas_threads": blas_threads(), "code": code_version()}
+            before = (getattr(cfg, "resumes", None) or [vars(cfg)])[-1]      # the session that saved the checkpoint
+            differs = session_differs(before, now)
+            if differs:       # each sets the round-off: the run goes on, but not bit for bit
+                now["differs"] = differs
+                print(f"note: resume at step {S.steps:,} under {'; '.join(differs)} (the last session's -> this "
+                      "one's): not bit-for-bit the uninterrupted run")
+            cfg.resumes = [*getattr(cfg, "resumes", []), now]
             if not self.env.saveable:
                 record_inexact_resume(cfg, S.steps)
 
@@ -485,8 +497,8 @@ def new_run_dir(parser, cfg, argv):
             parser.error(f"--out {out} holds {' and '.join(present)} of another run; choose another --out, "
                          "or move those files away first")
         config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report", "video")}
-        config.update(out=out, versions=package_versions(), blas=blas_kernels(), code=code_version(),
-                      command=command_line(argv))
+        config.update(out=out, versions=package_versions(), blas=blas_kernels(), blas_threads=blas_threads(),
+                      code=code_version(), command=command_line(argv))
         if not cfg.resume_exact:
             config["resume_note"] = (f"the position of {cfg.env} cannot be saved (only that of Gymnasium's MuJoCo and "
                                      "classic-control envs can), so a resume starts a fresh episode and is not "

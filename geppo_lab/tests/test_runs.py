@@ -159,6 +159,42 @@ def test_a_sigterm_never_counts_as_a_second_ctrl_c(tmp_path, signals):
     assert proc.returncode == 130 and "aborted" not in stdout, stdout
     assert int(load(out)["update"]) == len(read_log(out)) >= 1
 
+
+def test_a_resume_says_what_of_the_session_differs_and_checks_the_time_limit(tmp_path, capsys):
+    """config.json records the OpenBLAS thread count beside the kernel; a resume under
+    other package versions, kernel, threads or code says so on the console and in its
+    resumes entry (differs). A resume or an evaluation on an env whose time limit
+    changed since is refused, naming both limits."""
+    import gymnasium as gym
+    out = run(tmp_path, "s", "--total-steps", "768")
+    cfg_path = os.path.join(out, "config.json")
+    cfg = json.load(open(cfg_path))
+    assert cfg["blas_threads"] == rundir.blas_threads() and all(v == 1 for v in cfg["blas_threads"].values())
+    json.dump({**cfg, "versions": {**cfg["versions"], "numpy": "1.26.4"}, "blas_threads": {**cfg["blas_threads"], "numpy": 2}},
+              open(cfg_path, "w"))
+    capsys.readouterr()
+    cli.main(["--resume", out, "--total-steps", "1024"])
+    said = capsys.readouterr().out
+    assert f"versions numpy 1.26.4 -> {np.__version__}" in said and "blas_threads numpy 2 -> 1" in said
+    assert "not bit-for-bit the uninterrupted run" in said
+    assert json.load(open(cfg_path))["resumes"][-1]["differs"] == [f"versions numpy 1.26.4 -> {np.__version__}",
+                                                                  "blas_threads numpy 2 -> 1"]
+    cli.main(["--resume", out, "--total-steps", "1280"])          # the same session as the last: nothing differs
+    assert "differs" not in json.load(open(cfg_path))["resumes"][-1]
+    entry = "gymnasium.envs.classic_control.pendulum:PendulumEnv"
+    gym.register(id="R5PendTL-v0", entry_point=entry, max_episode_steps=200)
+    try:
+        tl = run(tmp_path, "tl", "--env", "R5PendTL-v0", "--total-steps", "512")
+        assert int(load(tl)["time_limit"]) == 200
+        gym.registry.pop("R5PendTL-v0")
+        gym.register(id="R5PendTL-v0", entry_point=entry, max_episode_steps=50)
+        for argv in (["--resume", tl, "--total-steps", "1024"], ["--evaluate", tl, "--episodes", "1"]):
+            with pytest.raises(SystemExit, match="R5PendTL-v0 has a time limit of 50 steps, and the run in .* was "
+                                                 "made with a time limit of 200 steps"):
+                cli.main(argv)
+    finally:
+        gym.registry.pop("R5PendTL-v0", None)
+
 def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeypatch):
     """The check before every checkpoint covers all it holds, here the learning rate."""
     out = run(tmp_path, "ok", "--total-steps", "768")
