@@ -160,12 +160,22 @@ def memory_limit():
 
 
 def check_memory(parser, cfg, obs_dim, act_dim):
-    """Refuse a buffer larger than the machine's memory before anything is written."""
+    """Refuse a buffer and networks larger than the memory this process may use (the
+    machine's, or its cgroup's) before anything is written."""
     need = cfg.M * cfg.n * (2 * obs_dim + act_dim + 4) * 8 * 2      # the buffer, and the update's copies of it
+    sizes = [[obs_dim, *cfg.hidden_pi, act_dim], [obs_dim, *cfg.hidden_v, 1]]
+    params = sum(a * b + b for layers in sizes for a, b in zip(layers, layers[1:]))
+    widest = max(max(a, b) for layers in sizes for a, b in zip(layers, layers[1:]))
+    # parameters, gradients, Adam's two moments and a copy, in float64 at most; the orthogonal init's square
+    nets_need = params * 8 * 5 + widest ** 2 * 8 * 3
     have = memory_limit()
     if have is None:
         return
-    if need > have:
+    if nets_need > have:
+        parser.error(f"networks of {params:,} parameters (--hidden-pi {' '.join(map(str, cfg.hidden_pi))}, --hidden-v "
+                     f"{' '.join(map(str, cfg.hidden_v))}) need about {nets_need / 2**30:,.1f} GiB, and this "
+                     f"process may use {have / 2**30:,.1f} GiB: lower the network sizes")
+    if need + nets_need > have:
         parser.error(f"a buffer of M n = {cfg.M} x {cfg.n:,} samples needs about {need / 2**30:,.1f} GiB and this "
                      f"machine has {have / 2**30:,.1f} GiB: lower --n or --B")
 

@@ -190,6 +190,8 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--gamma", "nan"], "--gamma must lie in (0, 1]"), (["--seed", "-5"], "--seed must be an integer >= 0"),
     (["--M-max", "1000"], "--M-max must be at most 100"),
     (["--n", "1000000000", "--total-steps", "2000000000"], "GiB and this machine has"),
+    (["--hidden", "50000", "50000"], "parameters (--hidden-pi 50000 50000, --hidden-v 50000 "
+                                     "50000) need about"),
     (["--env", "Pendulum-v1", "--env-kwargs", '{"g": "x"}'], "Pendulum-v1 failed at environment step 1: TypeError"),
 ])
 def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
