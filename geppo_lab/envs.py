@@ -353,7 +353,8 @@ class CheckedEnv:
     the env, the step and what was wrong, ending in go_on(): how to go on, which the run
     supplies (the checkpoint, the command that resumes). It counts the run's environment
     steps (`steps`; a resume sets it) and sums the seconds spent inside the env
-    (`seconds`, the log's t_env). Everything else is the env's own."""
+    (`seconds`, the log's t_env); a Run has it call progress(step) when its console
+    has been silent until next_say (a slow env's batch). Everything else is the env's own."""
 
     def __init__(self, env, env_id, go_on=None, evaluation=False):
         self.env, self.env_id, self.evaluation = env, env_id, evaluation     # evaluation: no step numbers
@@ -362,6 +363,7 @@ class CheckedEnv:
         self.ones = np.ones(self.shape)
         self.steps, self.seconds = 0, 0.0
         self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
+        self.progress, self.next_say = None, math.inf   # progress(step): a Run's console line, due at next_say
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -378,6 +380,9 @@ class CheckedEnv:
         # array of the space's shape) passes in a few cheap tests and one copy; anything else
         # takes check_reward and checked, which accept the same and say what is wrong.
         t = time.perf_counter()
+        if t > self.next_say:            # a slow env: the console has been silent for a while
+            self.next_say = math.inf
+            self.progress(self.steps + 1)
         o, rew, term, trunc, info = self.call("step", self.steps + 1, action)
         self.seconds += time.perf_counter() - t
         self.steps += 1

@@ -31,6 +31,9 @@ QUANTITIES = {"theta": "policy parameters theta", "phi": "value parameters phi",
               "G_stats_var": "return scale"}
 
 
+SILENCE = 10.0      # seconds without a console line, within a batch, before its progress line
+
+
 def check_finite(where, ckpt_path, **quantities):
     """Stop the run, naming the quantity, as soon as one is NaN or infinite
     (ckpt_path: the last good checkpoint, None before the first)."""
@@ -282,6 +285,22 @@ class Run:
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
                       "spaces": json.dumps(spaces), "time_limit": limit, **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
+        self.t_batch, self.last_print = self.t0, 0.0
+        self.env.progress = self.collecting          # a slow env's batch says how far it got
+        self.quiet()
+
+    def quiet(self):
+        """The console line just printed: the env's progress line is due SILENCE seconds on."""
+        self.env.next_say = time.perf_counter() + SILENCE
+
+    def collecting(self, step):
+        """The console line of a batch that takes long (a slow env): how far it got."""
+        n = self.cfg.n
+        done = (step - 1) % n + 1
+        rate = (time.time() - self.t_batch) / max(done - 1, 1)
+        print(f"collecting: step {done:,} of this batch's {n:,} (environment step {step:,}), "
+              f"{rate:.2g} s a step", flush=True)
+        self.quiet()
 
     def go_on(self):
         """How to go on after the env failed, for its messages: from the last good checkpoint,
@@ -375,6 +394,7 @@ class Run:
     def going(self, S):
         """Whether another batch of n fits the step budget and no Ctrl-C came; starts its clock."""
         self.t_iter, self.env.seconds = time.time(), 0.0
+        self.t_batch = self.t_iter
         return self.room(S.steps) and not Interrupt.requested
 
     def lap(self):
@@ -406,6 +426,7 @@ class Run:
         now = time.time()
         if now - self.last_print > 5 or not self.room(row["steps"]) or row["eval_return"] != "":
             self.last_print = print_progress(row, finished, self.cfg, now)
+            self.quiet()
 
     def finish(self, S):
         """The last checkpoint, and what the console should know of how the run ended."""

@@ -195,6 +195,16 @@ def test_a_resume_says_what_of_the_session_differs_and_checks_the_time_limit(tmp
     finally:
         gym.registry.pop("R5PendTL-v0", None)
 
+
+def test_a_slow_batch_says_how_far_it_got(tmp_path, monkeypatch, capsys):
+    """A batch during which the console stays silent for runs.SILENCE seconds (a slow
+    env, the warm-up too) prints a line of how far it got and how long a step takes."""
+    monkeypatch.setattr(runs, "SILENCE", 0.0)             # every step is slow enough
+    run(tmp_path, "slow", "--total-steps", "512")
+    said = capsys.readouterr().out
+    assert "collecting: step 2 of this batch's 256 (environment step 2), " in said          # the warm-up
+    assert "collecting: step 256 of this batch's 256 (environment step 512), " in said and " s a step" in said
+
 def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeypatch):
     """The check before every checkpoint covers all it holds, here the learning rate."""
     out = run(tmp_path, "ok", "--total-steps", "768")
