@@ -542,15 +542,22 @@ def check_time_limit(st, limit, run_dir, env_id):
 def code_version(here=os.path.dirname(os.path.abspath(__file__))):
     """{"commit": the git commit of the checkout here (this file's), "modified": its
     tracked .py files with uncommitted changes}, so that a run's config.json names the
-    code that made it; None for each where there is no git checkout (a copied tree)."""
+    code that made it; None for each where the code is no git checkout of its own (a
+    copied tree, or a package installed into a venv or site-packages that some other
+    clone encloses: the checkout's top must be here or its parent, as in a clone of
+    this project, whose package lies at its top)."""
     import subprocess
     git = lambda *a: subprocess.run(["git", "-C", here, *a], capture_output=True, text=True, timeout=30)
     try:
+        top = git("rev-parse", "--show-toplevel")
         head = git("rev-parse", "HEAD")
         changed = git("status", "--porcelain", "--untracked-files=no", "--", "*.py")
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "modified": None}
-    if head.returncode or changed.returncode:
+    if top.returncode or head.returncode or changed.returncode:
+        return {"commit": None, "modified": None}
+    own = {os.path.realpath(here), os.path.dirname(os.path.realpath(here))}
+    if os.path.realpath(top.stdout.strip()) not in own:        # an enclosing clone, not the code's own
         return {"commit": None, "modified": None}
     return {"commit": head.stdout.strip(), "modified": sorted(line[3:] for line in changed.stdout.splitlines())}
 

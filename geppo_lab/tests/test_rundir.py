@@ -72,6 +72,11 @@ def test_config_names_the_code_the_blas_kernel_and_a_portable_command(tmp_path, 
     (tmp_path / "a.py").write_text("x = 2\n")
     (tmp_path / "notes.txt").write_text("m\n")          # not code: the run's numbers do not depend on it
     assert rundir.code_version(str(tmp_path)) == {"commit": head, "modified": ["a.py"]}
+    installed = tmp_path / ".venv" / "lib" / "site-packages" / "geppo_lab"     # a wheel in a venv inside a clone
+    installed.mkdir(parents=True)
+    assert rundir.code_version(str(installed)) == {"commit": None, "modified": None}
+    assert rundir.code_version()["commit"] == subprocess.run(["git", "-C", HERE, "rev-parse", "HEAD"],
+                                                             capture_output=True, text=True).stdout.strip()
     monkeypatch.chdir(tmp_path)
     assert rundir.command_line([str(tmp_path / "geppo.py"), "--out", "my runs/x"]) == "python geppo.py --out 'my runs/x'"
     if sys.platform.startswith("linux") and any("openblas" in line.lower() for line in open("/proc/self/maps")):
