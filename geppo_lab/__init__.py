@@ -11,7 +11,26 @@ cli (the command line, train), envs (the env and its checks), rundir (a run
 directory's files), runs (the run as the training loop sees it), agent
 (load_policy), sweep, tables, stats, plot (the results) and bench (speed).
 """
-import geppo            # first: it keeps BLAS to one thread, which numpy reads as it loads
+import importlib.util as _util
+import os as _os
+
+
+def _check_own_modules():
+    """The algorithm's modules beside this package, or an ImportError naming the file that
+    shadows one (a user's nets.py or weights.py on PYTHONPATH or in the working directory,
+    which Python finds first), where the program would fail deep inside with another error."""
+    home = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+    for name in ("geppo", "nets", "vtrace", "weights"):
+        spec = _util.find_spec(name)
+        origin = spec.origin if spec else None
+        if origin and _os.path.dirname(_os.path.abspath(origin)) != home:
+            raise ImportError(f"the module {name} Python finds is {origin}, not geppo's own "
+                              f"({_os.path.join(home, name + '.py')}): a file of that name on PYTHONPATH or in the "
+                              "working directory shadows it; rename that file")
+
+
+_check_own_modules()
+import geppo            # first: it keeps BLAS to one thread, which numpy reads as it loads  # noqa: E402
 
 __all__ = ["train", "load_policy"]
 

@@ -476,3 +476,16 @@ def test_geppo_py_runs_in_safe_path_mode(tmp_path):
     proc = subprocess.run([sys.executable, "-P", os.path.join(HERE, "geppo.py"), "--help"], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.startswith("usage: geppo.py"), proc.stderr
+
+
+def test_a_users_module_shadowing_one_of_geppos_is_named(tmp_path):
+    """A user's nets.py ahead on PYTHONPATH (as the installed `geppo` command sees it)
+    shadows geppo's own module: importing the package says which file, and what to do."""
+    (tmp_path / "nets.py").write_text("x = 1\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), HERE])}
+    proc = subprocess.run([sys.executable, "-c", "import geppo_lab.cli"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == (
+        f"ImportError: the module nets Python finds is {tmp_path / 'nets.py'}, not geppo's own "
+        f"({os.path.join(HERE, 'nets.py')}): a file of that name on PYTHONPATH or in the working directory shadows "
+        "it; rename that file"), proc.stderr
