@@ -515,13 +515,14 @@ def blas_threads():
 def session_differs(before, now):
     """What of the package versions, the OpenBLAS kernel and threads and the code (a
     config.json's or a resume's record) differs between two sessions of a run, as
-    'numpy 1.26.4 -> 2.4.6' texts; a record either lacks is not compared."""
+    'numpy 1.26.4 -> 2.4.6' texts; a record either lacks is not compared, nor an OpenBLAS
+    that one session had not loaded when it recorded (scipy's, before the weights)."""
     out = []
     for key in ("versions", "blas", "blas_threads", "code"):
         a, b = before.get(key), now.get(key)
         if a is None or b is None:
             continue
-        for k in sorted(set(a) | set(b)):
+        for k in sorted(set(a) & set(b) if key.startswith("blas") else set(a) | set(b)):
             if a.get(k) != b.get(k):
                 out.append(f"{key} {k} {a.get(k)} -> {b.get(k)}")
     return out

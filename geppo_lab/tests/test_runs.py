@@ -181,6 +181,10 @@ def test_a_resume_says_what_of_the_session_differs_and_checks_the_time_limit(tmp
                                                                   "blas_threads numpy 2 -> 1"]
     cli.main(["--resume", out, "--total-steps", "1280"])          # the same session as the last: nothing differs
     assert "differs" not in json.load(open(cfg_path))["resumes"][-1]
+    fresh = run(tmp_path, "fresh", "--total-steps", "512")          # a new process resumes: scipy not yet loaded
+    proc = subprocess.run([sys.executable, "geppo.py", "--resume", fresh, "--total-steps", "768"], cwd=HERE,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "not bit-for-bit" not in proc.stdout, proc.stdout + proc.stderr
     entry = "gymnasium.envs.classic_control.pendulum:PendulumEnv"
     gym.register(id="R5PendTL-v0", entry_point=entry, max_episode_steps=200)
     try:
