@@ -159,13 +159,25 @@ def other_setting(out, settings):
     return None
 
 
-def root_conflict(root, env, algo, setting):
+def root_conflict(root, env, algo, setting, seen=None):
     """The first run of (env, algo) under root that was started with another setting than
-    `setting` (run_settings'), as the message that says so; None when there is none."""
+    `setting` (run_settings'), as the message that says so; None when there is none.
+    seen: {run directory: (its config.json's mtime and size, other_setting's answer)}, so
+    that checking again as each run starts reads only the config.json files written since."""
+    seen = {} if seen is None else seen
     outs = {out for name in (rundir.file_name, legacy_file_name)
             for out in glob.glob(os.path.join(glob.escape(root), run_name(env, algo, "[0-9]*", name)))}
-    for out in sorted(out for out in outs if env_of(out) in (None, env)):    # not another env's of that name
-        other = other_setting(out, setting)
+    for out in sorted(outs):
+        try:
+            st = os.stat(os.path.join(out, "config.json"))
+            stamp = (st.st_mtime_ns, st.st_size)
+        except OSError:
+            stamp = None
+        if stamp is not None and out in seen and seen[out][0] == stamp:
+            other = seen[out][1]
+        else:
+            other = other_setting(out, setting) if env_of(out) in (None, env) else None   # not another env's
+            seen[out] = (stamp, other)
         if other:
             return (f"{out} was started with {other[0]} {other[1]}, and the flags after -- make it {other[2]}; "
                     "sweep the new setting under another --root, or give the flags the root's runs were "
@@ -212,10 +224,10 @@ def main(argv=None):
     # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
     # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
     # must have the settings this sweep gives
-    made, settings = set(), {}
+    made, settings, seen = set(), {}, {}
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
         settings[env, algo] = run_settings(p, env, algo, extra, made)
-        conflict = root_conflict(args.root, env, algo, settings[env, algo])
+        conflict = root_conflict(args.root, env, algo, settings[env, algo], seen)
         if conflict:
             p.error(conflict)
     if not args.dry_run:
@@ -260,7 +272,7 @@ def main(argv=None):
                     lock.close()
                     continue
             # again as each run starts: another sweep with other flags may have started runs here since
-            conflict = None if args.dry_run else root_conflict(args.root, *run[:2], settings[run[:2]])
+            conflict = None if args.dry_run else root_conflict(args.root, *run[:2], settings[run[:2]], seen)
             if conflict:
                 say(f"[{i}] skip {out}: {conflict}", flush=True)
                 results[i] = f"failed: {conflict}"

@@ -32,7 +32,9 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     cli.main(["--resume", part, "--total-steps", "2048"])
     cfg = json.load(open(os.path.join(part, "config.json")))
     assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": rundir.package_versions(),
-                                                                "blas": rundir.blas_kernels(), "code": cfg["resumes"][0]["code"]}]
+                                                                "blas": rundir.blas_kernels(),
+                                                                "blas_threads": rundir.blas_threads(),
+                                                                "code": cfg["resumes"][0]["code"]}]
     assert set(cfg["resumes"][0]["code"]) == {"commit", "modified"}
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
