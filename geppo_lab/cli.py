@@ -32,8 +32,8 @@ from geppo_lab.agent import load_policy
 from geppo_lab.envs import EVAL_CAP, CheckedEnv, check_renders, evaluate, make_env, say_import, spaces_record, time_limit
 from geppo import ALGOS
 from geppo_lab.rundir import (GEPPO_PY, busy, check_identity, check_spaces, config_object, load_checkpoint, lock_run_dir, lost_config,
-                    upgrade_config)
-from geppo_lab.runs import Interrupt, Run, new_run_dir, report, geppo_command
+                    upgrade_config, write_atomic, check_time_limit)
+from geppo_lab.runs import Interrupt, Run, memory_limit, new_run_dir, report, geppo_command
 
 CLI_ONLY = ("resume", "evaluate", "report", "out", "hidden", "video")     # flags that are not a run's settings
 DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that configure sets, no flag's
@@ -151,7 +151,10 @@ INTEGERS = {"n": 1, "epochs": 1, "minibatches": 1, "total_steps": 1, "checkpoint
             "M_max": 1, "seed": 0, "eval_every": 0}                        # the smallest value allowed
 # each number that is no count, with what it must be: 'NAME must ..., got x'
 NUMBERS = ([(name, lambda x: 0 < x < math.inf, "be positive and finite")
-            for name in ("eps_ppo", "eps", "lr_actor", "lr_critic", "c_bar", "std_mult")]
+            for name in ("eps_ppo", "eps", "lr_actor", "lr_critic", "c_bar")]
+           + [("std_mult", lambda x: 1e-6 <= x < math.inf, "be finite and at least 1e-6 (the initial std is std_mult "
+               "times half the action range, and a std that small overflows the log-probabilities, as action "
+               "bounds narrower than 1e-6 do; Table 2: 1.0, Ant and Humanoid 0.5)")]
            + [(name, lambda x: 0 < x <= 1, "lie in (0, 1]") for name in ("gamma", "lam")]
            + [("alpha", lambda x: 0 <= x <= 1, "be in [0, 1] (lr changes by the factor 1 + alpha an update; "
                "Table 2: 0.03)"), ("beta", lambda x: 0 <= x <= 1, "be in [0, 1]"),
@@ -255,7 +258,9 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     """A new run from Python. The settings are the command line's flags by
     name (lr_actor=1e-4, hidden_pi=[400, 300], env_kwargs={...}), read as the command
     line reads them, with its defaults and checks: a setting the command line refuses,
-    or an env it cannot make, raises a ValueError with the same message. Returns the run
+    or an env it cannot make, raises a ValueError with the same message, and an env that
+    fails mid-run a RuntimeError with the message the command line prints (never a
+    SystemExit, which a thread swallows and `except Exception` misses). Returns the run
     directory; config.json's command is the command line that makes the same run."""
     given = {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}
     names = [k for k in vars(parse_args([])[1]) if k not in ("resume", "evaluate", "report", "video")]
@@ -285,7 +290,10 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
         out, lock = new_run_dir(parser, cfg, argv)
     except SystemExit as e:          # make_env's refusals speak to the command line
         raise ValueError(str(e.code).removeprefix("error: ")) from None
-    learn_in(cfg, out, lock)
+    try:
+        learn_in(cfg, out, lock)
+    except SystemExit as e:          # the env failed mid-run: an exception a caller's `except Exception` sees
+        raise RuntimeError(str(e.code).removeprefix("error: ")) from None
     return out
 
 
@@ -330,13 +338,22 @@ def evaluate_run(parser, args):
     say_import(cfg.env, os.path.join(args.evaluate, "config.json"))
     env = make_env(cfg.env, cfg.env_kwargs, render_mode="rgb_array" if args.video else None)
     check_spaces(ckpt, spaces_record(env), args.evaluate, cfg.env)
+    limit = time_limit(env)
+    check_time_limit(ckpt, int(limit._max_episode_steps or 0) if limit else 0, args.evaluate, cfg.env)
     checked, frames, every, progress = CheckedEnv(env, cfg.env, evaluation=True), None, 1, None
     if args.video:
-        check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--video", args.video))
+        frame = check_renders(checked, cfg.env, geppo_command("--evaluate", args.evaluate, "--episodes",
+                                                              str(args.episodes), "--video", args.video))
         fps = env.metadata.get("render_fps") or 30
         frames, every = [], math.ceil(fps / 30)     # GIF viewers slow frames under 20 ms down: 30 a second at most
         limit = time_limit(env)
-        progress = video_progress(args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every))
+        most = args.episodes * math.ceil((limit._max_episode_steps if limit else EVAL_CAP) / every)
+        need, have = 2 * most * frame.nbytes, memory_limit()     # the frames, and the writer's stacked copy
+        if have and need > have:
+            parser.error(f"--video: {args.episodes} episode{'s' * (args.episodes != 1)} of at most {most:,} frames of "
+                         f"{frame.shape} need about {need / 2**30:,.1f} GiB, and this process may use "
+                         f"{have / 2**30:,.1f} GiB: give fewer --episodes")
+        progress = video_progress(most)
     mean, std, capped = evaluate(checked, act, args.episodes, 10**9, frames, every, progress)
     print(f"{cfg.env} {cfg.algo} seed {cfg.seed} at {int(ckpt['steps']):,} steps: "
           f"return {mean:.1f} +- {std:.1f} over {args.episodes} episode{'s' * (args.episodes != 1)} (mean action)"
@@ -347,7 +364,9 @@ def evaluate_run(parser, args):
             raise SystemExit(f"error: {cfg.env}'s render() gave frames of {len(shapes)} sizes ({shapes[0]} and "
                              f"{shapes[1]}, ...); a GIF's frames are of one size: make the env render at a fixed size")
         print(f"writing {len(frames):,} frames to {args.video}", flush=True)
-        iio.imwrite(args.video, np.stack(frames), duration=1000 * every / fps, loop=0)     # ms a frame, looping
+        # written aside and renamed, as the run's files are: an interruption leaves the old file or the new one
+        write_atomic(args.video, lambda f: iio.imwrite(f, np.stack(frames), extension=".gif",
+                                                       duration=1000 * every / fps, loop=0))     # ms a frame, looping
         # the GIF writer merges a frame identical to the one before into it (shown for longer): count what it kept
         kept = iio.improps(args.video, index=...).shape[0]
         chosen = {"camera_name", "camera_id"} & set(cfg.env_kwargs)          # the user's camera, else make_env's

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 SAID = set()        # the warnings that making an env has printed in this process (make_env says each once)
+HERE = os.path.dirname(os.path.abspath(__file__))      # the package; the algorithm's modules lie beside it
 
 
 def gym_make(env_id, **kwargs):
@@ -79,9 +80,13 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         # an id another package registers (shimmy's dm_control/...) needs that package imported in a new process
         imports = lambda c: prefix or ("" if (top := home(gym.registry[c]).split(".")[0]) in ("gymnasium", "__main__")
                                        else f"{top}:")
+        imported = getattr(sys.modules.get(module), "__file__", None) if module else None
+        own = imported and os.path.dirname(os.path.abspath(imported)) in (HERE, os.path.dirname(HERE))
         hint = (f" Did you mean {', '.join(imports(c) + c for c in close)}?" if close else
-                f" The module {module} was imported, but registers no env of that name: give the id it passes to "
-                "gym.register" if module else f" ({e})")
+                f" {module} is the name of one of geppo's own modules ({imported}), which was imported instead of "
+                "yours: rename your module" if own else
+                f" The module {module}{f' ({imported})' if imported else ''} was imported, but registers no env of "
+                "that name: give the id it passes to gym.register" if module else f" ({e})")
         if not module and isinstance(e, gym.error.NamespaceNotFound):
             hint = namespace_hint(name) or hint
         raise SystemExit(f"error: unknown environment '{env_id}'.{hint}")
@@ -104,6 +109,11 @@ def make_env(env_id, env_kwargs=None, render_mode=None):
         discard(env)
         raise SystemExit(f"error: '{env_id}' has the action space {act}; GePPO here needs continuous (Box) actions "
                          "in one vector, a 1-D Box of at least one action (its policy is a Gaussian over that vector)")
+    if not np.issubdtype(act.dtype, np.floating):     # the Gaussian's actions are real: the env would get floats
+        discard(env)
+        raise SystemExit(f"error: '{env_id}' has the action space {act}, of {act.dtype} actions; GePPO here needs "
+                         "continuous actions, a Box of floats (its policy is a Gaussian, whose actions are not "
+                         "whole numbers): give the env a float Box and round inside it, if it needs integers")
     width = np.asarray(act.high, np.float64) - np.asarray(act.low, np.float64)
     if not np.all(width >= 1e-6):     # the initial std is half the width: log-probabilities would overflow
         discard(env)
@@ -212,9 +222,10 @@ def tracking_camera(env):
 
 
 def check_renders(env, env_id, command):
-    """Stop, saying what to set, unless env.render() gives an image; MuJoCo without a
-    display has no OpenGL context unless MUJOCO_GL names a headless one. env: a
-    CheckedEnv (its reset checked) or any env; render() is guarded here, with that advice."""
+    """Stop, saying what to set, unless env.render() gives an image a GIF can hold (uint8,
+    RGB or grey); MuJoCo without a display has no OpenGL context unless MUJOCO_GL names a
+    headless one. env: a CheckedEnv (its reset checked) or any env; render() is guarded
+    here, with that advice. Returns the frame."""
     import gc
     env.reset(seed=0)
     hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
@@ -235,6 +246,12 @@ def check_renders(env, env_id, command):
                   "is installed (e.g. libegl1 or libosmesa6)" if gl else
                   f"without a display set MUJOCO_GL=egl (or osmesa): MUJOCO_GL=egl {command}")
         raise SystemExit(f"error: could not render {env_id} ({frame}); {advice}")
+    if frame.dtype != np.uint8 or not (frame.ndim == 2 or frame.ndim == 3 and frame.shape[2] in (3, 4)):
+        raise SystemExit(f"error: {env_id}'s render() gives frames of dtype {frame.dtype} and shape {frame.shape}; a "
+                         "GIF's frames are uint8 images (height x width x 3 for RGB, or height x width for grey): "
+                         "make the env's render() return those (e.g. (255 * frame).astype(np.uint8) for floats in "
+                         "[0, 1])")
+    return frame
 
 
 def dict_layout(env):
@@ -336,7 +353,8 @@ class CheckedEnv:
     the env, the step and what was wrong, ending in go_on(): how to go on, which the run
     supplies (the checkpoint, the command that resumes). It counts the run's environment
     steps (`steps`; a resume sets it) and sums the seconds spent inside the env
-    (`seconds`, the log's t_env). Everything else is the env's own."""
+    (`seconds`, the log's t_env); a Run has it call progress(step) when its console
+    has been silent until next_say (a slow env's batch). Everything else is the env's own."""
 
     def __init__(self, env, env_id, go_on=None, evaluation=False):
         self.env, self.env_id, self.evaluation = env, env_id, evaluation     # evaluation: no step numbers
@@ -345,6 +363,7 @@ class CheckedEnv:
         self.ones = np.ones(self.shape)
         self.steps, self.seconds = 0, 0.0
         self.saveable = env_state_saveable(env)     # a Run makes it config.json's resume_exact too
+        self.progress, self.next_say = None, math.inf   # progress(step): a Run's console line, due at next_say
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -361,6 +380,9 @@ class CheckedEnv:
         # array of the space's shape) passes in a few cheap tests and one copy; anything else
         # takes check_reward and checked, which accept the same and say what is wrong.
         t = time.perf_counter()
+        if t > self.next_say:            # a slow env: the console has been silent for a while
+            self.next_say = math.inf
+            self.progress(self.steps + 1)
         o, rew, term, trunc, info = self.call("step", self.steps + 1, action)
         self.seconds += time.perf_counter() - t
         self.steps += 1

@@ -9,6 +9,7 @@ training loop sees it, is built on these; tables.py and sweep.py read runs with 
 import csv
 import io
 import json
+import math
 import os
 import sys
 import zipfile
@@ -377,26 +378,37 @@ def open_log(path, fields, rows, dir_fd=None):
 
 
 def file_name(env_id):
-    """An env id as part of a file name: module:EnvId and namespace/EnvId with _."""
+    """An env id as part of a file name, one to one: module:EnvId's ':' as '+' and
+    namespace/EnvId's '/' as '~', characters no env id holds, so that two ids never
+    share a name (earlier versions wrote both as '_', which ids hold: legacy_file_name)."""
+    return env_id.replace(":", "+").replace("/", "~")
+
+
+def legacy_file_name(env_id):
+    """file_name of earlier versions: ':' and '/' both as '_' (a run directory of a sweep
+    made then is found under it, if its config.json names the env)."""
     return env_id.replace(":", "_").replace("/", "_")
 
 
-def run_name(env_id, algo, seed):
-    """A run directory's name, env__algo__seed."""
-    return f"{file_name(env_id)}__{algo}__{seed}"
+def run_name(env_id, algo, seed, name=file_name):
+    """A run directory's name, env__algo__seed (name: file_name, or legacy_file_name)."""
+    return f"{name(env_id)}__{algo}__{seed}"
 
 
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
-NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every",
+NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "blas_threads", "code", "checkpoint_every", "eval_every",
                 "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
 def rounded(x):
-    """A setting with its floats to 12 significant digits, the one rule by which runs are
-    of one setting (tables.py groups them, sweep.py refuses another): an eps that Lemma 4
+    """A setting with its floats to 12 significant digits and its numbers compared as
+    numbers (9 and 9.0 alike, as floats), the one rule by which runs are of one setting
+    (tables.py groups them by its JSON, sweep.py refuses another): an eps that Lemma 4
     set from an earlier version's nu differs from today's in its last digits."""
     if isinstance(x, float):
         return float(f"{x:.12g}")
+    if isinstance(x, int) and not isinstance(x, bool) and abs(x) < 2**53:     # exactly a float
+        return float(x)
     if isinstance(x, list):
         return [rounded(v) for v in x]
     if isinstance(x, dict):
@@ -405,7 +417,7 @@ def rounded(x):
 
 
 # what a resume may change in config.json (--total-steps), and what only records the run's history
-RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "code", "resumes", "inexact_resumes",
+RESUME_MAY_CHANGE = ("total_steps", "out", "command", "versions", "blas", "blas_threads", "code", "resumes", "inexact_resumes",
                      "resume_note", "resume", "evaluate", "report", "video")
 
 
@@ -423,13 +435,19 @@ def upgrade_config(c):
         c["hidden_pi"] = c["hidden_v"] = c.pop("hidden")
     c.setdefault("env_kwargs", {})       # from before --env-kwargs
     c.setdefault("resume_exact", True)   # from before any env without a saveable position could train
+    if c.get("max_grad_norm") == "inf":   # write_config's "inf": no clip
+        c["max_grad_norm"] = math.inf
     for k, v in ADDED.items():           # a setting added since: the value the run was made with
         c.setdefault(k, v)
     return c
 
 
 def write_config(out, config, dir_fd=None):
-    """config.json, strict JSON (a NaN or infinity has no place in it)."""
+    """config.json, strict JSON (a NaN or infinity has no place in it): the one setting
+    that may be infinite, --max-grad-norm inf (no clip), is written as the string "inf",
+    which upgrade_config reads back as the number."""
+    if config.get("max_grad_norm") == math.inf:
+        config = {**config, "max_grad_norm": "inf"}
     write_atomic(os.path.join(out, "config.json"),
                  lambda f: f.write(json.dumps(config, indent=2, allow_nan=False).encode()), dir_fd)
 
@@ -470,18 +488,77 @@ def blas_kernels():
     return out
 
 
+def blas_threads():
+    """{library: threads} of each OpenBLAS this process has loaded, as blas_kernels: the
+    thread count splits a matrix product's sums, so it sets the round-off as the kernel
+    does (geppo.py asks for one thread, but only where the environment sets none). {}
+    where it cannot tell."""
+    import ctypes
+    try:
+        paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+    except OSError:
+        return {}
+    out = {}
+    for path in sorted(p for p in paths if ".so" in p):
+        for symbol in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                       "openblas_get_num_threads64_", "openblas_get_num_threads"):
+            try:
+                f = getattr(ctypes.CDLL(path), symbol)
+            except (OSError, AttributeError):
+                continue
+            f.restype = ctypes.c_int
+            out[os.path.basename(os.path.dirname(path)).removesuffix(".libs")] = int(f())
+            break
+    return out
+
+
+def session_differs(before, now):
+    """What of the package versions, the OpenBLAS kernel and threads and the code (a
+    config.json's or a resume's record) differs between two sessions of a run, as
+    'numpy 1.26.4 -> 2.4.6' texts; a record either lacks is not compared, nor an OpenBLAS
+    that one session had not loaded when it recorded (scipy's, before the weights)."""
+    out = []
+    for key in ("versions", "blas", "blas_threads", "code"):
+        a, b = before.get(key), now.get(key)
+        if a is None or b is None:
+            continue
+        for k in sorted(set(a) & set(b) if key.startswith("blas") else set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                out.append(f"{key} {k} {a.get(k)} -> {b.get(k)}")
+    return out
+
+
+def check_time_limit(st, limit, run_dir, env_id):
+    """The env's time limit now (its TimeLimit's max_episode_steps, 0 for none) must be
+    the one the run was made with (the checkpoint's time_limit; a checkpoint of an
+    earlier version records none): another one makes other episodes, another run."""
+    if "time_limit" in st and int(st["time_limit"]) != limit:
+        text = lambda x: f"a time limit of {x:,} steps" if x else "no time limit"
+        raise SystemExit(f"error: {env_id} has {text(limit)}, and the run in {run_dir} was made with "
+                         f"{text(int(st['time_limit']))} (its checkpoint records it): the env changed since (its "
+                         "registration, or what it reads it from); restore the env as the run had it, or start a "
+                         "new run")
+
+
 def code_version(here=os.path.dirname(os.path.abspath(__file__))):
     """{"commit": the git commit of the checkout here (this file's), "modified": its
     tracked .py files with uncommitted changes}, so that a run's config.json names the
-    code that made it; None for each where there is no git checkout (a copied tree)."""
+    code that made it; None for each where the code is no git checkout of its own (a
+    copied tree, or a package installed into a venv or site-packages that some other
+    clone encloses: the checkout's top must be here or its parent, as in a clone of
+    this project, whose package lies at its top)."""
     import subprocess
     git = lambda *a: subprocess.run(["git", "-C", here, *a], capture_output=True, text=True, timeout=30)
     try:
+        top = git("rev-parse", "--show-toplevel")
         head = git("rev-parse", "HEAD")
         changed = git("status", "--porcelain", "--untracked-files=no", "--", "*.py")
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "modified": None}
-    if head.returncode or changed.returncode:
+    if top.returncode or head.returncode or changed.returncode:
+        return {"commit": None, "modified": None}
+    own = {os.path.realpath(here), os.path.dirname(os.path.realpath(here))}
+    if os.path.realpath(top.stdout.strip()) not in own:        # an enclosing clone, not the code's own
         return {"commit": None, "modified": None}
     return {"commit": head.stdout.strip(), "modified": sorted(line[3:] for line in changed.stdout.splitlines())}
 

@@ -12,8 +12,10 @@ import time
 
 import numpy as np
 
-from geppo_lab.envs import CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record
-from geppo_lab.rundir import (GEPPO_PY, COUNTERS, RUN_FILES, blas_kernels, check_counters, check_identity, check_like, check_log,
+from geppo_lab.envs import (CheckedEnv, dict_layout, discard, evaluate, make_env, say_import, set_rng_state, spaces_record,
+                            time_limit)
+from geppo_lab.rundir import (GEPPO_PY, COUNTERS, RUN_FILES, blas_kernels, blas_threads, check_time_limit, session_differs,
+                    check_counters, check_identity, check_like, check_log,
                     check_spaces, code_version, columns, command_line, died_before_checkpoint, is_run_config,
                     load_checkpoint, lock_run_dir, lost_config, open_log, package_versions, read_progress, run_name,
                     run_settings, save_checkpoint, write_config)
@@ -27,6 +29,9 @@ QUANTITIES = {"theta": "policy parameters theta", "phi": "value parameters phi",
               "buf_logp": "log-probabilities of the sampled actions", "buf_G": "discounted returns",
               "obs_stats_mean": "observation mean", "obs_stats_var": "observation variance",
               "G_stats_var": "return scale"}
+
+
+SILENCE = 10.0      # seconds without a console line, within a batch, before its progress line
 
 
 def check_finite(where, ckpt_path, **quantities):
@@ -209,14 +214,40 @@ def record_inexact_resume(cfg, steps):
     cfg.inexact_resumes = [*getattr(cfg, "inexact_resumes", []), steps]
 
 
-def check_memory(parser, cfg, obs_dim, act_dim):
-    """Refuse a buffer larger than the machine's memory before anything is written."""
-    need = cfg.M * cfg.n * (2 * obs_dim + act_dim + 4) * 8 * 2      # the buffer, and the update's copies of it
+def memory_limit():
+    """The bytes of memory this process may use: the machine's, or less where a cgroup
+    (v2's memory.max, v1's memory.limit_in_bytes) caps it; None where it cannot tell."""
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (AttributeError, ValueError, OSError):         # not POSIX: let the allocation say it
+        return None
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = open(path).read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            have = min(have, int(text))
+    return have
+
+
+def check_memory(parser, cfg, obs_dim, act_dim):
+    """Refuse a buffer and networks larger than the memory this process may use (the
+    machine's, or its cgroup's) before anything is written."""
+    need = cfg.M * cfg.n * (2 * obs_dim + act_dim + 4) * 8 * 2      # the buffer, and the update's copies of it
+    sizes = [[obs_dim, *cfg.hidden_pi, act_dim], [obs_dim, *cfg.hidden_v, 1]]
+    params = sum(a * b + b for layers in sizes for a, b in zip(layers, layers[1:]))
+    widest = max(max(a, b) for layers in sizes for a, b in zip(layers, layers[1:]))
+    # parameters, gradients, Adam's two moments and a copy, in float64 at most; the orthogonal init's square
+    nets_need = params * 8 * 5 + widest ** 2 * 8 * 3
+    have = memory_limit()
+    if have is None:
         return
-    if need > have:
+    if nets_need > have:
+        parser.error(f"networks of {params:,} parameters (--hidden-pi {' '.join(map(str, cfg.hidden_pi))}, --hidden-v "
+                     f"{' '.join(map(str, cfg.hidden_v))}) need about {nets_need / 2**30:,.1f} GiB, and this "
+                     f"process may use {have / 2**30:,.1f} GiB: lower the network sizes")
+    if need + nets_need > have:
         parser.error(f"a buffer of M n = {cfg.M} x {cfg.n:,} samples needs about {need / 2**30:,.1f} GiB and this "
                      f"machine has {have / 2**30:,.1f} GiB: lower --n or --B")
 
@@ -227,17 +258,22 @@ def check_memory(parser, cfg, obs_dim, act_dim):
 class Interrupt:
     """The first Ctrl-C (or SIGTERM, as a scheduler sends before a time limit)
     asks the loop to stop after the current update, then it checkpoints and
-    exits (with status 130); a second Ctrl-C stops at once."""
+    exits (with status 130); a second Ctrl-C stops at once. A SIGTERM, however
+    many, only asks: a scheduler or a service manager signals every process of a
+    job, so a run gets a SIGTERM and its sweep's forwarded Ctrl-C together, and
+    the two are one request to checkpoint and stop."""
     requested = stopped_early = False
     run_dir = None
 
     @classmethod
     def handler(cls, signum, frame):
         cls.requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        ctrl_c = signum == signal.SIGINT
+        if ctrl_c:                 # only a Ctrl-C arms the next Ctrl-C's abort
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         try:              # os.write: a print could land inside the console line's own, and raise
             os.write(sys.stdout.fileno(), b"\ninterrupt: finishing this update, then saving a checkpoint "
-                                          b"(Ctrl-C again to abort)\n")
+                     + (b"(Ctrl-C again to abort)\n" if ctrl_c else b"(Ctrl-C twice to abort)\n"))
         except (OSError, ValueError, AttributeError):
             pass
 
@@ -310,11 +346,30 @@ class Run:
         # the env's position is saved only when config.json says so: a resume must find what the run saved
         self.env.saveable = self.env.saveable and getattr(cfg, "resume_exact", True)
         spaces = spaces_record(env)           # part of what the run is: a resume on other spaces is another run
+        limit = time_limit(env)
+        limit = int(limit._max_episode_steps or 0) if limit else 0       # and on another time limit
         if resume:
             check_spaces(self.st, spaces, out, cfg.env)
+            check_time_limit(self.st, limit, out, cfg.env)
         self.agent = {"act_low": env.action_space.low, "act_high": env.action_space.high,  # what load_policy needs
-                      "spaces": json.dumps(spaces), **dict_layout(env)}
+                      "spaces": json.dumps(spaces), "time_limit": limit, **dict_layout(env)}
         self.wall0, self.t0, self.logf, self.eval_env = 0.0, time.time(), None, None
+        self.t_batch, self.last_print = self.t0, 0.0
+        self.env.progress = self.collecting          # a slow env's batch says how far it got
+        self.quiet()
+
+    def quiet(self):
+        """The console line just printed: the env's progress line is due SILENCE seconds on."""
+        self.env.next_say = time.perf_counter() + SILENCE
+
+    def collecting(self, step):
+        """The console line of a batch that takes long (a slow env): how far it got."""
+        n = self.cfg.n
+        done = (step - 1) % n + 1
+        rate = (time.time() - self.t_batch) / max(done - 1, 1)
+        print(f"collecting: step {done:,} of this batch's {n:,} (environment step {step:,}), "
+              f"{rate:.2g} s a step", flush=True)
+        self.quiet()
 
     def go_on(self):
         """How to go on after the env failed, for its messages: from the last good checkpoint,
@@ -364,8 +419,15 @@ class Run:
                 S.buf["done"][-1] = True
         if self.room(S.steps):                       # it goes on: from which step, under which code and packages
             print(f"resuming {self.out} from step {S.steps:,} (update {S.update}) to {cfg.total_steps:,} steps")
-            cfg.resumes = [*getattr(cfg, "resumes", []), {"steps": S.steps, "versions": package_versions(),
-                                                            "blas": blas_kernels(), "code": code_version()}]
+            now = {"steps": S.steps, "versions": package_versions(), "blas": blas_kernels(),
+                   "blas_threads": blas_threads(), "code": code_version()}
+            before = (getattr(cfg, "resumes", None) or [vars(cfg)])[-1]      # the session that saved the checkpoint
+            differs = session_differs(before, now)
+            if differs:       # each sets the round-off: the run goes on, but not bit for bit
+                now["differs"] = differs
+                print(f"note: resume at step {S.steps:,} under {'; '.join(differs)} (the last session's -> this "
+                      "one's): not bit-for-bit the uninterrupted run")
+            cfg.resumes = [*getattr(cfg, "resumes", []), now]
             if not self.env.saveable:
                 record_inexact_resume(cfg, S.steps)
 
@@ -401,6 +463,7 @@ class Run:
     def going(self, S):
         """Whether another batch of n fits the step budget and no Ctrl-C came; starts its clock."""
         self.t_iter, self.env.seconds = time.time(), 0.0
+        self.t_batch = self.t_iter
         return self.room(S.steps) and not Interrupt.requested
 
     def lap(self):
@@ -432,6 +495,7 @@ class Run:
         now = time.time()
         if now - self.last_print > 5 or not self.room(row["steps"]) or row["eval_return"] != "":
             self.last_print = print_progress(row, finished, self.cfg, now)
+            self.quiet()
 
     def finish(self, S):
         """The last checkpoint, and what the console should know of how the run ended."""
@@ -469,12 +533,31 @@ class Run:
                 ] + ([f"  continue with  {geppo_command('--resume', out)}"] if Interrupt.stopped_early else [])
 
 
+def default_run_dir(parser, cfg):
+    """A new directory runs/ENV__ALGO__SEED__TIME of its own, made here: runs started in
+    the same second (a loop, or two processes at once) each get one, the later ones
+    with a suffix -2, -3, ..., as a directory is made by one process only."""
+    base = os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    try:
+        os.makedirs("runs", exist_ok=True)
+        for i in range(1, 10**6):
+            out = base if i == 1 else f"{base}-{i}"
+            try:
+                os.mkdir(out)
+                return out
+            except FileExistsError:
+                continue
+    except OSError as e:
+        parser.error(f"cannot create a run directory under runs/: {e.strerror}; give --out a directory you can write")
+    parser.error(f"every name {base}-N is taken; give --out")
+
+
 def new_run_dir(parser, cfg, argv):
     """The directory of a new run, checked, locked and holding its config.json: cfg.out,
     or runs/ENV__ALGO__SEED__TIME. The env is made, reset, stepped and closed once first
     (checked: a CheckedEnv), so that an unknown env or one that cannot step fails before
-    anything is written. Returns the directory and its lock (a descriptor: closing it
-    releases the directory). parser.error(message) reports a problem (and does not return)."""
+    anything is written. A default directory is one no other run has (default_run_dir).
+    Returns the directory and its lock (a descriptor: closing it releases the directory). parser.error(message) reports a problem (and does not return)."""
     env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env,
                      lambda: "nothing was written: fix the env or its --env-kwargs, then run the command again")
     env.reset(seed=0)
@@ -482,7 +565,12 @@ def new_run_dir(parser, cfg, argv):
     check_memory(parser, cfg, env.observation_space.shape[0], env.action_space.shape[0])
     cfg.resume_exact = env.saveable
     env.close()
-    out = cfg.out or os.path.join("runs", f"{run_name(cfg.env, cfg.algo, cfg.seed)}__{time.strftime('%Y%m%d-%H%M%S')}")
+    if cfg.out == "":         # an unset $DIR in a script, or train(out=""): never the default directory
+        parser.error("--out got an empty directory name; give a directory, or no --out for one under runs/")
+    out = cfg.out if cfg.out is not None else default_run_dir(parser, cfg)
+    if os.path.islink(out) and not os.path.exists(out):
+        parser.error(f"--out {out} is a symlink to a missing directory ({os.readlink(out)}); create that "
+                     "directory first, or give another --out")
     if os.path.exists(out) and not os.path.isdir(out):
         parser.error(f"--out {out} is a file; give a directory")
     try:
@@ -509,8 +597,8 @@ def new_run_dir(parser, cfg, argv):
             parser.error(f"--out {out} holds {' and '.join(present)} of another run; choose another --out, "
                          "or move those files away first")
         config = {k: v for k, v in vars(cfg).items() if k not in ("resume", "evaluate", "report", "video")}
-        config.update(out=out, versions=package_versions(), blas=blas_kernels(), code=code_version(),
-                      command=command_line(argv))
+        config.update(out=out, versions=package_versions(), blas=blas_kernels(), blas_threads=blas_threads(),
+                      code=code_version(), command=command_line(argv))
         if not cfg.resume_exact:
             config["resume_note"] = (f"the position of {cfg.env} cannot be saved (only that of Gymnasium's MuJoCo and "
                                      "classic-control envs can), so a resume starts a fresh episode and is not "

@@ -47,6 +47,10 @@ def load_run(d):
         if rows and None in rows[-1].values():      # a last line cut short by a crash: not yet logged
             rows.pop()
         col = {c: np.array([float(r[c]) if r.get(c) else np.nan for r in rows]) for c in ("steps", "return_mean", "tv")}
+        for c in ("return_mean", "tv"):        # empty (NaN) is no episode or no update; infinite is no log of geppo.py's
+            if np.isinf(col[c]).any():
+                i = int(np.flatnonzero(np.isinf(col[c]))[0])
+                raise ValueError(f"progress.csv's line {i + 2} has {c} {rows[i][c]}, not a finite number")
         steps = col["steps"]
         if not (np.isfinite(steps).all() and (steps == np.round(steps)).all() and (np.diff(steps) > 0).all()
                 and steps.max(initial=0) < 1e15):
@@ -100,6 +104,23 @@ def seeds_text(seeds):
     return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
 
 
+def run_dirs(root):
+    """The run directories (config.json and progress.csv) under root, sorted, symlinked
+    directories followed (a root of links to runs elsewhere); each directory once, however
+    many links lead to it, and a link back up the tree is not followed round."""
+    seen, out = set(), []
+    for d, subdirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(d)
+        if real in seen:
+            subdirs[:] = []
+            continue
+        seen.add(real)
+        subdirs.sort()
+        if {"config.json", "progress.csv"} <= set(files):
+            out.append(d)
+    return sorted(out)
+
+
 def summarise(root, partial=False, only=None, seeds=None):
     """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
     GePPO's relative improvement in average return throughout training over each baseline and
@@ -110,7 +131,7 @@ def summarise(root, partial=False, only=None, seeds=None):
     seeds it has), but seeds none of which has a run are."""
     if not os.path.isdir(root):
         raise SystemExit(f"error: {root} is not a directory")
-    runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    runs = [load_run(d) for d in run_dirs(root)]
     if seeds is not None:
         kept = [r for r in runs if r["seed"] in seeds]
         if runs and not kept:
@@ -541,7 +562,17 @@ def readme_blocks(text):
     ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
     envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
     the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of
-    the same runs (ROOT, --envs and --seeds) share one summarise()."""
+    the same runs (ROOT, --envs and --seeds) share one summarise(). A block without its end
+    marker (or a header it does not parse) is refused, naming its line, before anything is refilled."""
+    blocks = list(README_BLOCK.finditer(text))
+    heads = [h.start() for h in re.finditer(r"<!-- geppo_lab\.plot ", text)]
+    whole = {m.start() for m in blocks if "<!-- geppo_lab.plot " not in m.group(5)}
+    for start in heads:            # a block cut short would be refilled over the prose and blocks after it
+        if start not in whole:
+            line = text.count("\n", 0, start) + 1
+            raise SystemExit(f"error: the results block at line {line} ({text[start:].splitlines()[0]}) is not whole: "
+                             "it has no <!-- end --> before the next block or the end of the file, or its header is "
+                             "not one geppo_lab.plot writes; mend it (the file is left as it was)")
     summaries = {}
     def fill(m):
         options = block_options(m.group(3))

@@ -19,6 +19,7 @@ import geppo
 import nets
 from geppo_lab import plot
 from geppo_lab import rundir
+from geppo_lab import runs
 import weights
 
 from geppo_lab.tests.helpers import HERE, SMOKE, run, read_log, load, HOSTILE_RUN
@@ -51,6 +52,71 @@ def test_train_from_python_is_the_command_line_run(tmp_path, monkeypatch):
         geppo_lab.train(env="Hopper-v4", env_kwargs={"g": math.inf}, out=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
 
+
+
+def test_gamma_and_lambda_of_one_are_in_the_range():
+    """gamma = 1 and lambda = 1 lie in (0, 1]: accepted, as the message says."""
+    p, args = cli.parse_args(["--gamma", "1", "--lam", "1"])
+    cfg = cli.configure(p, args)
+    assert (cfg.gamma, cfg.lam) == (1.0, 1.0)
+    assert cli.check_settings({**vars(cfg), "gamma": 1, "lam": 1}) is None
+
+
+def test_default_directories_are_never_shared_and_out_is_checked_as_on_the_command_line(tmp_path, monkeypatch, capsys):
+    """Runs started in the same second without out each get a default directory of their
+    own (a suffix -2, ...), never 'in use' or 'holds a run already'; out="" is refused as
+    --out "" is, and an out that is a symlink to a missing directory is named as one."""
+    import time
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(time, "strftime", lambda *a: "20260101-000000")
+    small = dict(env="Pendulum-v1", total_steps=512, n=256, minibatches=1, epochs=1, hidden=[4])
+    outs = [geppo_lab.train(**small, lr_actor=lr) for lr in (1e-4, 3e-4)]
+    base = os.path.join("runs", "Pendulum-v1__geppo__0__20260101-000000")
+    assert outs == [base, base + "-2"]
+    assert [json.load(open(os.path.join(o, "config.json")))["lr_actor"] for o in outs] == [1e-4, 3e-4]
+    with pytest.raises(ValueError, match="--out got an empty directory name"):
+        geppo_lab.train(**small, out="")
+    os.symlink(tmp_path / "nowhere", "dl")
+    said = f"--out dl is a symlink to a missing directory ({tmp_path / 'nowhere'})"
+    with pytest.raises(ValueError, match=re.escape(said)):
+        geppo_lab.train(**small, out="dl")
+    with pytest.raises(SystemExit):
+        cli.main(["--env", "Pendulum-v1", "--total-steps", "512", "--n", "256", "--out", "dl"])
+    assert said in capsys.readouterr().err
+    assert sorted(os.listdir("runs")) == [os.path.basename(o) for o in outs]
+
+
+def test_an_env_failing_mid_run_in_train_is_an_exception(tmp_path, count_env):
+    """train() of an env that fails mid-run raises a RuntimeError with the command line's
+    message (the step, the checkpoint, how to go on), which `except Exception` catches and
+    a thread reports, never a SystemExit."""
+    out = str(tmp_path / "tf")
+    try:
+        geppo_lab.train(env=count_env, env_kwargs={"fail_at": 600}, total_steps=1536, n=256, minibatches=8,
+                        epochs=1, checkpoint_every=256, out=out)
+    except Exception as e:
+        assert isinstance(e, RuntimeError) and "failed at environment step 600: RuntimeError" in str(e)
+        assert f"the last good checkpoint is {out}/checkpoint.npz" in str(e) and not str(e).startswith("error:")
+    else:
+        pytest.fail("no exception")
+
+
+def test_max_grad_norm_inf_trains_and_resumes(tmp_path, capsys):
+    """--max-grad-norm inf, which --help names as no clip: config.json stays strict JSON
+    (the string "inf"), and --resume, --evaluate, --report and the sweep read it back."""
+    out = run(tmp_path, "mgn", "--total-steps", "512", "--max-grad-norm", "inf")
+    text = open(os.path.join(out, "config.json")).read()
+    strict = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in config.json"))
+    assert strict["max_grad_norm"] == "inf"
+    cli.main(["--resume", out, "--total-steps", "768"])
+    assert json.load(open(os.path.join(out, "config.json")))["max_grad_norm"] == "inf"
+    cli.main(["--evaluate", out, "--episodes", "1"])
+    cli.main(["--report", out])
+    assert read_log(out)[-1]["steps"] == "768"
+    assert cli.read_config(cli.parse_args([])[0], out).max_grad_norm == math.inf
+    python = geppo_lab.train(env="Hopper-v4", total_steps=512, n=256, minibatches=8, epochs=2, seed=3,
+                             max_grad_norm=math.inf, out=str(tmp_path / "py"))
+    assert json.load(open(os.path.join(python, "config.json")))["max_grad_norm"] == "inf"
 
 def test_table2_defaults_for_ant_and_humanoid_unless_set():
     p, args = cli.parse_args(["--env", "Ant-v4"])
@@ -108,7 +174,10 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--hidden", "64", "--hidden-pi", "400", "300"], "--hidden sets both networks"),
     (["--algo", "ppo", "--weights", "uniform-2b-1"], "--weights chooses GePPO's weights"),
     *[([flag, bad], f"{flag} must be positive and finite, got {bad}")
-      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar", "--std-mult") for bad in ("nan", "inf")],
+      for flag in ("--eps", "--eps-ppo", "--lr-actor", "--lr-critic", "--c-bar") for bad in ("nan", "inf")],
+    *[(["--std-mult", bad], f"--std-mult must be finite and at least 1e-6 (the initial std is std_mult times half the "
+       f"action range, and a std that small overflows the log-probabilities, as action bounds narrower than 1e-6 do; "
+       f"Table 2: 1.0, Ant and Humanoid 0.5), got {bad}") for bad in ("nan", "inf", "1e-300", "1e-30", "0")],
     (["--alpha", "nan"], "--alpha must be in [0, 1]"), (["--alpha", "inf"], "--alpha must be in [0, 1]"),
     (["--alpha", "1e300"], "--alpha must be in [0, 1] (lr changes by the factor 1 + alpha an update"),
     (["--algo", "ppo", "--alpha", "0.5"], "--alpha sets the adaptive learning rate, which --algo ppo does not use"),
@@ -121,6 +190,8 @@ def test_evaluate_reports_the_mean_action_return(tmp_path, capsys):
     (["--gamma", "nan"], "--gamma must lie in (0, 1]"), (["--seed", "-5"], "--seed must be an integer >= 0"),
     (["--M-max", "1000"], "--M-max must be at most 100"),
     (["--n", "1000000000", "--total-steps", "2000000000"], "GiB and this machine has"),
+    (["--hidden", "50000", "50000"], "parameters (--hidden-pi 50000 50000, --hidden-v 50000 "
+                                     "50000) need about"),
     (["--env", "Pendulum-v1", "--env-kwargs", '{"g": "x"}'], "Pendulum-v1 failed at environment step 1: TypeError"),
 ])
 def test_bad_input_gives_a_clear_message(tmp_path, capsys, argv, message):
@@ -278,6 +349,45 @@ def test_wrong_advice_warm_up_message(tmp_path, capsys):
     assert "has no checkpoint yet: a geppo.py process is running that run" in capsys.readouterr().err
 
 
+
+def test_a_video_is_written_aside_and_checked_before_it_renders(tmp_path, count_env, monkeypatch, capsys):
+    """--video over a GIF, interrupted while writing, leaves the GIF that was there and no
+    .tmp; render() frames that are not uint8 images are refused before rendering, and a
+    video whose frames cannot fit in memory before anything is rendered; the MUJOCO_GL
+    advice repeats the user's command, --episodes included."""
+    iio = pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
+    out = run(tmp_path, "vid", "--env", count_env, "--env-kwargs", '{"length": 20}', "--total-steps", "768")
+    gif = str(tmp_path / "agent.gif")
+    cli.main(["--evaluate", out, "--episodes", "1", "--video", gif])
+    good = open(gif, "rb").read()
+    real = iio.imwrite
+
+    def cut(f, frames, **kwargs):                   # a Ctrl-C halfway through the file
+        real(f, frames[:2], **kwargs)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(iio, "imwrite", cut)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["--evaluate", out, "--episodes", "2", "--video", gif])
+    assert open(gif, "rb").read() == good and not [f for f in os.listdir(tmp_path) if "tmp" in f]
+    monkeypatch.setattr(iio, "imwrite", real)
+    monkeypatch.setattr(cli, "memory_limit", lambda: 10**6)
+    with pytest.raises(SystemExit):
+        cli.main(["--evaluate", out, "--episodes", "3", "--video", gif])
+    assert "3 episodes of at most 3,000 frames of (16, 16, 3) need about" in capsys.readouterr().err
+    monkeypatch.undo()
+    module = sys.modules[count_env.split(":")[0]]
+    monkeypatch.setattr(module.CountEnv, "render", lambda self: np.full((4, 4, 3), 0.5))
+    with pytest.raises(SystemExit, match=re.escape("render() gives frames of dtype float64 and shape (4, 4, 3); "
+                                                   "a GIF's frames are uint8 images")):
+        cli.main(["--evaluate", out, "--episodes", "1", "--video", gif])
+    monkeypatch.setattr(module.CountEnv, "render", lambda self: (_ for _ in ()).throw(RuntimeError("no OpenGL")))
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--evaluate", out, "--episodes", "3", "--video", gif])
+    assert f"MUJOCO_GL=egl {runs.geppo_command('--evaluate', out, '--episodes', '3', '--video', gif)}" in \
+        str(e.value.code)
+    assert open(gif, "rb").read() == good
+
 def test_a_video_of_frames_of_changing_sizes_is_refused_with_a_message(tmp_path, count_env):
     pytest.importorskip("imageio.v3", reason="--video needs imageio (pip install imageio)")
     out = run(tmp_path, "grow", "--env", count_env, "--env-kwargs", '{"length": 20, "growing": true}',
@@ -357,3 +467,25 @@ def test_every_table2_default_is_the_runs_setting_and_config_json_says_so(tmp_pa
     parser, args = cli.parse_args(["--algo", "ppo"])
     ppo = cli.configure(parser, args)
     assert (ppo.n, ppo.M, ppo.eps, ppo.nu) == (2048, 1, 0.2, [1.0])
+
+
+def test_geppo_py_runs_in_safe_path_mode(tmp_path):
+    """python -P geppo.py (PYTHONSAFEPATH: no script directory on sys.path) finds the
+    modules beside it, from any working directory."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-P", os.path.join(HERE, "geppo.py"), "--help"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: geppo.py"), proc.stderr
+
+
+def test_a_users_module_shadowing_one_of_geppos_is_named(tmp_path):
+    """A user's nets.py ahead on PYTHONPATH (as the installed `geppo` command sees it)
+    shadows geppo's own module: importing the package says which file, and what to do."""
+    (tmp_path / "nets.py").write_text("x = 1\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), HERE])}
+    proc = subprocess.run([sys.executable, "-c", "import geppo_lab.cli"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == (
+        f"ImportError: the module nets Python finds is {tmp_path / 'nets.py'}, not geppo's own "
+        f"({os.path.join(HERE, 'nets.py')}): a file of that name on PYTHONPATH or in the working directory shadows "
+        "it; rename that file"), proc.stderr

@@ -116,11 +116,16 @@ def test_an_env_that_fails_in_training_names_the_step_and_how_to_go_on(tmp_path,
 
 def test_an_unknown_id_of_a_users_module_is_named_as_such(tmp_path, count_env, capsys):
     """module:EnvId where the module imports but registers no EnvId: the ids it does
-    register are suggested, never Gymnasium's own under the module's name."""
+    register are suggested, never Gymnasium's own under the module's name; the file
+    imported is named, and one of geppo's own modules (nets, weights, ...), which
+    shadows a user's module of that name, is said to be one."""
     module = count_env.split(":")[0]
     for env_id, message in ((f"{module}:CountEnvv-v0", f"Did you mean {count_env}?"),
-                            (f"{module}:Nothing-v0", f"The module {module} was imported, but registers no env of "
-                                                     "that name")):
+                            (f"{module}:Nothing-v0", f"The module {module} ({tmp_path / module}.py) was imported, "
+                                                     "but registers no env of that name"),
+                            ("nets:MyEnv-v0", f"nets is the name of one of geppo's own modules "
+                                              f"({os.path.join(HERE, 'nets.py')}), which was imported instead of "
+                                              "yours: rename your module")):
         with pytest.raises(SystemExit, match=re.escape(message)):
             cli.main(SMOKE + ["--env", env_id, "--out", str(tmp_path / "x")])
 
@@ -284,6 +289,21 @@ def test_envs_it_cannot_train_are_refused_before_anything_is_written(tmp_path, c
     assert message in str(e.value.code)
     assert not os.path.exists(tmp_path / "bad")
 
+
+
+def test_an_integer_box_action_space_is_refused(tmp_path):
+    """A Box of integers would be sent the Gaussian's float actions: refused like a
+    discrete space, before anything is written."""
+    class IntActions(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        action_space = gym.spaces.Box(-3, 3, (1,), np.int64)
+    gym.register(id="R5IntActions-v0", entry_point=IntActions)
+    try:
+        with pytest.raises(SystemExit, match="of int64 actions; GePPO here needs continuous actions, a Box of floats"):
+            cli.main(["--env", "R5IntActions-v0", "--n", "256", "--total-steps", "512", "--out", str(tmp_path / "i")])
+        assert not os.path.exists(tmp_path / "i")
+    finally:
+        gym.registry.pop("R5IntActions-v0", None)
 
 @pytest.mark.filterwarnings("ignore:.*is out of date")
 def test_a_video_films_through_the_models_tracking_camera():
@@ -458,6 +478,25 @@ def test_the_checks_fast_path_passes_what_the_full_checks_pass():
         env.env.o, env.env.rew = o, rew
         with pytest.raises(FloatingPointError, match=f"Plain-v0 returned a non-finite {what} at environment step"):
             env.step(np.zeros(1))
+
+    env.env.o, env.env.rew = np.zeros(1), 0.0          # float64, as the fast path takes, but of another shape
+    with pytest.raises(SystemExit, match=re.escape("an observation of shape (1,), where its observation_space has (2,)")):
+        env.step(np.zeros(1))
+
+
+def test_a_failure_after_a_resume_is_named_at_the_runs_environment_step(tmp_path, count_env, monkeypatch):
+    """A resume at step 512 counts on from there: an env failing 100 steps later is named
+    at environment step 612, not at 100."""
+    out = run(tmp_path, "r", "--env", count_env, "--total-steps", "512")
+    module = sys.modules[count_env.split(":")[0]]
+    init = module.CountEnv.__init__
+
+    def failing(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.fail_at = 100                              # the 100th step of the env the resume makes
+    monkeypatch.setattr(module.CountEnv, "__init__", failing)
+    with pytest.raises(SystemExit, match="failed at environment step 612: RuntimeError"):
+        cli.main(["--resume", out, "--total-steps", "1024"])
 
 
 def test_each_known_warning_of_making_an_env_is_printed_once_a_run(tmp_path):

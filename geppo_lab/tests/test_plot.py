@@ -187,3 +187,49 @@ def test_ci_runs_the_figure_tests_in_its_lock_file_venv():
     script = open(os.path.join(HERE, ".ci", "run")).read()
     (lock,) = [line for line in script.splitlines() if line.startswith("lock=") and "requirements-lock.txt" in line]
     assert lock.rstrip('"').split()[-1] == "matplotlib" and "pytest" in lock
+
+
+def test_a_ctrl_c_in_plot_is_one_line(tmp_path, monkeypatch):
+    """A Ctrl-C while plot reads many runs: 'interrupted', no traceback."""
+    make_fake_sweep(str(tmp_path))
+    monkeypatch.setattr(plot, "summarise", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(SystemExit, match="interrupted"):
+        plot.run([str(tmp_path), "--table", "--no-plots"])
+
+
+def test_an_infinite_return_in_a_log_is_named_not_taken_for_no_episode(tmp_path):
+    """A log with return_mean inf is no log geppo.py writes: plot names its line, where it
+    said the run had no finished episode."""
+    d = write_run(str(tmp_path), "Pendulum-v1", "geppo", 0, [1.0, 2.0, 3.0])
+    write_run(str(tmp_path), "Pendulum-v1", "ppo", 0, [1.0, 2.0, 3.0])
+    log = os.path.join(d, "progress.csv")
+    rows = list(csv.DictReader(open(log)))
+    rows[1]["return_mean"] = "inf"
+    with open(log, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(SystemExit, match="progress.csv's line 3 has return_mean inf, not a finite number"):
+        tables.summarise(str(tmp_path))
+
+
+def test_symlinked_run_directories_are_read_each_once(tmp_path):
+    """A root of symlinks to runs (relative or absolute), a symlinked folder of runs, and
+    a link back up the tree: every run is read, each once."""
+    base = str(tmp_path / "base")
+    for seed in (0, 1, 2):
+        write_run(base, "Pendulum-v1", "geppo", seed, [1.0, 2.0])
+        write_run(base, "Pendulum-v1", "ppo", seed, [1.0, 2.0])
+    links = tmp_path / "links"
+    links.mkdir()
+    for i, name in enumerate(sorted(os.listdir(base))):
+        os.symlink(os.path.join("..", "base", name) if i % 2 else os.path.join(base, name), links / name)
+    groups = lambda root: sorted(len(g["runs"]) for g in tables.summarise(str(root))["groups"].values())
+    assert groups(links) == [3, 3]
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for name in sorted(os.listdir(base))[:4]:
+        os.rename(os.path.join(base, name), mixed / name)
+    os.symlink(base, mixed / "more")                 # the other runs, through a linked folder
+    os.symlink(mixed, mixed / "loop")                # back up the tree
+    assert groups(mixed) == [3, 3]

@@ -32,7 +32,9 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, env):
     cli.main(["--resume", part, "--total-steps", "2048"])
     cfg = json.load(open(os.path.join(part, "config.json")))
     assert cfg["total_steps"] == 2048 and cfg["resumes"] == [{"steps": 1024, "versions": rundir.package_versions(),
-                                                                "blas": rundir.blas_kernels(), "code": cfg["resumes"][0]["code"]}]
+                                                                "blas": rundir.blas_kernels(),
+                                                                "blas_threads": rundir.blas_threads(),
+                                                                "code": cfg["resumes"][0]["code"]}]
     assert set(cfg["resumes"][0]["code"]) == {"commit", "modified"}
     assert read_log(part) == read_log(whole)
     cw, cp = load(whole), load(part)
@@ -139,6 +141,75 @@ def test_second_ctrl_c_aborts_at_once_and_leaves_the_last_checkpoint(tmp_path):
     c = load(out)
     assert int(c["update"]) == 0 and int(c["steps"]) == 256 and read_log(out) == []
 
+
+
+@pytest.mark.parametrize("signals", [(signal.SIGTERM, signal.SIGINT), (signal.SIGTERM, signal.SIGTERM),
+                                     (signal.SIGINT, signal.SIGTERM)])
+def test_a_sigterm_never_counts_as_a_second_ctrl_c(tmp_path, signals):
+    """A SIGTERM and a Ctrl-C together (a scheduler signals the run and its sweep, which
+    forwards a Ctrl-C), or SIGTERM twice, are one request: the update ends, a checkpoint
+    is saved, exit 130; only a second Ctrl-C aborts."""
+    out = str(tmp_path / "term")
+    proc = subprocess.Popen([sys.executable, "geppo.py", *SMOKE, "--epochs", "300", "--total-steps", "10000000",
+                             "--out", out], cwd=HERE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for(proc, lambda: os.path.exists(os.path.join(out, "progress.csv")), 120, "finish its warm-up")
+    time.sleep(0.3)
+    for sig in signals:                                      # inside the first update
+        proc.send_signal(sig)
+        time.sleep(0.2)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "aborted" not in stdout, stdout
+    assert int(load(out)["update"]) == len(read_log(out)) >= 1
+
+
+def test_a_resume_says_what_of_the_session_differs_and_checks_the_time_limit(tmp_path, capsys):
+    """config.json records the OpenBLAS thread count beside the kernel; a resume under
+    other package versions, kernel, threads or code says so on the console and in its
+    resumes entry (differs). A resume or an evaluation on an env whose time limit
+    changed since is refused, naming both limits."""
+    import gymnasium as gym
+    out = run(tmp_path, "s", "--total-steps", "768")
+    cfg_path = os.path.join(out, "config.json")
+    cfg = json.load(open(cfg_path))
+    assert cfg["blas_threads"] == rundir.blas_threads() and all(v == 1 for v in cfg["blas_threads"].values())
+    json.dump({**cfg, "versions": {**cfg["versions"], "numpy": "1.26.4"}, "blas_threads": {**cfg["blas_threads"], "numpy": 2}},
+              open(cfg_path, "w"))
+    capsys.readouterr()
+    cli.main(["--resume", out, "--total-steps", "1024"])
+    said = capsys.readouterr().out
+    assert f"versions numpy 1.26.4 -> {np.__version__}" in said and "blas_threads numpy 2 -> 1" in said
+    assert "not bit-for-bit the uninterrupted run" in said
+    assert json.load(open(cfg_path))["resumes"][-1]["differs"] == [f"versions numpy 1.26.4 -> {np.__version__}",
+                                                                  "blas_threads numpy 2 -> 1"]
+    cli.main(["--resume", out, "--total-steps", "1280"])          # the same session as the last: nothing differs
+    assert "differs" not in json.load(open(cfg_path))["resumes"][-1]
+    fresh = run(tmp_path, "fresh", "--total-steps", "512")          # a new process resumes: scipy not yet loaded
+    proc = subprocess.run([sys.executable, "geppo.py", "--resume", fresh, "--total-steps", "768"], cwd=HERE,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "not bit-for-bit" not in proc.stdout, proc.stdout + proc.stderr
+    entry = "gymnasium.envs.classic_control.pendulum:PendulumEnv"
+    gym.register(id="R5PendTL-v0", entry_point=entry, max_episode_steps=200)
+    try:
+        tl = run(tmp_path, "tl", "--env", "R5PendTL-v0", "--total-steps", "512")
+        assert int(load(tl)["time_limit"]) == 200
+        gym.registry.pop("R5PendTL-v0")
+        gym.register(id="R5PendTL-v0", entry_point=entry, max_episode_steps=50)
+        for argv in (["--resume", tl, "--total-steps", "1024"], ["--evaluate", tl, "--episodes", "1"]):
+            with pytest.raises(SystemExit, match="R5PendTL-v0 has a time limit of 50 steps, and the run in .* was "
+                                                 "made with a time limit of 200 steps"):
+                cli.main(argv)
+    finally:
+        gym.registry.pop("R5PendTL-v0", None)
+
+
+def test_a_slow_batch_says_how_far_it_got(tmp_path, monkeypatch, capsys):
+    """A batch during which the console stays silent for runs.SILENCE seconds (a slow
+    env, the warm-up too) prints a line of how far it got and how long a step takes."""
+    monkeypatch.setattr(runs, "SILENCE", 0.0)             # every step is slow enough
+    run(tmp_path, "slow", "--total-steps", "512")
+    said = capsys.readouterr().out
+    assert "collecting: step 2 of this batch's 256 (environment step 2), " in said          # the warm-up
+    assert "collecting: step 256 of this batch's 256 (environment step 512), " in said and " s a step" in said
 
 def test_a_checkpoint_is_never_written_with_a_non_finite_value(tmp_path, monkeypatch):
     """The check before every checkpoint covers all it holds, here the learning rate."""

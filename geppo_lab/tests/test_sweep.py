@@ -140,11 +140,11 @@ def test_a_failing_run_fails_the_sweep_and_names_its_output(tmp_path):
            "--algos", "ppo", "--seeds", "0", "--jobs", "1", "--root", str(tmp_path / "root"), "--",
            "--total-steps", "1024", "--n", "512", "--minibatches", "8", "--epochs", "1"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=repo_env(PYTHONPATH=str(tmp_path)))
-    bad = tmp_path / "root" / "failing_Fails-v0__ppo__0"
+    bad = tmp_path / "root" / rundir.run_name("failing:Fails-v0", "ppo", 0)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "1 finished" in out.stdout and "1 failed" in out.stdout and f"failed: see {bad / 'stdout.txt'}" in out.stdout
     assert "failed at environment step 600: RuntimeError: the simulation diverged" in (bad / "stdout.txt").read_text()
-    assert sweep.run_status(str(tmp_path / "root" / "failing_Fine-v0__ppo__0"))[0] == "done"
+    assert sweep.run_status(str(tmp_path / "root" / rundir.run_name("failing:Fine-v0", "ppo", 0)))[0] == "done"
 
 
 def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys):
@@ -191,14 +191,24 @@ def test_a_sweep_checks_every_run_setting_before_it_starts_one(tmp_path, capsys)
     assert f"{done} was started with --eps 0.1999999998" in capsys.readouterr().err
 
 
-def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path):
+@pytest.mark.parametrize("both", [False, True])
+def test_ctrl_c_makes_the_runs_checkpoint_and_stop(tmp_path, both):
+    """Ctrl-C to the sweep, or (both) a SIGTERM to the sweep and to its run at once, as a
+    scheduler or a service manager sends one to every process of a job: each run
+    checkpoints and stops, none aborts."""
     cmd = [*tool("sweep"), "--envs", "InvertedPendulum-v4", "--algos", "geppo",
            "--seeds", "0", "--root", str(tmp_path), "--", "--total-steps", "1000000", "--n", "512",
            "--minibatches", "8"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=repo_env())
     log = tmp_path / "InvertedPendulum-v4__geppo__0" / "stdout.txt"
     wait_for(proc, lambda: log.exists() and "\nsteps " in log.read_text(), 120, "print a progress line")
-    proc.send_signal(signal.SIGINT)
+    if both:
+        children = open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split()
+        assert len(children) == 1
+        proc.send_signal(signal.SIGTERM)
+        os.kill(int(children[0]), signal.SIGTERM)
+    else:
+        proc.send_signal(signal.SIGINT)
     out = proc.communicate(timeout=30)[0]
     assert proc.returncode == 130 and "stopped at" in out and "1 stopped early" in out, out
     status, steps = sweep.run_status(str(log.parent))
@@ -331,3 +341,114 @@ def test_a_run_another_process_holds_is_busy_whether_new_or_resumed(tmp_path, ca
     assert code == 0 and f"[0] skip {d}: a geppo.py process is writing to it" in out, out
     assert "1 busy in another process" in out and "0 failed" in out
     assert sorted(os.listdir(d)) == before
+
+
+def test_two_envs_never_share_a_run_directory(tmp_path, capsys, monkeypatch):
+    """namespace/Name and namespace_Name (or module:Name and module_Name) are two envs with
+    two run directories: file_name is one to one. A sweep directory of an earlier version,
+    named with '_' for both, is found again for the env its config.json names, and never
+    skipped or resumed as another env's run."""
+    ids = ("colenv:NS/Col-v0", "colenv:NS_Col-v0", "colenv_NS:Col-v0")
+    assert len({rundir.file_name(e) for e in ids}) == 3 and len({rundir.legacy_file_name(e) for e in ids}) == 1
+    (tmp_path / "colenv.py").write_text(ENV_MODULE.replace('gym.register(id="ENV_ID", entry_point=__name__ + ":CountEnv")',
+                                                           'gym.register(id="NS/Col-v0", entry_point=__name__ + ":CountEnv")\n'
+                                                           'gym.register(id="NS_Col-v0", entry_point=__name__ + ":CountEnv")'))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), HERE]))
+    root = str(tmp_path / "col")
+    flags = ["--", "--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    assert sweep.main(["--envs", *ids[:2], "--algos", "ppo", "--seeds", "0", "--root", root, *flags]) == 0
+    assert sorted(os.listdir(root)) == sorted(rundir.run_name(e, "ppo", 0) for e in ids[:2])
+    for e in ids[:2]:
+        assert json.load(open(os.path.join(root, rundir.run_name(e, "ppo", 0), "config.json")))["env"] == e
+    old = os.path.join(root, rundir.run_name(ids[0], "ppo", 0, name=rundir.legacy_file_name))
+    os.rename(os.path.join(root, rundir.run_name(ids[0], "ppo", 0)), old)      # as an earlier version named it
+    assert sweep.run_dir(root, (ids[0], "ppo", 0)) == old
+    assert sweep.run_dir(root, (ids[2], "ppo", 0)) == os.path.join(root, rundir.run_name(ids[2], "ppo", 0))
+    shutil.rmtree(os.path.join(root, rundir.run_name(ids[1], "ppo", 0)))
+    capsys.readouterr()
+    lines = dry_run(capsys, "--envs", *ids[:2], "--algos", "ppo", "--seeds", "0", "--root", root, *flags)
+    assert lines[0].startswith(f"[0] skip {old}: finished") and " new: " in lines[1]
+
+
+def test_the_sweeps_file_operations_and_an_early_ctrl_c_are_messages(tmp_path, capsys, monkeypatch):
+    """A --root that cannot be made (under a file, a dangling symlink), a file where a run
+    directory goes, a read-only root whose runs are finished, a Ctrl-C while the settings
+    are checked, and a console pipe closed (`--dry-run | head -1`): each a message or a
+    quiet exit, never a traceback."""
+    import builtins
+    import errno
+    (tmp_path / "afile").write_text("")
+    os.symlink(tmp_path / "nowhere", tmp_path / "dangling")
+    base = ["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0"]
+    flags = ["--", "--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    for root, message in ((tmp_path / "afile" / "sub", f"cannot create --root {tmp_path / 'afile' / 'sub'}: Not a directory"),
+                          (tmp_path / "dangling", "is a symlink to a missing directory")):
+        with pytest.raises(SystemExit):
+            sweep.main([*base, "--root", str(root), *flags])
+        assert message in capsys.readouterr().err
+    root = tmp_path / "r"
+    root.mkdir()
+    (root / "Pendulum-v1__ppo__0").write_text("")          # a file where the run directory goes
+    assert sweep.main([*base, "--root", str(root), *flags]) == 1
+    assert "skip" in (said := capsys.readouterr().out) and "cannot write there (File exists)" in said
+    os.remove(root / "Pendulum-v1__ppo__0")
+    assert sweep.main([*base, "--root", str(root), *flags]) == 0
+    real_open = builtins.open
+
+    def read_only(path, *args, **kwargs):
+        if str(path).endswith("sweep.lock"):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, *args, **kwargs)
+    monkeypatch.setattr(builtins, "open", read_only)
+    capsys.readouterr()
+    assert sweep.main([*base, "--root", str(root), *flags]) == 0
+    assert "skip " in (said := capsys.readouterr().out) and "finished at 512 steps" in said
+    monkeypatch.undo()
+    monkeypatch.setattr(sweep, "make_env", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(SystemExit, match="sweep: aborted; no run was started"):
+        sweep.run([*base, "--root", str(tmp_path / "k"), *flags])
+    proc = subprocess.Popen([*tool("sweep"), "--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0-3000", "--root",
+                             str(tmp_path / "bx"), "--dry-run"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=repo_env(), text=True)
+    assert proc.stdout.readline().startswith("3001 runs")
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
+
+
+def test_one_setting_under_a_root_for_sweep_and_plot_alike(tmp_path, capsys, monkeypatch):
+    """{"g": 9} and {"g": 9.0} are one setting for the sweep and for plot alike (numbers
+    compared as numbers). A sweep checks the root's settings again as it starts each run,
+    so that a second sweep with other flags, started beside it on the same root, never
+    mixes settings there: a run of the other setting that appeared since is refused."""
+    from geppo_lab.tests.helpers import write_run
+    root = str(tmp_path / "kw")
+    for seed, g in ((0, 9), (1, 9.0)):
+        d = write_run(root, "Pendulum-v1", "ppo", seed, [1.0, 2.0])
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        json.dump({**cfg, "env_kwargs": {"g": g}}, open(os.path.join(d, "config.json"), "w"))
+    s = tables.summarise(root)
+    assert [r["seed"] for r in s["groups"]["Pendulum-v1", "ppo"]["runs"]] == [0, 1]
+    assert sweep.other_setting(os.path.join(root, "Pendulum-v1__ppo__0"), {"env_kwargs": {"g": 9.0}}) is None
+    assert sweep.other_setting(os.path.join(root, "Pendulum-v1__ppo__0"), {"env_kwargs": {"g": 9.5}})
+    flags = ["--total-steps", "512", "--n", "256", "--minibatches", "1", "--epochs", "1", "--hidden", "4"]
+    first = str(tmp_path / "a")
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "1", "--root", first, "--",
+                       *flags, "--gamma", "0.9"]) == 0
+    race = str(tmp_path / "race")
+    real, calls = sweep.root_conflict, []
+
+    def beside(*args):            # the other sweep starts its seed 1 just after this one's check of the root
+        calls.append(args)
+        if len(calls) == 1:
+            shutil.copytree(os.path.join(first, "Pendulum-v1__ppo__1"), os.path.join(race, "Pendulum-v1__ppo__1"))
+            return None
+        return real(*args)
+    monkeypatch.setattr(sweep, "root_conflict", beside)
+    capsys.readouterr()
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0", "1", "--root", race, "--",
+                       *flags, "--gamma", "0.99"]) == 1
+    said = capsys.readouterr().out
+    assert "was started with --gamma 0.9, and the flags after -- make it 0.99" in said and " start " not in said
+    assert not os.path.exists(os.path.join(race, "Pendulum-v1__ppo__0", "config.json"))
