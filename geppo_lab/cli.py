@@ -64,6 +64,9 @@ def read_config(parser, run_dir):
                         or not all(isinstance(x, (int, float)) and x > 0 for x in c["nu"])
                         or abs(sum(c["nu"]) - 1) > 1e-9):          # a distribution over the policies' ages
         problem = "its algo, dtype, nu or M is not one geppo.py writes"
+    if missing and missing[0] in {f.name for f in dataclasses.fields(geppo.Settings)} - set(geppo.ADDED):
+        parser.error(f"{path} has no '{missing[0]}', a setting added to geppo.Settings after the run was made: give "
+                     f"geppo.ADDED the value runs made before it had (see docs/extending.md)")
     if problem:
         parser.error(f"{path}: {problem}; restore the file as geppo.py wrote it, or start a new run")
     return argparse.Namespace(**c)
@@ -125,12 +128,13 @@ def parse_args(argv=None, error=None):
     a("--env-kwargs", type=json_object, default={}, metavar="JSON",
       help="keyword arguments for gym.make, a JSON object, e.g. '{\"use_contact_forces\": true}' for Ant")
     for f in dataclasses.fields(geppo.Settings):        # the algorithm's settings: geppo.py's list, with its defaults
+        meaning = SETTING_HELP.get(f.name, f"geppo.Settings.{f.name} (no comment after its field in geppo.py to say more)")
         if f.type is bool and f.name not in DERIVED:    # a switch, off by default
-            a("--" + f.name.replace("_", "-"), action="store_true", help=SETTING_HELP[f.name])
+            a("--" + f.name.replace("_", "-"), action="store_true", help=meaning)
         elif f.name not in DERIVED:                     # a tuple: layer sizes, as a list of ints
             a("--" + f.name.replace("_", "-"), type=int if f.type is tuple else f.type, nargs="+" if f.type is tuple
               else None, default=None if f.name in PER_TASK else f.default, choices=CHOICES.get(f.name),
-              help=SETTING_HELP[f.name])
+              help=meaning)
         if f.name == "seed":
             a("--total-steps", type=whole, default=None, help="environment steps, warm-up included (default 1,000,000)")
     a("--hidden", type=int, nargs="+", default=None, help="shorthand: the same sizes for both networks")

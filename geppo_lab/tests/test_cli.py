@@ -357,3 +357,47 @@ def test_every_table2_default_is_the_runs_setting_and_config_json_says_so(tmp_pa
     parser, args = cli.parse_args(["--algo", "ppo"])
     ppo = cli.configure(parser, args)
     assert (ppo.n, ppo.M, ppo.eps, ppo.nu) == (2048, 1, 0.2, [1.0])
+
+
+def add_setting(monkeypatch, comment=True):
+    """geppo.Settings with one more field, `window_scale: float = 1.0`, and its ADDED entry: a
+    setting added after runs were made, as the next version of geppo.py would add one. comment:
+    whether the field has its trailing comment (the flag's --help, cli.SETTING_HELP)."""
+    import dataclasses
+    added = dataclasses.make_dataclass("Settings", [("window_scale", float, dataclasses.field(default=1.0))],
+                                       bases=(geppo.Settings,))
+    monkeypatch.setattr(geppo, "Settings", added)
+    monkeypatch.setitem(geppo.ADDED, "window_scale", 1.0)
+    if comment:
+        monkeypatch.setitem(cli.SETTING_HELP, "window_scale", "a setting added after the runs were made")
+
+
+def test_a_setting_added_after_a_run_was_made_takes_the_value_the_run_used(tmp_path, monkeypatch, capsys):
+    """A run made before a Settings field existed still reports, evaluates and resumes once it
+    is added (with its geppo.ADDED entry), and so does a shipped run: its config.json and
+    checkpoint lack the key, and it takes the value ADDED gives; no message asks to restore
+    the files, which are intact."""
+    out = run(tmp_path, "before", "--total-steps", "512")
+    add_setting(monkeypatch)
+    assert "--window-scale" in cli.parse_args([])[0].format_help()
+    cli.main(["--report", os.path.join(HERE, "results", "runs", "Hopper-v4__geppo__0")])
+    cli.main(["--report", out])
+    cli.main(["--evaluate", out, "--episodes", "1"])
+    cli.main(["--resume", out, "--total-steps", "768"])
+    text = capsys.readouterr()
+    assert "restore" not in text.out + text.err and load(out)["steps"] == 768
+    assert json.load(open(os.path.join(out, "config.json")))["window_scale"] == 1.0      # recorded from now on
+
+
+def test_a_setting_without_its_help_comment_still_makes_its_flag(monkeypatch, capsys):
+    """A Settings field added without its trailing comment (which cli.SETTING_HELP reads as the
+    flag's help) gives a flag all the same, its help saying that the comment is missing, not a
+    KeyError from every command."""
+    add_setting(monkeypatch, comment=False)
+    parser, args = cli.parse_args(["--window-scale", "2"])
+    assert args.window_scale == 2.0 and "no comment after its field" in " ".join(parser.format_help().split())
+    monkeypatch.delitem(geppo.ADDED, "window_scale")          # the field without its ADDED entry: the message says so
+    with pytest.raises(SystemExit):
+        cli.main(["--report", os.path.join(HERE, "results", "runs", "Hopper-v4__geppo__0")])
+    err = capsys.readouterr().err
+    assert "give geppo.ADDED the value" in err and "restore" not in err
