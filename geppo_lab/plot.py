@@ -2,7 +2,7 @@
 and the results tables, from the run directories under ROOT (any depth).
 
     python -m geppo_lab.plot runs/sweep                      # ROOT/<env>_return.png and ROOT/<env>_tv.png
-    python -m geppo_lab.plot runs/sweep --table              # also print the tables and write ROOT/results.md
+    python -m geppo_lab.plot runs/sweep --table              # also print the tables (--md FILE: write them too)
     python -m geppo_lab.plot runs/sweep --table --no-plots   # the tables alone: needs only numpy and scipy
     python -m geppo_lab.plot results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
     python -m geppo_lab.plot results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
@@ -112,20 +112,30 @@ def plot(s, out, window=None):
             print(f"wrote {path}")
 
 
+def figure_dir(root, results=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")):
+    """Where the figures of root go by default: root itself, unless it lies in the repository's
+    results/ (tracked by git: shipped runs stay as they were), then runs/figures/ROOT (ignored)."""
+    inside = os.path.commonpath([os.path.realpath(root), os.path.realpath(results)]) == os.path.realpath(results)
+    return os.path.join("runs", "figures", os.path.relpath(os.path.realpath(root), os.path.dirname(results))) \
+        if inside else root
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m geppo_lab.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
-    p.add_argument("--out", help="where the PNGs go (default ROOT)")
+    p.add_argument("--out", help="where the PNGs go (default ROOT; for a root under the repository's results/, "
+                   "which git tracks, runs/figures/ROOT)")
     p.add_argument("--window", type=int, metavar="STEPS",
                    help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors', or a quarter of a "
                         f"shorter run; taken as whole "
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
-    p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
+    p.add_argument("--table", action="store_true", help="print the results tables (and write them to --md)")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
                    f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, five-seed "
                    "experiments drawn from more seeds against the paper's number, the samples GePPO needs to "
                    "reach PPO's final return, and robust statistics (IQM and probability of improvement)")
-    p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
+    p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default: printed only, so that no "
+                   "shipped table is overwritten)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
     p.add_argument("--seeds", nargs="+", metavar="SEED",
@@ -163,7 +173,8 @@ def main(argv=None):
     if args.table:
         text = table(s, args.title, args.extra)
         print(text)
-        path = args.md or os.path.join(args.root, "results.md")
+    if args.table and args.md:
+        path = args.md
         try:
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
             with open(path, "w") as f:
@@ -172,7 +183,7 @@ def main(argv=None):
             p.error(f"cannot write {path}: {e.strerror or e}; give --md a path you can write")
         print(f"wrote {path}")
     if not args.no_plots:
-        plot(s, args.out or args.root, args.window)
+        plot(s, args.out or figure_dir(args.root), args.window)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from geppo_lab import plot
 from geppo_lab import stats
 from geppo_lab import tables
 
-from geppo_lab.tests.helpers import HERE, run, fake_run, make_fake_sweep, write_run
+from geppo_lab.tests.helpers import HERE, run, fake_run, make_fake_sweep, write_run, tool, repo_env
 
 
 def test_plot_window_is_in_steps(tmp_path, capsys):
@@ -29,7 +29,7 @@ def test_plot_table_cli_needs_no_matplotlib(tmp_path):
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "150.0 +- 50.0" in out.stdout
-    assert "150.0 +- 50.0" in (tmp_path / "results.md").read_text()
+    assert not (tmp_path / "results.md").exists()           # printed only: --md FILE writes it
     # without matplotlib the table still works and drawing says what to install
     code = "import sys; sys.modules['matplotlib'] = None; from geppo_lab import plot; plot.main([sys.argv[1], '--table'])"
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=HERE, capture_output=True, text=True)
@@ -145,3 +145,17 @@ def test_figures_mark_where_the_smoothing_window_fills(tmp_path, monkeypatch):
         bands, legend = seen[f"r1000000/Hopper-v4_{name}.png"]
         assert bands == [(0.0, 200_000.0)] and legend == ["GePPO (n=2)", "to 200k: mean of all steps so far"]
         assert seen[f"r20000/Hopper-v4_{name}.png"] == ([], ["GePPO (n=2)"])
+
+
+def test_plotting_the_shipped_runs_changes_no_tracked_file(tmp_path):
+    """python -m geppo_lab.plot results/runs --table prints the tables and writes nothing under
+    results/ (no results.md over a shipped one; figures, when matplotlib is there, to
+    runs/figures/results/runs): git status stays as it was."""
+    status = lambda: subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "results"], cwd=HERE,
+                                    capture_output=True, text=True, check=True).stdout
+    before = status()
+    out = subprocess.run(tool("plot") + ["results/runs", "--table"], cwd=HERE, capture_output=True, text=True,
+                         env=repo_env())
+    assert "# Results: results/runs" in out.stdout and status() == before
+    assert plot.figure_dir(os.path.join(HERE, "results", "runs")) == os.path.join("runs", "figures", "results", "runs")
+    assert plot.figure_dir(str(tmp_path)) == str(tmp_path)
