@@ -9,8 +9,12 @@ and the results tables, from the run directories under ROOT (any depth).
     python -m geppo_lab.plot results/runs --table --no-plots --extra        # also: headline interval, five-seed draws, ...
     python -m geppo_lab.plot runs/sweep --out figs --window 100000 --partial
     python -m geppo_lab.plot --readme README.md              # refill the README's results tables from the shipped logs
+    python -m geppo_lab.plot results/runs runs/theorem3 --seeds 0-4 --table --no-plots --base geppo   # a variant vs GePPO
 
-Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
+Runs are grouped by (env, variant) from config.json; a group's runs are its seeds. A
+variant is the algorithm and the settings it changes ("geppo", "geppo weights=uniform-2b-1",
+see tables.summarise); GePPO is compared with PPO and PPO-Adapt, and --base (with
+--variant) compares any variant with any other, from any number of roots.
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
 2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
@@ -42,7 +46,8 @@ import os
 
 from geppo_lab.rundir import file_name
 from geppo_lab.stats import BIN, WINDOW, window_bins, run_window, group_curve
-from geppo_lab.tables import LOOK, EXTRA, README_BLOCK, summarise, parse_seeds, table, readme_blocks, envs, env_runs
+from geppo_lab.tables import LOOK, EXTRA, README_BLOCK, BASELINES, summarise, parse_seeds, table, readme_blocks, envs, env_runs
+from geppo_lab.tables import label as label_of
 
 
 def steps_label(x, pos=None):
@@ -75,10 +80,11 @@ def plot(s, out, window=None):
         policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
         for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
             fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=150)
-            for (e, algo), g in s["groups"].items():
+            for (e, variant), g in s["groups"].items():
                 if e == env:
                     x, m, h = group_curve(g["runs"], what, w)
-                    label, color = LOOK.get(algo, (algo, None))
+                    algo, _, changes = variant.partition(" ")
+                    label, color = LOOK.get(algo, (algo, None)) if not changes else (label_of(variant), None)
                     line, = ax.plot(x, m, color=color, marker="o" if len(x) < 3 else None,
                                     label=f"{label} (n={len(g['runs'])})")
                     if h is not None:
@@ -122,7 +128,8 @@ def figure_dir(root, results=os.path.join(os.path.dirname(os.path.dirname(os.pat
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m geppo_lab.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
+    p.add_argument("root", nargs="*", help="directories holding run directories (config.json + progress.csv), at any "
+                   "depth; the runs of all of them are tabled together")
     p.add_argument("--out", help="where the PNGs go (default ROOT; for a root under the repository's results/, "
                    "which git tracks, runs/figures/ROOT)")
     p.add_argument("--window", type=int, metavar="STEPS",
@@ -141,6 +148,11 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", metavar="SEED",
                    help="only these seeds: seeds and inclusive ranges, e.g. --seeds 0-4 or --seeds 0 2 5-9 "
                         "(default: every seed under ROOT)")
+    p.add_argument("--base", nargs="+", metavar="VARIANT", help="table --variant against these variants only (default: "
+                   "GePPO against ppo ppo-adapt, every variant tabled), named as config.json makes them: geppo, "
+                   "'geppo weights=uniform-2b-1' (see tables.summarise)")
+    p.add_argument("--variant", metavar="VARIANT", help="the variant compared with the bases (default geppo; with "
+                   "--base, the one variant under the roots that is not a base, or the one that changes a setting)")
     p.add_argument("--title", help="the tables' heading (default 'Results: ROOT')")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
     p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
@@ -158,6 +170,8 @@ def main(argv=None):
         return print(f"{args.readme}: {len(README_BLOCK.findall(text))} results blocks refilled")
     if not args.root:
         p.error("give ROOT, the directory of the runs (or --readme FILE)")
+    if args.base and args.variant in args.base:
+        p.error(f"--variant {args.variant} is one of --base: compare it with another")
     for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
         if path and os.path.exists(path) and not os.path.isdir(path):
             p.error(f"{flag} {path} is a file; give a directory")
@@ -166,9 +180,22 @@ def main(argv=None):
     if args.window is not None and args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
-    s = summarise(args.root, args.partial, args.envs, args.seeds and parse_seeds(args.seeds))
+    seeds = args.seeds and parse_seeds(args.seeds)
+    subject, bases = "geppo", BASELINES
+    if args.base or args.variant:                # the variants there first (no bases: no bootstrap yet)
+        names = {v for _, v in summarise(args.root, args.partial, args.envs, seeds, bases=())["groups"]}
+        others = sorted(names - set(args.base or ()))
+        changed = [v for v in others if " " in v] if len(others) > 1 else others     # a variant of settings changed
+        subject = args.variant or ("geppo" if not args.base else changed[0] if len(changed) == 1 else None)
+        for flag, name in [("--variant", subject)] + [("--base", b) for b in args.base or ()]:
+            if name not in names:
+                p.error(f"{flag} {name}: no such variant under {', '.join(args.root)}; the variants there: "
+                        + ", ".join(sorted(names)) if name else
+                        f"--base {' '.join(args.base)}: say which of {', '.join(others)} to compare with --variant")
+        bases = args.base or BASELINES
+    s = summarise(args.root, args.partial, args.envs, seeds, subject, bases, args.base and [subject, *bases])
     if not s["groups"]:
-        p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {args.root}"
+        p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {', '.join(args.root)}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))
     if args.table:
         text = table(s, args.title, args.extra)
@@ -183,7 +210,8 @@ def main(argv=None):
             p.error(f"cannot write {path}: {e.strerror or e}; give --md a path you can write")
         print(f"wrote {path}")
     if not args.no_plots:
-        plot(s, args.out or figure_dir(args.root), args.window)
+        plot(s, args.out or (figure_dir(args.root[0]) if len(args.root) == 1 else os.path.join("runs", "figures")),
+             args.window)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ names it, never a traceback from deep inside NumPy. runs.py's Run, the run as th
 training loop sees it, is built on these; tables.py and sweep.py read runs with them.
 """
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -20,6 +21,7 @@ except ImportError:
 
 import numpy as np
 
+import geppo
 from geppo import ADDED
 
 # the script of a run's commands: geppo.py, beside this package in a clone and once installed
@@ -389,6 +391,28 @@ def run_name(env_id, algo, seed):
 # config.json's bookkeeping; every other key must agree for runs to be seeds of one setting
 NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "code", "checkpoint_every", "eval_every",
                 "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
+
+
+# settings that name no variant (variant): the run's identity, what cli.configure derives (DERIVED, and
+# eps by Lemma 4) and what has per-task defaults (cli.PER_TASK); runs that differ in one of these are
+# told apart by it where they are tabled together (tables.summarise)
+UNNAMED = ("algo", "seed", "nu", "M", "adaptive_lr", "eps", "n", "lr_actor", "std_mult", "hidden_pi", "hidden_v")
+
+
+def setting_text(x):
+    """A setting's value as a variant names it: 400-300, 0.99, uniform-2b-1, True."""
+    return "-".join(map(setting_text, x)) if isinstance(x, (list, tuple)) else f"{x:g}" if isinstance(x, float) \
+        else str(x)
+
+
+def variant(cfg):
+    """A run's variant (cfg: config.json's dict, or the settings a sweep gives): its algo, then
+    name=value for each geppo.Settings field (but UNNAMED) that cfg sets off its default, in the
+    fields' order: 'geppo', 'ppo-adapt', 'geppo weights=uniform-2b-1', 'geppo B=4 dtype=float64'.
+    A key cfg lacks is at its default (geppo.ADDED gives the value of runs made before it)."""
+    cfg = {**ADDED, **cfg}
+    return " ".join([cfg["algo"]] + [f"{f.name}={setting_text(cfg[f.name])}" for f in dataclasses.fields(geppo.Settings)
+                                     if f.name not in UNNAMED and f.name in cfg and rounded(cfg[f.name]) != rounded(f.default)])
 
 
 def rounded(x):

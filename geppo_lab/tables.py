@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from geppo import ALGOS
-from geppo_lab.rundir import upgrade_config, rounded, NOT_SETTINGS
+from geppo_lab.rundir import upgrade_config, rounded, setting_text, variant, NOT_SETTINGS
 from geppo_lab.stats import (BIN, WINDOW, RESAMPLES, LEVEL, EDGE, DEFAULT_WINDOWS, READ_EVERY, DRAWS, binned_curve,
                    authors_average, window_bins, run_windows, group_curve, reach_step, improvement, bootstrap,
                    bootstrap_improvement, bootstrap_mean_improvement, mean_se, iqm, improvement_probability,
@@ -59,7 +59,8 @@ def load_run(d):
     upgrade_config(cfg)
     steps = int(col["steps"][-1]) if rows else 0
     settings = {k: json.dumps(rounded(v), sort_keys=True) for k, v in cfg.items() if k not in NOT_SETTINGS}
-    return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "seed": cfg["seed"], "steps": steps, "settings": settings,
+    return {"dir": d, "env": cfg["env"], "algo": cfg["algo"], "variant": variant(cfg), "seed": cfg["seed"], "steps": steps,
+            "settings": settings,
             "total": cfg["total_steps"], "n": cfg["n"], "finished": steps + cfg["n"] > cfg["total_steps"],
             "eps": cfg["eps"], "eps_ppo": cfg.get("eps_ppo", 0.2), "hidden_pi": cfg.get("hidden_pi", [64, 64]),
             "minutes": minutes, "curve": curve, "tv": tv,
@@ -90,17 +91,26 @@ def seeds_text(seeds):
     return " ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
 
 
-def summarise(root, partial=False, only=None, seeds=None):
-    """The runs under root grouped by (env, algo), with each group's per-seed metrics, and per env
-    GePPO's relative improvement in average return throughout training over each baseline and
-    its bootstrap interval. only: a list of envs to keep, in the order to table them (default
+def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases=BASELINES, variants=None):
+    """The runs under root (a directory, or a list of them) grouped by (env, variant), with each
+    group's per-seed metrics, and per env the subject's (GePPO's) relative improvement in average
+    return throughout training over each of bases and its bootstrap interval. A run's variant is
+    rundir.variant's name of it (its algo and the settings it changes: 'geppo',
+    'geppo weights=uniform-2b-1') without the settings that every run tabled shares (runs all of
+    float64 are 'geppo' and 'ppo' among themselves); runs of one variant that still differ in a
+    setting (n, eps, total_steps, a hidden size, ...) are told apart by it, its value added to
+    their names: runs of different settings are never averaged together. variants: the names of
+    the variants to keep (default every one). only: a list of envs to keep, in the order to table them (default
     every env under root, sorted); an env in it with no run under root is an error. seeds: the
     seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
     more seeds are added beside them; a seed with no run is no error (each row says how many
     seeds it has), but seeds none of which has a run are."""
-    if not os.path.isdir(root):
-        raise SystemExit(f"error: {root} is not a directory")
-    runs = [load_run(d) for d, _, files in sorted(os.walk(root)) if {"config.json", "progress.csv"} <= set(files)]
+    roots = [root] if isinstance(root, str) else list(root)
+    root = ", ".join(roots)
+    for r in roots:
+        if not os.path.isdir(r):
+            raise SystemExit(f"error: {r} is not a directory")
+    runs = [load_run(d) for r in roots for d, _, files in sorted(os.walk(r)) if {"config.json", "progress.csv"} <= set(files)]
     if seeds is not None:
         kept = [r for r in runs if r["seed"] in seeds]
         if runs and not kept:
@@ -115,8 +125,19 @@ def summarise(root, partial=False, only=None, seeds=None):
             raise SystemExit(f"error: no runs of {', '.join(missing)}{of} under {root} (envs there: {found})")
         runs = [r for r in runs if r["env"] in only]
     env_rank = (lambda e: only.index(e)) if only else (lambda e: 0)
+    named = [r for r in runs if r["steps"] and (r["finished"] or partial)]
+    shared = set.intersection(*(set(r["variant"].split(" ")[1:]) for r in named)) if named else set()
+    for r in named:           # what every run tabled changes names none of them
+        r["variant"] = " ".join(x for x in r["variant"].split(" ") if x not in shared)
+    groups = {}
+    for r in named:           # runs of one variant that differ in a setting, told apart by it
+        groups.setdefault((r["env"], r["variant"]), []).append(r)
+    for rs in groups.values():
+        for k in sorted(k for k in set().union(*(r["settings"] for r in rs)) if len({r["settings"].get(k) for r in rs}) > 1):
+            for r in rs:
+                r["variant"] += f" {k}=" + (setting_text(json.loads(r["settings"][k])) if k in r["settings"] else "none")
     order = lambda r: (env_rank(r["env"]), r["env"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 9,
-                       r["algo"], r["seed"])
+                       r["algo"], r["variant"], r["seed"])
     runs.sort(key=order)
     groups = {}
     for r in runs:
@@ -124,16 +145,13 @@ def summarise(root, partial=False, only=None, seeds=None):
             print(f"note: {r['dir']} logs no finished episode, so it has no return to table or plot; left out",
                   file=sys.stderr)
         elif r["steps"] and (r["finished"] or partial):
-            groups.setdefault((r["env"], r["algo"]), []).append(r)
-    for (env, algo), rs in groups.items():   # a group's runs must be seeds of one setting, each seed once
-        group_seeds = [r["seed"] for r in rs]
-        differ = sorted(k for k in set().union(*(r["settings"] for r in rs))
-                        if len({r["settings"].get(k) for r in rs}) > 1)
-        if len(set(group_seeds)) < len(group_seeds) or differ:
-            dirs = ", ".join(r["dir"] for r in rs)
+            if variants is None or r["variant"] in variants:
+                groups.setdefault((r["env"], r["variant"]), []).append(r)
+    for (env, algo), rs in groups.items():   # a group's runs are seeds of one setting: each seed once
+        if len({r["seed"] for r in rs}) < len(rs):
             raise SystemExit(f"error: the {env} {algo} runs under {root} are not one setting with distinct seeds "
-                             f"({dirs}; " + (f"they differ in {', '.join(differ)}" if differ else "a seed repeats")
-                             + "); plot runs of different settings under separate roots")
+                             f"({', '.join(r['dir'] for r in rs)}; a seed repeats); move all but one run of a seed "
+                             "out from under the roots")
     # one set of windows for the whole table, from the shortest run in it (its total_steps, so a
     # partial run included with --partial does not shorten them)
     w = run_windows(min((r["total"] for rs in groups.values() for r in rs), default=None))
@@ -143,13 +161,14 @@ def summarise(root, partial=False, only=None, seeds=None):
                    "minutes": float(np.median([r["minutes"] for r in rs]))} for key, rs in groups.items()}
     imp, interval = {}, {}
     for env in envs(table):
-        for base in BASELINES:
-            if (env, "geppo") in table and (env, base) in table:
-                g, b = table[env, "geppo"]["average"], table[env, base]["average"]
+        for base in bases:
+            if (env, subject) in table and (env, base) in table:
+                g, b = table[env, subject]["average"], table[env, base]["average"]
                 imp.setdefault(env, {})[base] = improvement(g, b)
                 interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
-            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w}
+            "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w,
+            "subject": subject, "bases": tuple(bases)}
 
 
 def envs(groups):
@@ -196,23 +215,27 @@ def peak_end(runs, window=WINDOW):
 
 
 def algorithms(groups):
-    return sorted({a for _, a in groups}, key=lambda a: (ALGOS.index(a) if a in ALGOS else 9, a))
+    """The variants of groups, each algorithm's together, in ALGOS' order."""
+    rank = lambda v: ALGOS.index(v.split(" ")[0]) if v.split(" ")[0] in ALGOS else 9
+    return sorted({a for _, a in groups}, key=lambda v: (rank(v), v.split(" ")[0], v))
 
 
-def label(algo):
-    return LOOK.get(algo, (algo,))[0]
+def label(variant):
+    """A variant's name in a table: GePPO, PPO-Adapt, GePPO weights=uniform-2b-1."""
+    algo, _, changes = variant.partition(" ")
+    return LOOK.get(algo, (algo,))[0] + (" " + changes if changes else "")
 
 
 def section(s, kind):
     """One section of table(): its heading and its lines, for README block `kind` (KINDS)."""
     groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
     algos = algorithms(groups)
-    bases = [b for b in BASELINES if any(b in imp for imp in s["improvement"].values())]
+    bases, me = [b for b in s["bases"] if any(b in imp for imp in s["improvement"].values())], label(s["subject"])
     ants = [e for e in names if is_ant(e)]
     out = []
     if kind == "average":
         out += ["| env | seeds | " + " | ".join(label(a) for a in algos)
-                + "".join(f" | GePPO vs {label(b)}" for b in bases) + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
+                + "".join(f" | {me} vs {label(b)}" for b in bases) + " |", "|---" * (2 + len(algos) + len(bases)) + "|"]
         uneven = False
         for env in names:
             n = [len(groups[env, a]["runs"]) if (env, a) in groups else 0 for a in algos]
@@ -236,7 +259,7 @@ def section(s, kind):
         for base in bases:
             m, k = mean_improvements(s, base)
             if k:
-                line = f"Mean improvement of GePPO over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
+                line = f"Mean improvement of {me} over {label(base)}: {m:+.1f} % over {k} env{'s' * (k > 1)}"
                 m2, k2 = mean_improvements(s, base, lambda env: not is_ant(env))
                 if ants and k2:
                     line += f"; {m2:+.1f} % over {k2} without {', '.join(ants)}"
@@ -261,8 +284,9 @@ def section(s, kind):
         return f"## TV step per update (first and last {w['edge']:,} steps)", out
     extra = {"headline": (f"## Mean improvement over envs, with its {100 * LEVEL:g} % interval", headline),
              "draws": (f"## Experiments of the paper's {PAPER_SEEDS} seeds, drawn from these", draws),
-             "reach": (f"## Samples to reach PPO's final return (means over {w['final']:,} steps)", reach),
-             "robust": ("## Robust statistics: IQM and P(GePPO > X) of the min-max normalised average return", robust)}
+             "reach": (f"## Samples to reach {label(reach_base(s))}'s final return (means over {w['final']:,} steps)", reach),
+             "robust": (f"## Robust statistics: IQM and P({label(s['subject'])} > X) of the min-max normalised average "
+                        "return", robust)}
     if kind in extra:
         return extra[kind][0], extra[kind][1](s)
     raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
@@ -276,20 +300,20 @@ def robust(s):
     other algorithm X, the mean over envs of improvement_probability(GePPO_e, X_e). Each with a
     95 % stratified bootstrap interval (bootstrap: each env's and algorithm's seeds resampled
     independently, rliable's stratified bootstrap), none if a stratum has a single seed."""
-    groups, algos = s["groups"], algorithms(s["groups"])
+    groups, algos, me = s["groups"], algorithms(s["groups"]), s["subject"]
     names = [e for e in envs(groups) if all((e, a) in groups for a in algos)]
     if not names:
         return ["No env has runs of every algorithm."]
     z = normalised_scores(groups, names, algos)
     interval = lambda strata, statistic: (bootstrap(strata, statistic) if min(map(len, strata)) > 1 else None)
     show = lambda v, ci: f"{v:.2f} " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "(a single seed: no interval)")
-    out = ["| algorithm | runs | IQM | P(GePPO > algorithm) |", "|---|---|---|---|"]
+    out = [f"| algorithm | runs | IQM | P({label(me)} > algorithm) |", "|---|---|---|---|"]
     for a in algos:
         strata = [z[e, a] for e in names]
         cells = [label(a), str(sum(map(len, strata))),
                  show(iqm(np.concatenate(strata)), interval(strata, lambda d: iqm(np.concatenate(d, 1), 1)))]
-        if a != "geppo" and "geppo" in algos:
-            pairs = [x for e in names for x in (z[e, "geppo"], z[e, a])]
+        if a != me and me in algos:
+            pairs = [x for e in names for x in (z[e, me], z[e, a])]
             p = lambda d: np.mean([improvement_probability(d[i], d[i + 1]) for i in range(0, len(d), 2)], 0)
             cells.append(show(float(p(pairs)), interval(pairs, p)))
         else:
@@ -298,11 +322,16 @@ def robust(s):
     out += ["", f"Score: a run's average return throughout training, min-max normalised per env over that env's runs "
             f"of {', '.join(map(label, algos))} (0: its lowest run, 1: its highest), in the {len(names)} "
             f"env{'s' * (len(names) != 1)} with runs of each. IQM: the interquartile mean, the mean of the middle half "
-            "of an algorithm's scores over all envs and seeds. P(GePPO > X): per env the share of (GePPO run, X run) "
-            "pairs in which GePPO's is the higher, ties counting one half, mean over envs. In brackets the "
+            f"of an algorithm's scores over all envs and seeds. P({label(me)} > X): per env the share of ({label(me)} run, X "
+            f"run) pairs in which {label(me)}'s is the higher, ties counting one half, mean over envs. In brackets the "
             f"{100 * LEVEL:g} % stratified bootstrap interval: {RESAMPLES:,} resamples, each env's and algorithm's "
             "seeds drawn independently (percentile interval). After Agarwal et al. (NeurIPS 2021)."]
     return out
+
+
+def reach_base(s):
+    """The variant whose final return reach() measures the subject's samples against: PPO, or the first base."""
+    return "ppo" if "ppo" in s.get("bases", BASELINES) else s["bases"][0]
 
 
 def reach(s):
@@ -311,17 +340,17 @@ def reach(s):
     window, and the share of PPO's run it saves, 1 - step / PPO's total_steps (the measure of
     the paper's main-text claim of 15 % to 77 % fewer samples than PPO to reach PPO's final
     performance); then the range of that share over the envs where GePPO reaches it."""
-    groups, w = s["groups"], s["windows"]
-    names = [e for e in envs(groups) if (e, "geppo") in groups and (e, "ppo") in groups]
+    groups, w, me, base = s["groups"], s["windows"], s["subject"], reach_base(s)
+    names = [e for e in envs(groups) if (e, me) in groups and (e, base) in groups]
     if not names:
-        return ["No env has runs of GePPO and of PPO."]
-    out = ["| env | PPO's final return | GePPO reaches it at | samples saved |", "|---|---|---|---|"]
+        return [f"No env has runs of {label(me)} and of {label(base)}."]
+    out = [f"| env | {label(base)}'s final return | {label(me)} reaches it at | samples saved |", "|---|---|---|---|"]
     saved, totals = [], set()
     for env in names:
-        ppo = groups[env, "ppo"]
+        ppo = groups[env, base]
         total = min(r["total"] for r in ppo["runs"])
         totals.add(total)
-        step = reach_step(groups[env, "geppo"]["runs"], np.mean(ppo["final"]), w["final"])
+        step = reach_step(groups[env, me]["runs"], np.mean(ppo["final"]), w["final"])
         if step is not None:
             saved.append(100 * (1 - step / total))
         out.append(f"| {env} | {fmt(ppo['final'])} | " + (f"{step:,} | {saved[-1]:.1f} % |" if step is not None
@@ -331,10 +360,10 @@ def reach(s):
     spread = f"**{min(saved):.1f} % to {max(saved):.1f} %** " if k > 1 else f"**{saved[0]:.1f} %** " if k else ""
     out.append(f"| **range over envs** | | | {spread}{reached} |")
     run = f"{totals.pop():,} steps" if len(totals) == 1 else "steps (its total_steps)"
-    out += ["", f"PPO's final return: the mean over its seeds of the return of its last {w['final']:,} steps. GePPO "
+    out += ["", f"{label(base)}'s final return: the mean over its seeds of the return of its last {w['final']:,} steps. {label(me)} "
             "reaches it at the first step (to the 10,000-step bin) where the mean over its seeds of the return, "
             f"smoothed by a trailing mean over the same {w['final']:,} steps, is at least that; samples saved: "
-            f"1 - that step / PPO's {run}."]
+            f"1 - that step / {label(base)}'s {run}."]
     return out
 
 
@@ -345,15 +374,15 @@ def headline(s):
     (authors_average; over every env) and in final return, over every env and without Ant,
     each with the bootstrap interval of that mean (bootstrap_mean_improvement: every env's and
     algorithm's seeds resampled independently)."""
-    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
-    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    groups, names, w, me = s["groups"], envs(s["groups"]), s["windows"], s["subject"]
+    bases = [b for b in s["bases"] if any((e, me) in groups and (e, b) in groups for e in names)]
     if not bases:
-        return ["No env has runs of GePPO and of a baseline: no improvement to average."]
+        return [f"No env has runs of {label(me)} and of a baseline: no improvement to average."]
     ants = [e for e in names if is_ant(e)]
     keeps = [("", lambda env: True)]
     if ants and len(ants) < len(names):
         keeps.append((f", without {', '.join(ants)}", lambda env: not is_ant(env)))
-    out = ["| mean over envs | " + " | ".join(f"GePPO vs {label(b)}" for b in bases) + " |",
+    out = ["| mean over envs | " + " | ".join(f"{label(me)} vs {label(b)}" for b in bases) + " |",
            "|---" * (1 + len(bases)) + "|"]
     for metric, name, rows in (("average", "average return throughout training", keeps[:1]),
                                ("authors", "average return throughout training, the authors' smoothed curves",
@@ -363,8 +392,8 @@ def headline(s):
         for suffix, keep in rows:
             cells = []
             for b in bases:
-                pairs = [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
-                         if keep(e) and (e, "geppo") in groups and (e, b) in groups]
+                pairs = [(groups[e, me][metric], groups[e, b][metric]) for e in names
+                         if keep(e) and (e, me) in groups and (e, b) in groups]
                 if not pairs:
                     cells.append("")
                     continue
@@ -391,25 +420,26 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
     runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and the middle 95 % of
     the draws of the first. So it says how often this code, run as the paper ran it, would have
     given the paper's number."""
-    groups, names = s["groups"], envs(s["groups"])
-    bases = [b for b in BASELINES if any((e, "geppo") in groups and (e, b) in groups for e in names)]
+    groups, names, me = s["groups"], envs(s["groups"]), s["subject"]
+    bases = [b for b in s["bases"] if any((e, me) in groups and (e, b) in groups for e in names)]
     if not bases:
-        return ["No env has runs of GePPO and of a baseline: no improvement to draw."]
-    pairs = lambda b, metric: [(groups[e, "geppo"][metric], groups[e, b][metric]) for e in names
-                               if (e, "geppo") in groups and (e, b) in groups]
+        return [f"No env has runs of {label(me)} and of a baseline: no improvement to draw."]
+    pairs = lambda b, metric: [(groups[e, me][metric], groups[e, b][metric]) for e in names
+                               if (e, me) in groups and (e, b) in groups]
     sizes = sorted({len(x) for b in bases for pair in pairs(b, "average") for x in pair})
     if sizes[0] <= k:
         return [f"Drawing {k} seeds (the paper's count) needs more than {k} seeds of every algorithm in every env; "
                 f"the fewest here are {sizes[0]}."]
     policies = {tuple(r["hidden_pi"]) for g in groups.values() for r in g["runs"]}
     policy = policies.pop() if len(policies) == 1 else None
-    paper = PAPER_IMPROVEMENT.get(policy)
+    paper = PAPER_IMPROVEMENT.get(policy) if me == "geppo" else None       # the paper's are GePPO's over PPO's
+    paper = paper if paper and all(b in paper for b in bases) else None
     seeds = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]} to {sizes[-1]}"
     row = lambda name, cell: f"| {name} | " + " | ".join(cell(b) for b in bases) + " |"
     hows = ((False, "without replacement"), (True, "with replacement"))
     means = {(metric, replace): {b: draw_means(pairs(b, metric), k, count, replace=replace) for b in bases}
              for metric in ("average", "authors") for replace, _ in hows}
-    out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"GePPO vs {label(b)}"),
+    out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"{label(me)} vs {label(b)}"),
            "|---" * (1 + len(bases)) + "|"]
     if paper:
         out.append(row("the paper's mean improvement over its six tasks", lambda b: f"{paper[b]:+.0f} %"))
@@ -422,7 +452,7 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
             *np.percentile(means["average", replace][b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
     E = len(pairs(bases[0], "average"))
     out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
-            f"and computes GePPO's mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
+            f"and computes {label(me)}'s mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
             "training and read off the authors' smoothed curves (the headline's first two rows): the result of a "
             f"{k}-seed experiment made with this code. Drawn without replacement, {k} distinct runs as in an "
             f"experiment, the draws share runs and spread less than independent {k}-seed experiments would (a "
@@ -445,14 +475,14 @@ def table(s, title=None, extra=False):
     of EXTRA too (left out by default so that the tables made before them, results/*.md, stay as they
     were), then per env each algorithm's per-seed numbers, steps reached and wall time. The windows are
     s["windows"] (run_windows): the defaults, or a quarter of a shorter run."""
-    groups, names, w = s["groups"], envs(s["groups"]), s["windows"]
+    groups, names, w, me = s["groups"], envs(s["groups"]), s["windows"], label(s["subject"])
     k = window_bins(w["final"])
     cut = w["length"] is not None and any(w[x] != v for x, v in DEFAULT_WINDOWS.items())
     out = [f"# {title or 'Results: ' + s['root']}", "",
            "Average return throughout training: mean over all 10,000-step bins of the training return (the paper's "
            f"metric); final return: mean of the last {f'{k} bins' if k > 1 else 'bin'} ({w['final']:,} steps); "
            "mean +- standard error over seeds. "
-           "GePPO vs a baseline: (GePPO - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
+           f"{me} vs a baseline: ({me} - baseline) / |baseline| of the means over seeds, and in brackets its 95 % "
            f"bootstrap interval over seeds ({RESAMPLES:,} resamples of each algorithm's seeds, drawn independently; "
            "percentile interval). TV step per update: the mean of eq. (27)'s TV distance per update over the first "
            f"and the last {w['edge']:,} steps, mean over seeds, beside the targets. Peak and end: the mean-over-seeds "
@@ -481,10 +511,10 @@ def table(s, title=None, extra=False):
                            f"{fmt(g['final'])} | {seeds} | {minutes} |")
         out.append("")
         for base, v in s["improvement"].get(env, {}).items():
-            n_g, n_b = len(groups[env, "geppo"]["runs"]), len(groups[env, base]["runs"])
+            n_g, n_b = len(groups[env, s["subject"]]["runs"]), len(groups[env, base]["runs"])
             ci = s["interval"][env][base]
-            out += [f"GePPO over {label(base)}: {v:+.1f} % in average return throughout training "
-                    f"((GePPO - {label(base)}) / |{label(base)}|); "
+            out += [f"{me} over {label(base)}: {v:+.1f} % in average return throughout training "
+                    f"(({me} - {label(base)}) / |{label(base)}|); "
                     + (f"95 % bootstrap interval over seeds {fmt_interval(ci)} %" if ci else "no bootstrap interval")
                     + f" ({n_g} and {n_b} seeds)", ""]
     if s["partial"]:

@@ -11,6 +11,8 @@ import pytest
 from geppo_lab import plot
 from geppo_lab import stats
 from geppo_lab import tables
+from geppo_lab import cli
+from geppo_lab import rundir
 
 from geppo_lab.tests.helpers import NAN, PAIRS, brute_force_draws, fake_run, make_fake_sweep, write_run
 
@@ -115,8 +117,9 @@ def test_summarise_refuses_duplicate_seeds_and_mixed_settings(tmp_path):
         tables.summarise(str(tmp_path))
     cfg = os.path.join(tmp_path, "b", "nested", "Hopper-v4__geppo__0", "config.json")
     json.dump({**json.load(open(cfg)), "seed": 1, "gamma": 0.99}, open(cfg, "w"))       # another setting, not a seed
-    with pytest.raises(SystemExit, match="distinct seeds .*they differ in gamma\\)"):
-        tables.summarise(str(tmp_path))
+    s = tables.summarise(str(tmp_path))               # two variants: never averaged together
+    assert {k: [r["seed"] for r in g["runs"]] for k, g in s["groups"].items()} == {
+        ("Hopper-v4", "geppo"): [0], ("Hopper-v4", "geppo gamma=0.99"): [1]}
     json.dump({k: v for k, v in json.load(open(cfg)).items() if k != "gamma"} | {"env_kwargs": {}}, open(cfg, "w"))
     assert [r["seed"] for r in tables.summarise(str(tmp_path))["groups"][("Hopper-v4", "geppo")]["runs"]] == [0, 1]   # env_kwargs {} as absent
     open(cfg, "w").write('{"env": "Hopper-v4"')
@@ -445,3 +448,59 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
     readme.write_text(f"<!-- geppo_lab.plot {root} : draws -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
     assert "needs more than 5 seeds" in readme.read_text() and tables.readme_blocks(readme.read_text()) == readme.read_text()
+
+
+def test_a_variant_is_named_by_the_settings_it_changes_and_tabled_against_any_other(tmp_path, capsys):
+    """rundir.variant names a run by its algo and the settings it changes off geppo.Settings'
+    defaults; the tables group by (env, variant) over several roots, and plot --base compares
+    a variant with GePPO: its own columns, improvement, headline, reach and robust rows."""
+    assert rundir.variant({"algo": "geppo", "weights": "optimal-ess", "n": 1024, "eps": 0.1}) == "geppo"
+    assert rundir.variant({"algo": "ppo", "B": 4, "dtype": "float64", "alpha": 0.03}) == "ppo B=4 dtype=float64"
+    assert rundir.variant({"algo": "geppo", "weights": "uniform-2b-1", "hidden_pi": [400, 300]}) == \
+        "geppo weights=uniform-2b-1"                                    # per-task settings name no variant
+    assert set(cli.DERIVED) | set(cli.PER_TASK) <= set(rundir.UNNAMED)
+    make_fake_sweep(str(tmp_path / "main"))
+    for seed, returns in ((0, [20] * 6), (1, [40] * 6)):                 # Hopper's GePPO averages 100 and 200
+        d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", seed, returns)
+        cfg = os.path.join(d, "config.json")
+        json.dump({**json.load(open(cfg)), "weights": "uniform-2b-1"}, open(cfg, "w"))
+    s = tables.summarise([str(tmp_path / "main"), str(tmp_path / "theorem3")])
+    assert ("Hopper-v4", "geppo weights=uniform-2b-1") in s["groups"] and ("Hopper-v4", "geppo") in s["groups"]
+    assert s["root"] == f"{tmp_path / 'main'}, {tmp_path / 'theorem3'}"
+    md = tmp_path / "t.md"
+    plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), "--table", "--no-plots", "--extra",
+               "--base", "geppo", "--envs", "Hopper-v4", "--md", str(md)])
+    text = md.read_text()
+    assert "| env | seeds | GePPO | GePPO weights=uniform-2b-1 | GePPO weights=uniform-2b-1 vs GePPO |" in text
+    assert "| Hopper-v4 | 2 | 150.0 +- 50.0 | 30.0 +- 10.0 | -80.0 % " in text and "| PPO" not in text
+    assert "| average return throughout training | -80.0 % " in text and "P(GePPO weights=uniform-2b-1 > X)" in text
+    assert "## Samples to reach GePPO's final return" in text
+    # without --variant, the one variant that changes a setting; a name that is not there is an error
+    for argv, message in ((["--base", "geppo", "ppo", "ppo-adapt"], None),
+                          (["--base", "geppo", "--variant", "geppo B=4"], "--variant geppo B=4: no such variant"),
+                          (["--base", "gepo"], "--base gepo: no such variant")):
+        if message is None:
+            plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), "--table", "--no-plots", *argv])
+            assert "| GePPO weights=uniform-2b-1 vs PPO | GePPO weights=uniform-2b-1 vs PPO-Adapt |" in \
+                capsys.readouterr().out
+            continue
+        with pytest.raises(SystemExit):
+            plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), "--table", "--no-plots", *argv])
+        assert message in capsys.readouterr().err
+
+
+def test_variants_shared_by_every_run_name_none_and_per_task_settings_split_groups(tmp_path):
+    """A table of runs that all change one setting (the shipped float64 runs) names them by their
+    algorithm, as before; runs of one variant that differ in a per-task setting (n) are two groups,
+    each named by its value."""
+    for algo in ("geppo", "ppo"):
+        d = fake_run(str(tmp_path / "f64"), "Hopper-v4", algo, 0, [10] * 6)
+        cfg = os.path.join(d, "config.json")
+        json.dump({**json.load(open(cfg)), "dtype": "float64"}, open(cfg, "w"))
+    assert set(tables.summarise(str(tmp_path / "f64"))["groups"]) == {("Hopper-v4", "geppo"), ("Hopper-v4", "ppo")}
+    fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 0, [10] * 6)
+    d = fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 1, [10] * 6)
+    cfg = os.path.join(d, "config.json")
+    json.dump({**json.load(open(cfg)), "n": 5000}, open(cfg, "w"))
+    assert set(tables.summarise(str(tmp_path / "n"))["groups"]) == {("Hopper-v4", "geppo n=10000"),
+                                                                    ("Hopper-v4", "geppo n=5000")}
