@@ -12,19 +12,11 @@ Ctrl-C (or SIGTERM) asks every run to checkpoint and stop; twice: stop at once.
 The queue is seed-major (for seed: for env: for algo), so a sweep cut short stays
 balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
 
-On a cluster, give each task of a job array one run of the same queue (K = envs x
-algos x seeds runs; --dry-run prints K). For Slurm, `sbatch --array=0-17 sweep.sbatch`:
-
-    #!/bin/bash
-    #SBATCH --cpus-per-task=1
-    #SBATCH --time=4:00:00
-    #SBATCH --signal=B:INT@300
-    exec python -m geppo_lab.sweep --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
-        --seeds 0 1 2 --root runs/sweep --jobs 1 --index $SLURM_ARRAY_TASK_ID
-
-(`--signal=B:INT@300` lets each run checkpoint 5 minutes before the time limit;
-resubmit the same array to continue.) With Ray, wrap subprocess.run of each
-`--index I` command in a `@ray.remote(num_cpus=1)` task.
+A variant is a setting swept under a root of its own: the flags after -- (e.g. --weights
+uniform-2b-1 with --algos geppo: Theorem 3's weights), which --dry-run names as the tables
+will ("geppo weights=uniform-2b-1"); plot.py --base geppo tables it against GePPO. On a
+cluster, each task of a job array runs one --index of the queue: geppo_lab/slurm/sweep.sbatch
+(docs/cluster.md).
 """
 import argparse
 import glob
@@ -40,7 +32,8 @@ import numpy as np
 from geppo import ALGOS
 from geppo_lab.cli import CLI_ONLY, parse_args, configure
 from geppo_lab.envs import CheckedEnv, make_env
-from geppo_lab.rundir import GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint, NOT_SETTINGS
+from geppo_lab.rundir import (GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint,
+                              variant, NOT_SETTINGS)
 from geppo_lab.runs import geppo_command
 from geppo_lab.tables import parse_seeds
 
@@ -167,6 +160,8 @@ def main(argv=None):
     made = set()
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
         setting = run_settings(p, env, algo, extra, made)
+        if args.dry_run:
+            print(f"{env} {algo}: the variant '{variant({**setting, 'algo': algo})}' (as plot.py's tables name it)")
         for out in sorted(glob.glob(os.path.join(glob.escape(args.root), run_name(env, algo, "[0-9]*")))):
             other = other_setting(out, setting)
             if other:

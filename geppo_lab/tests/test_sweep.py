@@ -28,7 +28,16 @@ def test_seed_ranges_queue_as_plot_reads_them(capsys):
     from geppo_lab import sweep
     assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0-2", "5", "1", "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith("4 runs") and [line.split("--seed ")[1].split()[0] for line in lines[1:]] == ["0", "1", "2", "5"]
+    assert lines[0].startswith("4 runs") and [line.split("--seed ")[1].split()[0] for line in lines[1:]
+                                              if line.startswith("[")] == ["0", "1", "2", "5"]
+
+
+def test_dry_run_names_the_variant_as_the_tables_will(capsys):
+    """A sweep of changed settings says which variant its runs are: the name plot.py's tables give
+    them (rundir.variant), so --base/--variant can be given before a run is made."""
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "geppo", "--seeds", "0", "--dry-run", "--",
+                       "--weights", "uniform-2b-1", "--n", "512"]) == 0
+    assert "Pendulum-v1 geppo: the variant 'geppo weights=uniform-2b-1'" in capsys.readouterr().out
 
 def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
