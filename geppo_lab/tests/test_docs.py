@@ -260,3 +260,24 @@ def test_remade_runs_have_the_numbers_the_readme_reported_before():
     # every shipped run in a v4 id is a remade one: 4 tasks x 3 algorithms x 5 seeds
     assert {k for k in now if k[0].endswith("-v4")} == set(common) and len(common) == 60 and len(before) > 80
     assert {k: now[k] for k in common} == {k: before[k] for k in common}
+
+
+def test_the_extending_page_s_weight_scheme_works(monkeypatch):
+    """docs/extending.md's worked example, nu_i proportional to 0.5^i over M = 4, as its code
+    blocks are written: the scheme, its branch in policy_weights, its test; then the command
+    line trains with it (cli.configure: M = 4 and Lemma 4's eps)."""
+    section = read_doc("docs/extending.md").split("## A weight scheme")[1].split("\n## ")[0]
+    scheme, branch, test = re.findall(r"```python\n(.*?)```", section, re.S)
+    space = dict(vars(weights))
+    exec(scheme, space)
+    exec("def policy_weights(scheme, B, M_max=10, prune=0.01):\n" + branch
+         + "    return real(scheme, B, M_max, prune)\n", space := {**space, "real": weights.policy_weights})
+    monkeypatch.setattr(weights, "SCHEMES", space["SCHEMES"])
+    monkeypatch.setattr(weights, "policy_weights", space["policy_weights"])
+    monkeypatch.setitem(cli.CHOICES, "weights", space["SCHEMES"])
+    tests = {"weights": weights, "np": __import__("numpy"), "pytest": pytest}
+    exec(test, tests)
+    [run_test] = [f for name, f in tests.items() if name.startswith("test_")]
+    run_test()
+    cfg = cli.configure(*cli.parse_args(["--weights", "halving"]))
+    assert cfg.M == 4 and cfg.eps == pytest.approx(0.2 * 15 / 26) and f"{cfg.eps:.3f}" in section

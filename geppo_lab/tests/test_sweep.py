@@ -340,3 +340,31 @@ def test_a_run_another_process_holds_is_busy_whether_new_or_resumed(tmp_path, ca
     assert code == 0 and f"[0] skip {d}: a geppo.py process is writing to it" in out, out
     assert "1 busy in another process" in out and "0 failed" in out
     assert sorted(os.listdir(d)) == before
+
+
+SBATCH = os.path.join(HERE, "docs", "sweep.sbatch")
+
+
+def test_the_slurm_script_runs_its_array_tasks_run_and_sizes_each_env_s_array(tmp_path):
+    """docs/sweep.sbatch as Slurm runs it (SLURM_ARRAY_TASK_ID set): task 1 of a two-run queue
+    makes run 1 of the sweep's queue, exactly that one, with the given Python. On a login node
+    (no task id) it submits one array per env, sized by the dry run and timed by the env's
+    speed: sbatch, here a stand-in that records its arguments."""
+    variables = dict(PYTHON=sys.executable, ENVS="Pendulum-v1", ALGOS="geppo ppo", SEEDS="0", ROOT=str(tmp_path / "root"),
+                     FLAGS="--total-steps 512 --n 256 --minibatches 8 --epochs 1")
+    done = subprocess.run(["bash", SBATCH], cwd=HERE, env=repo_env(**variables, SLURM_ARRAY_TASK_ID="1"),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert os.listdir(tmp_path / "root") == ["Pendulum-v1__ppo__0"]
+    assert {"config.json", "progress.csv", "checkpoint.npz"} <= set(os.listdir(tmp_path / "root" / "Pendulum-v1__ppo__0"))
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "submitted"}\n')
+    (bin_dir / "sbatch").chmod(0o755)
+    env = repo_env(**{**variables, "ENVS": "Pendulum-v1 Humanoid-v5"})
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
+    done = subprocess.run(["bash", "docs/sweep.sbatch"], cwd=HERE, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "submitted").read_text().splitlines() == [
+        "--array=0-1 --time=60 --export=ALL,ENVS=Pendulum-v1 docs/sweep.sbatch",
+        "--array=0-1 --time=42 --export=ALL,ENVS=Humanoid-v5 docs/sweep.sbatch"]
