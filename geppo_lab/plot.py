@@ -11,10 +11,8 @@ and the results tables, from the run directories under ROOT (any depth).
     python -m geppo_lab.plot --readme README.md              # refill the README's results tables from the shipped logs
     python -m geppo_lab.plot results/runs runs/theorem3 --seeds 0-4 --table --no-plots --base geppo   # a variant vs GePPO
 
-Runs are grouped by (env, variant) from config.json; a group's runs are its seeds. A
-variant is the algorithm and the settings it changes ("geppo", "geppo weights=uniform-2b-1",
-see tables.summarise); GePPO is compared with PPO and PPO-Adapt, and --base (with
---variant) compares any variant with any other, from any number of roots.
+Runs are grouped by (env, variant) from config.json, a group's runs its seeds; a variant is
+the algorithm and the settings it changes ("geppo weights=uniform-2b-1", tables.summarise).
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
 2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
@@ -46,8 +44,8 @@ import os
 
 from geppo_lab.rundir import file_name
 from geppo_lab.stats import BIN, WINDOW, window_bins, run_window, group_curve
-from geppo_lab.tables import LOOK, EXTRA, README_BLOCK, BASELINES, summarise, parse_seeds, table, readme_blocks, envs, env_runs
-from geppo_lab.tables import label as label_of
+from geppo_lab.tables import (LOOK, EXTRA, README_BLOCK, BASELINES, summarise, parse_seeds, table, readme_blocks, envs,
+                              env_runs, label as label_of)
 
 
 def steps_label(x, pos=None):
@@ -83,8 +81,7 @@ def plot(s, out, window=None):
             for (e, variant), g in s["groups"].items():
                 if e == env:
                     x, m, h = group_curve(g["runs"], what, w)
-                    algo, _, changes = variant.partition(" ")
-                    label, color = LOOK.get(algo, (algo, None)) if not changes else (label_of(variant), None)
+                    label, color = label_of(variant), LOOK.get(variant, (None, None))[1]
                     line, = ax.plot(x, m, color=color, marker="o" if len(x) < 3 else None,
                                     label=f"{label} (n={len(g['runs'])})")
                     if h is not None:
@@ -119,11 +116,10 @@ def plot(s, out, window=None):
 
 
 def figure_dir(root, results=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")):
-    """Where the figures of root go by default: root itself, unless it lies in the repository's
-    results/ (tracked by git: shipped runs stay as they were), then runs/figures/ROOT (ignored)."""
-    inside = os.path.commonpath([os.path.realpath(root), os.path.realpath(results)]) == os.path.realpath(results)
-    return os.path.join("runs", "figures", os.path.relpath(os.path.realpath(root), os.path.dirname(results))) \
-        if inside else root
+    """The figures' default place: root, or runs/figures/ROOT for a root in results/ (tracked by git)."""
+    real, results = os.path.realpath(root), os.path.realpath(results)
+    inside = os.path.commonpath([real, results]) == results
+    return os.path.join("runs", "figures", os.path.relpath(real, os.path.dirname(results))) if inside else root
 
 
 def main(argv=None):
@@ -170,8 +166,6 @@ def main(argv=None):
         return print(f"{args.readme}: {len(README_BLOCK.findall(text))} results blocks refilled")
     if not args.root:
         p.error("give ROOT, the directory of the runs (or --readme FILE)")
-    if args.base and args.variant in args.base:
-        p.error(f"--variant {args.variant} is one of --base: compare it with another")
     for flag, path in (("--out", args.out), ("--md", args.md and os.path.dirname(args.md))):
         if path and os.path.exists(path) and not os.path.isdir(path):
             p.error(f"{flag} {path} is a file; give a directory")
@@ -181,18 +175,12 @@ def main(argv=None):
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
     seeds = args.seeds and parse_seeds(args.seeds)
-    subject, bases = "geppo", BASELINES
-    if args.base or args.variant:                # the variants there first (no bases: no bootstrap yet)
-        names = {v for _, v in summarise(args.root, args.partial, args.envs, seeds, bases=())["groups"]}
-        others = sorted(names - set(args.base or ()))
-        changed = [v for v in others if " " in v] if len(others) > 1 else others     # a variant of settings changed
-        subject = args.variant or ("geppo" if not args.base else changed[0] if len(changed) == 1 else None)
-        for flag, name in [("--variant", subject)] + [("--base", b) for b in args.base or ()]:
-            if name not in names:
-                p.error(f"{flag} {name}: no such variant under {', '.join(args.root)}; the variants there: "
-                        + ", ".join(sorted(names)) if name else
-                        f"--base {' '.join(args.base)}: say which of {', '.join(others)} to compare with --variant")
-        bases = args.base or BASELINES
+    subject, bases = args.variant or "geppo", args.base or BASELINES
+    if args.base and not args.variant:      # the one variant there that is no base, or the one that changes a setting
+        others = sorted({v for _, v in summarise(args.root, args.partial, args.envs, seeds, bases=())["groups"]} - set(bases))
+        if len(others) != 1 and len(others := [v for v in others if " " in v]) != 1:
+            p.error(f"--base {' '.join(bases)}: say which of the variants {', '.join(others)} to compare, with --variant")
+        subject = others[0]
     s = summarise(args.root, args.partial, args.envs, seeds, subject, bases, args.base and [subject, *bases])
     if not s["groups"]:
         p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {', '.join(args.root)}"

@@ -393,23 +393,19 @@ NOT_SETTINGS = ("env", "algo", "seed", "out", "command", "versions", "blas", "co
                 "episodes", "resume_exact", "resume_note", "resumes", "inexact_resumes")
 
 
-# settings that name no variant (variant): the run's identity, what cli.configure derives (DERIVED, and
-# eps by Lemma 4) and what has per-task defaults (cli.PER_TASK); runs that differ in one of these are
-# told apart by it where they are tabled together (tables.summarise)
+# settings that name no variant: the run's identity, what cli.configure derives (DERIVED, eps) and what has
+# per-task defaults (cli.PER_TASK); runs tabled together that differ in one are told apart by it (tables.summarise)
 UNNAMED = ("algo", "seed", "nu", "M", "adaptive_lr", "eps", "n", "lr_actor", "std_mult", "hidden_pi", "hidden_v")
 
 
-def setting_text(x):
-    """A setting's value as a variant names it: 400-300, 0.99, uniform-2b-1, True."""
+def setting_text(x):      # a setting's value as a variant names it: 400-300, 0.99, uniform-2b-1, True
     return "-".join(map(setting_text, x)) if isinstance(x, (list, tuple)) else f"{x:g}" if isinstance(x, float) \
         else str(x)
 
 
 def variant(cfg):
-    """A run's variant (cfg: config.json's dict, or the settings a sweep gives): its algo, then
-    name=value for each geppo.Settings field (but UNNAMED) that cfg sets off its default, in the
-    fields' order: 'geppo', 'ppo-adapt', 'geppo weights=uniform-2b-1', 'geppo B=4 dtype=float64'.
-    A key cfg lacks is at its default (geppo.ADDED gives the value of runs made before it)."""
+    """A run's variant (cfg: config.json's dict): its algo, then name=value for each geppo.Settings field
+    but UNNAMED set off its default (a key cfg lacks is at it): 'geppo', 'geppo B=4 dtype=float64'."""
     cfg = {**ADDED, **cfg}
     return " ".join([cfg["algo"]] + [f"{f.name}={setting_text(cfg[f.name])}" for f in dataclasses.fields(geppo.Settings)
                                      if f.name not in UNNAMED and f.name in cfg and rounded(cfg[f.name]) != rounded(f.default)])

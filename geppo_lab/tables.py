@@ -92,24 +92,20 @@ def seeds_text(seeds):
 
 
 def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases=BASELINES, variants=None):
-    """The runs under root (a directory, or a list of them) grouped by (env, variant), with each
-    group's per-seed metrics, and per env the subject's (GePPO's) relative improvement in average
-    return throughout training over each of bases and its bootstrap interval. A run's variant is
-    rundir.variant's name of it (its algo and the settings it changes: 'geppo',
-    'geppo weights=uniform-2b-1') without the settings that every run tabled shares (runs all of
-    float64 are 'geppo' and 'ppo' among themselves); runs of one variant that still differ in a
-    setting (n, eps, total_steps, a hidden size, ...) are told apart by it, its value added to
-    their names: runs of different settings are never averaged together. variants: the names of
-    the variants to keep (default every one). only: a list of envs to keep, in the order to table them (default
+    """The runs under root (a directory, or a list) grouped by (env, variant), with each group's
+    per-seed metrics, and per env the subject's relative improvement in average return throughout
+    training over each of bases and its bootstrap interval. A variant is rundir.variant's name but
+    the settings every run tabled changes (float64 runs alone are 'geppo', 'ppo'), and runs of one
+    that differ in a setting (n, total_steps, ...) get its value added: runs of different settings
+    are never averaged together. variants: the variants to keep (default all). only: a list of envs to keep, in the order to table them (default
     every env under root, sorted); an env in it with no run under root is an error. seeds: the
     seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
     more seeds are added beside them; a seed with no run is no error (each row says how many
     seeds it has), but seeds none of which has a run are."""
     roots = [root] if isinstance(root, str) else list(root)
     root = ", ".join(roots)
-    for r in roots:
-        if not os.path.isdir(r):
-            raise SystemExit(f"error: {r} is not a directory")
+    if missing := [r for r in roots if not os.path.isdir(r)]:
+        raise SystemExit(f"error: {missing[0]} is not a directory")
     runs = [load_run(d) for r in roots for d, _, files in sorted(os.walk(r)) if {"config.json", "progress.csv"} <= set(files)]
     if seeds is not None:
         kept = [r for r in runs if r["seed"] in seeds]
@@ -127,18 +123,20 @@ def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases
     env_rank = (lambda e: only.index(e)) if only else (lambda e: 0)
     named = [r for r in runs if r["steps"] and (r["finished"] or partial)]
     shared = set.intersection(*(set(r["variant"].split(" ")[1:]) for r in named)) if named else set()
+    groups = {}
     for r in named:           # what every run tabled changes names none of them
         r["variant"] = " ".join(x for x in r["variant"].split(" ") if x not in shared)
-    groups = {}
-    for r in named:           # runs of one variant that differ in a setting, told apart by it
         groups.setdefault((r["env"], r["variant"]), []).append(r)
-    for rs in groups.values():
+    for rs in groups.values():    # runs of one variant that differ in a setting, told apart by it
         for k in sorted(k for k in set().union(*(r["settings"] for r in rs)) if len({r["settings"].get(k) for r in rs}) > 1):
             for r in rs:
                 r["variant"] += f" {k}=" + (setting_text(json.loads(r["settings"][k])) if k in r["settings"] else "none")
     order = lambda r: (env_rank(r["env"]), r["env"], ALGOS.index(r["algo"]) if r["algo"] in ALGOS else 9,
                        r["algo"], r["variant"], r["seed"])
     runs.sort(key=order)
+    if variants and (missing := [v for v in variants if v not in {r["variant"] for r in named}]):
+        raise SystemExit(f"error: no variant {missing[0]!r} under {root} (the variants there: "
+                         f"{', '.join(sorted({r['variant'] for r in named}))})")
     groups = {}
     for r in runs:
         if r["steps"] and (r["finished"] or partial) and not np.isfinite(r["curve"]).any():
@@ -215,13 +213,11 @@ def peak_end(runs, window=WINDOW):
 
 
 def algorithms(groups):
-    """The variants of groups, each algorithm's together, in ALGOS' order."""
     rank = lambda v: ALGOS.index(v.split(" ")[0]) if v.split(" ")[0] in ALGOS else 9
     return sorted({a for _, a in groups}, key=lambda v: (rank(v), v.split(" ")[0], v))
 
 
 def label(variant):
-    """A variant's name in a table: GePPO, PPO-Adapt, GePPO weights=uniform-2b-1."""
     algo, _, changes = variant.partition(" ")
     return LOOK.get(algo, (algo,))[0] + (" " + changes if changes else "")
 
@@ -329,8 +325,7 @@ def robust(s):
     return out
 
 
-def reach_base(s):
-    """The variant whose final return reach() measures the subject's samples against: PPO, or the first base."""
+def reach_base(s):        # the variant whose final return reach() measures the subject against
     return "ppo" if "ppo" in s.get("bases", BASELINES) else s["bases"][0]
 
 

@@ -476,17 +476,21 @@ def test_a_variant_is_named_by_the_settings_it_changes_and_tabled_against_any_ot
     assert "| average return throughout training | -80.0 % " in text and "P(GePPO weights=uniform-2b-1 > X)" in text
     assert "## Samples to reach GePPO's final return" in text
     # without --variant, the one variant that changes a setting; a name that is not there is an error
+    d = fake_run(str(tmp_path / "f"), "Hopper-v4", "geppo", 0, [1] * 6)
+    json.dump({**json.load(open(os.path.join(d, "config.json"))), "dtype": "float64"}, open(os.path.join(d, "config.json"), "w"))
     for argv, message in ((["--base", "geppo", "ppo", "ppo-adapt"], None),
-                          (["--base", "geppo", "--variant", "geppo B=4"], "--variant geppo B=4: no such variant"),
-                          (["--base", "gepo"], "--base gepo: no such variant")):
+                          (["--base", "geppo", "--variant", "geppo B=4"], "no variant 'geppo B=4' under"),
+                          (["--base", "gepo"], "no variant 'gepo' under")):
         if message is None:
             plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), "--table", "--no-plots", *argv])
             assert "| GePPO weights=uniform-2b-1 vs PPO | GePPO weights=uniform-2b-1 vs PPO-Adapt |" in \
                 capsys.readouterr().out
             continue
-        with pytest.raises(SystemExit):
+        with pytest.raises(SystemExit, match=message):
             plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), "--table", "--no-plots", *argv])
-        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):                      # two variants that change a setting: say which
+        plot.main([str(tmp_path / "main"), str(tmp_path / "theorem3"), str(tmp_path / "f"), "--table", "--base", "ppo"])
+    assert "say which of the variants geppo dtype=float64, geppo weights=uniform-2b-1" in capsys.readouterr().err
 
 
 def test_variants_shared_by_every_run_name_none_and_per_task_settings_split_groups(tmp_path):
