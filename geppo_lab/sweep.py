@@ -154,9 +154,9 @@ def main(argv=None):
         queue = [queue[args.index]]          # a job array's task checks its own run only
     elif args.dry_run:
         print(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
-    # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
-    # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
-    # must have the settings this sweep gives
+    # a root holds one setting: a resume would keep the old one beside new runs (the directories
+    # are named by env, algo and seed only), so every run of (env, algo) under the root, queued
+    # or not, must have the settings this sweep gives; a variant gets a root of its own
     made = set()
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
         setting = run_settings(p, env, algo, extra, made)

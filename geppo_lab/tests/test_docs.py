@@ -205,13 +205,13 @@ def test_readme_results_are_the_shipped_logs():
 
 
 def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
-    """results/results.md, results/results_ten_seeds.md and results/results_wide.md are, byte
-    for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
+    """results/results.md, results/results_ten_seeds.md, results/results_wide.md and the ablation's
+    results/results_theorem3.md (two roots: a variant against GePPO) are, byte for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
     docs/ make of the shipped logs now."""
     commands = [c for page in doc_files()
-                for c in re.findall(r"^python -m geppo_lab\.plot (\S+ --table .*--md (\S+))$", read_doc(page), re.M)]
+                for c in re.findall(r"^python -m geppo_lab\.plot ((?:\S+ )+?--table .*--md (\S+))$", read_doc(page), re.M)]
     assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
-                                                "results/results_wide.md"]
+                                                "results/results_theorem3.md", "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
     for line, md in commands:
         argv = shlex.split(line)
