@@ -181,7 +181,7 @@ def main(argv=None):
         if len(others) != 1 and len(others := [v for v in others if " " in v]) != 1:
             p.error(f"--base {' '.join(bases)}: say which of the variants {', '.join(others)} to compare, with --variant")
         subject = others[0]
-    s = summarise(args.root, args.partial, args.envs, seeds, subject, bases, args.base and [subject, *bases])
+    s = summarise(args.root, args.partial, args.envs, seeds, subject, bases, (args.base or args.variant) and [subject, *bases])
     if not s["groups"]:
         p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {', '.join(args.root)}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))

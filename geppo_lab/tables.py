@@ -166,7 +166,7 @@ def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases
                 interval.setdefault(env, {})[base] = bootstrap_improvement(g, b)
     return {"root": root, "groups": table, "partial": [r for r in runs if not r["finished"]],
             "partial_included": partial, "improvement": imp, "interval": interval, "seeds": seeds, "windows": w,
-            "subject": subject, "bases": tuple(bases)}
+            "subject": subject, "bases": tuple(bases), "shared": sorted(shared)}
 
 
 def envs(groups):
@@ -486,7 +486,8 @@ def table(s, title=None, extra=False):
            + (f" These windows are cut to a quarter of the shortest run ({w['length']:,} steps), in whole bins "
               f"(at least one); full-length runs get {DEFAULT_WINDOWS['final']:,}, {DEFAULT_WINDOWS['edge']:,} and "
               f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
-           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else ""), ""]
+           + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else "")
+           + (f" Every run here has {', '.join(s['shared'])}, which the names leave out." if s.get("shared") else ""), ""]
     for kind in KINDS + EXTRA * extra:
         heading, lines = section(s, kind)
         out += [heading, ""] + lines + [""]

@@ -501,7 +501,9 @@ def test_variants_shared_by_every_run_name_none_and_per_task_settings_split_grou
         d = fake_run(str(tmp_path / "f64"), "Hopper-v4", algo, 0, [10] * 6)
         cfg = os.path.join(d, "config.json")
         json.dump({**json.load(open(cfg)), "dtype": "float64"}, open(cfg, "w"))
-    assert set(tables.summarise(str(tmp_path / "f64"))["groups"]) == {("Hopper-v4", "geppo"), ("Hopper-v4", "ppo")}
+    s = tables.summarise(str(tmp_path / "f64"))
+    assert set(s["groups"]) == {("Hopper-v4", "geppo"), ("Hopper-v4", "ppo")}
+    assert "Every run here has dtype=float64, which the names leave out." in tables.table(s)
     fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 0, [10] * 6)
     d = fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 1, [10] * 6)
     cfg = os.path.join(d, "config.json")
