@@ -209,7 +209,8 @@ def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, mo
     results/results_theorem3.md (two roots: a variant against GePPO) are, byte for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
     docs/ make of the shipped logs now."""
     commands = [c for page in doc_files()
-                for c in re.findall(r"^python -m geppo_lab\.plot ((?:\S+ )+?--table .*--md (\S+))$", read_doc(page), re.M)]
+                for c in re.findall(r"^python -m geppo_lab\.plot ((?:\S+ )+?--table .*--md (\S+))$", read_doc(page), re.M)
+                if c[1].startswith("results/")]             # a table of the shipped logs, not of the user's runs/
     assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
                                                 "results/results_theorem3.md", "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
