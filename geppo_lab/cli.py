@@ -65,8 +65,9 @@ def read_config(parser, run_dir):
                         or abs(sum(c["nu"]) - 1) > 1e-9):          # a distribution over the policies' ages
         problem = "its algo, dtype, nu or M is not one geppo.py writes"
     if missing and missing[0] in {f.name for f in dataclasses.fields(geppo.Settings)} - set(geppo.ADDED):
-        parser.error(f"{path} has no '{missing[0]}', a setting added to geppo.Settings after the run was made: give "
-                     f"geppo.ADDED the value runs made before it had (see docs/extending.md)")
+        parser.error(f"{path}: it has no '{missing[0]}': if that setting was added to geppo.Settings after the run "
+                     "was made, give geppo.ADDED the value runs made before it had (docs/extending.md); else the "
+                     "file was changed: restore it as geppo.py wrote it, or start a new run")
     if problem:
         parser.error(f"{path}: {problem}; restore the file as geppo.py wrote it, or start a new run")
     return argparse.Namespace(**c)

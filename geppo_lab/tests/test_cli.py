@@ -400,4 +400,5 @@ def test_a_setting_without_its_help_comment_still_makes_its_flag(monkeypatch, ca
     with pytest.raises(SystemExit):
         cli.main(["--report", os.path.join(HERE, "results", "runs", "Hopper-v4__geppo__0")])
     err = capsys.readouterr().err
-    assert "give geppo.ADDED the value" in err and "restore" not in err
+    assert "it has no 'window_scale': if that setting was added to geppo.Settings after the run was made, give " \
+        "geppo.ADDED the value" in " ".join(err.split())
