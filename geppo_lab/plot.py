@@ -2,15 +2,17 @@
 and the results tables, from the run directories under ROOT (any depth).
 
     python -m geppo_lab.plot runs/sweep                      # ROOT/<env>_return.png and ROOT/<env>_tv.png
-    python -m geppo_lab.plot runs/sweep --table              # also print the tables and write ROOT/results.md
+    python -m geppo_lab.plot runs/sweep --table              # also print the tables (--md FILE: write them too)
     python -m geppo_lab.plot runs/sweep --table --no-plots   # the tables alone: needs only numpy and scipy
     python -m geppo_lab.plot results/runs --table --no-plots --envs HalfCheetah-v4 Hopper-v4 --title "Main" --md main.md
     python -m geppo_lab.plot results/runs --table --no-plots --seeds 0-4    # seeds 0 to 4 only (also: --seeds 0 2 5-9)
     python -m geppo_lab.plot results/runs --table --no-plots --extra        # also: headline interval, five-seed draws, ...
     python -m geppo_lab.plot runs/sweep --out figs --window 100000 --partial
     python -m geppo_lab.plot --readme README.md              # refill the README's results tables from the shipped logs
+    python -m geppo_lab.plot results/runs runs/theorem3 --seeds 0-4 --table --no-plots --base geppo   # a variant vs GePPO
 
-Runs are grouped by (env, algo) from config.json; a group's runs are its seeds.
+Runs are grouped by (env, variant) from config.json, a group's runs its seeds; a variant is
+the algorithm and the settings it changes ("geppo weights=uniform-2b-1", tables.summarise).
 A run's curve bins progress.csv by steps (bins of 10,000; see binned_curve).
 Plots smooth it with a trailing mean over --window steps (default 204,800 =
 2048 x 100, the window of the authors' plot_utils.py, or a quarter of a shorter
@@ -43,7 +45,8 @@ import sys
 
 from geppo_lab.rundir import file_name
 from geppo_lab.stats import BIN, WINDOW, window_bins, run_window, group_curve
-from geppo_lab.tables import LOOK, EXTRA, README_BLOCK, summarise, parse_seeds, table, readme_blocks, envs, env_runs
+from geppo_lab.tables import (LOOK, EXTRA, README_BLOCK, BASELINES, summarise, parse_seeds, table, readme_blocks, envs,
+                              env_runs, label as label_of)
 
 
 def steps_label(x, pos=None):
@@ -100,10 +103,10 @@ def plot(s, out, window=None):
         policy = "" if sizes == {"64-64"} else f", policy {', '.join(sorted(sizes))}"     # Appendix E's is 400-300
         for what, name, ylabel in (("curve", "return", "training return"), ("tv", "tv", "TV distance per update")):
             fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=150)
-            for (e, algo), g in s["groups"].items():
+            for (e, variant), g in s["groups"].items():
                 if e == env:
                     x, m, h = group_curve(g["runs"], what, w)
-                    label, color = LOOK.get(algo, (algo, None))
+                    label, color = label_of(variant), LOOK.get(variant, (None, None))[1]
                     line, = ax.plot(x, m, color=color, marker="o" if len(x) < 3 else None,
                                     label=f"{label} (n={len(g['runs'])})")
                     if h is not None:
@@ -139,25 +142,40 @@ def plot(s, out, window=None):
             print(f"wrote {path}")
 
 
+def figure_dir(root, results=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")):
+    """The figures' default place: root, or runs/figures/ROOT for a root in results/ (tracked by git)."""
+    real, results = os.path.realpath(root), os.path.realpath(results)
+    inside = os.path.commonpath([real, results]) == results
+    return os.path.join("runs", "figures", os.path.relpath(real, os.path.dirname(results))) if inside else root
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m geppo_lab.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("root", nargs="?", help="directory holding run directories (config.json + progress.csv), at any depth")
-    p.add_argument("--out", help="where the PNGs go (default ROOT)")
+    p.add_argument("root", nargs="*", help="directories holding run directories (config.json + progress.csv), at any "
+                   "depth; the runs of all of them are tabled together")
+    p.add_argument("--out", help="where the PNGs go (default ROOT; for a root under the repository's results/, "
+                   "which git tracks, runs/figures/ROOT)")
     p.add_argument("--window", type=int, metavar="STEPS",
                    help=f"steps of the plots' trailing mean (default {WINDOW:,}, the authors', or a quarter of a "
                         f"shorter run; taken as whole "
                         f"bins of {BIN:,}: {WINDOW:,} -> {window_bins(WINDOW)} bins; {BIN:,} = no smoothing)")
-    p.add_argument("--table", action="store_true", help="print the results tables and write them to --md")
+    p.add_argument("--table", action="store_true", help="print the results tables (and write them to --md)")
     p.add_argument("--extra", action="store_true", help="--table also makes the sections "
                    f"{', '.join(EXTRA)}: GePPO's mean improvement over envs with its interval, five-seed "
                    "experiments drawn from more seeds against the paper's number, the samples GePPO needs to "
                    "reach PPO's final return, and robust statistics (IQM and probability of improvement)")
-    p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default ROOT/results.md)")
+    p.add_argument("--md", metavar="FILE", help="where --table writes the Markdown (default: printed only, so that no "
+                   "shipped table is overwritten)")
     p.add_argument("--envs", nargs="+", metavar="ENV",
                    help="only these envs, tabled and plotted in this order (default: every env under ROOT)")
     p.add_argument("--seeds", nargs="+", metavar="SEED",
                    help="only these seeds: seeds and inclusive ranges, e.g. --seeds 0-4 or --seeds 0 2 5-9 "
                         "(default: every seed under ROOT)")
+    p.add_argument("--base", nargs="+", metavar="VARIANT", help="table --variant against these variants only (default: "
+                   "GePPO against ppo ppo-adapt, every variant tabled), named as config.json makes them: geppo, "
+                   "'geppo weights=uniform-2b-1' (see tables.summarise)")
+    p.add_argument("--variant", metavar="VARIANT", help="the variant compared with the bases (default geppo; with "
+                   "--base, the one variant under the roots that is not a base, or the one that changes a setting)")
     p.add_argument("--title", help="the tables' heading (default 'Results: ROOT')")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
     p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
@@ -183,14 +201,22 @@ def main(argv=None):
     if args.window is not None and args.window < BIN:
         p.error(f"--window is in environment steps, at least one bin ({BIN:,}: no smoothing); "
                 f"the authors' is {WINDOW:,}")
-    s = summarise(args.root, args.partial, args.envs, args.seeds and parse_seeds(args.seeds))
+    seeds = args.seeds and parse_seeds(args.seeds)
+    subject, bases = args.variant or "geppo", args.base or BASELINES
+    if args.base and not args.variant:      # the one variant there that is no base, or the one that changes a setting
+        others = sorted({v for _, v in summarise(args.root, args.partial, args.envs, seeds, bases=())["groups"]} - set(bases))
+        if len(others) != 1 and len(others := [v for v in others if " " in v]) != 1:
+            p.error(f"--base {' '.join(bases)}: say which of the variants {', '.join(others)} to compare, with --variant")
+        subject = others[0]
+    s = summarise(args.root, args.partial, args.envs, seeds, subject, bases, (args.base or args.variant) and [subject, *bases])
     if not s["groups"]:
-        p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {args.root}"
+        p.error(f"no {'' if args.partial else 'finished '}runs (config.json + progress.csv) under {', '.join(args.root)}"
                 + ("" if args.partial or not s["partial"] else f"; {len(s['partial'])} partial: try --partial"))
     if args.table:
         text = table(s, args.title, args.extra)
         print(text)
-        path = args.md or os.path.join(args.root, "results.md")
+    if args.table and args.md:
+        path = args.md
         try:
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
             with open(path, "w") as f:
@@ -199,7 +225,8 @@ def main(argv=None):
             p.error(f"cannot write {path}: {e.strerror or e}; give --md a path you can write")
         print(f"wrote {path}")
     if not args.no_plots:
-        plot(s, args.out or args.root, args.window)
+        plot(s, args.out or (figure_dir(args.root[0]) if len(args.root) == 1 else os.path.join("runs", "figures")),
+             args.window)
 
 
 def run(argv=None):

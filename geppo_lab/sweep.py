@@ -13,19 +13,11 @@ stop at once (a SIGTERM, however many, only asks).
 The queue is seed-major (for seed: for env: for algo), so a sweep cut short stays
 balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
 
-On a cluster, give each task of a job array one run of the same queue (K = envs x
-algos x seeds runs; --dry-run prints K). For Slurm, `sbatch --array=0-17 sweep.sbatch`:
-
-    #!/bin/bash
-    #SBATCH --cpus-per-task=1
-    #SBATCH --time=4:00:00
-    #SBATCH --signal=B:INT@300
-    exec python -m geppo_lab.sweep --envs Hopper-v4 HalfCheetah-v4 --algos geppo ppo ppo-adapt \\
-        --seeds 0 1 2 --root runs/sweep --jobs 1 --index $SLURM_ARRAY_TASK_ID
-
-(`--signal=B:INT@300` lets each run checkpoint 5 minutes before the time limit;
-resubmit the same array to continue.) With Ray, wrap subprocess.run of each
-`--index I` command in a `@ray.remote(num_cpus=1)` task.
+A variant is a setting swept under a root of its own: the flags after -- (e.g. --weights
+uniform-2b-1 with --algos geppo: Theorem 3's weights), which --dry-run names as the tables
+will ("geppo weights=uniform-2b-1"); plot.py --base geppo tables it against GePPO. On a
+cluster, each task of a job array runs one --index of the queue: geppo_lab/slurm/sweep.sbatch
+(docs/cluster.md).
 """
 import argparse
 import glob
@@ -43,7 +35,7 @@ from geppo_lab import rundir
 from geppo_lab.cli import CLI_ONLY, parse_args, configure
 from geppo_lab.envs import CheckedEnv, make_env
 from geppo_lab.rundir import (GEPPO_PY, busy, rounded, run_name, upgrade_config, config_object, died_before_checkpoint,
-                             legacy_file_name, NOT_SETTINGS)
+                             legacy_file_name, variant, NOT_SETTINGS)
 from geppo_lab.runs import geppo_command
 from geppo_lab.tables import parse_seeds
 
@@ -221,12 +213,14 @@ def main(argv=None):
         queue = [queue[args.index]]          # a job array's task checks its own run only
     elif args.dry_run:
         say(f"{len(queue)} runs (for a job array: --array=0-{len(queue) - 1})")
-    # a root holds one setting: a resume would keep the old one beside new runs, and plot.py
-    # would refuse to pool them, so every run of (env, algo) under the root, queued or not,
-    # must have the settings this sweep gives
+    # a root holds one setting: a resume would keep the old one beside new runs (the directories
+    # are named by env, algo and seed only), so every run of (env, algo) under the root, queued
+    # or not, must have the settings this sweep gives; a variant gets a root of its own
     made, settings, seen = set(), {}, {}
     for env, algo in dict.fromkeys(run[:2] for _, run in queue):
         settings[env, algo] = run_settings(p, env, algo, extra, made)
+        if args.dry_run:
+            say(f"{env} {algo}: the variant '{variant({**settings[env, algo], 'algo': algo})}' (as the tables name it)")
         conflict = root_conflict(args.root, env, algo, settings[env, algo], seen)
         if conflict:
             p.error(conflict)

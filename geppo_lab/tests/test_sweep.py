@@ -28,7 +28,16 @@ def test_seed_ranges_queue_as_plot_reads_them(capsys):
     from geppo_lab import sweep
     assert sweep.main(["--envs", "Pendulum-v1", "--algos", "ppo", "--seeds", "0-2", "5", "1", "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith("4 runs") and [line.split("--seed ")[1].split()[0] for line in lines[1:]] == ["0", "1", "2", "5"]
+    assert lines[0].startswith("4 runs") and [line.split("--seed ")[1].split()[0] for line in lines[1:]
+                                              if line.startswith("[")] == ["0", "1", "2", "5"]
+
+
+def test_dry_run_names_the_variant_as_the_tables_will(capsys):
+    """A sweep of changed settings says which variant its runs are: the name plot.py's tables give
+    them (rundir.variant), so --base/--variant can be given before a run is made."""
+    assert sweep.main(["--envs", "Pendulum-v1", "--algos", "geppo", "--seeds", "0", "--dry-run", "--",
+                       "--weights", "uniform-2b-1", "--n", "512"]) == 0
+    assert "Pendulum-v1 geppo: the variant 'geppo weights=uniform-2b-1'" in capsys.readouterr().out
 
 def test_dry_run_order_is_seed_major_and_interleaved(tmp_path, capsys):
     lines = dry_run(capsys, "--envs", "Pendulum-v1", "MountainCarContinuous-v0", "--algos", "geppo", "ppo", "--seeds", "0", "1", "--root", str(tmp_path),
@@ -452,3 +461,31 @@ def test_one_setting_under_a_root_for_sweep_and_plot_alike(tmp_path, capsys, mon
     said = capsys.readouterr().out
     assert "was started with --gamma 0.9, and the flags after -- make it 0.99" in said and " start " not in said
     assert not os.path.exists(os.path.join(race, "Pendulum-v1__ppo__0", "config.json"))
+
+
+SBATCH = os.path.join(HERE, "docs", "sweep.sbatch")
+
+
+def test_the_slurm_script_runs_its_array_tasks_run_and_sizes_each_env_s_array(tmp_path):
+    """docs/sweep.sbatch as Slurm runs it (SLURM_ARRAY_TASK_ID set): task 1 of a two-run queue
+    makes run 1 of the sweep's queue, exactly that one, with the given Python. On a login node
+    (no task id) it submits one array per env, sized by the dry run and timed by the env's
+    speed: sbatch, here a stand-in that records its arguments."""
+    variables = dict(PYTHON=sys.executable, ENVS="Pendulum-v1", ALGOS="geppo ppo", SEEDS="0", ROOT=str(tmp_path / "root"),
+                     FLAGS="--total-steps 512 --n 256 --minibatches 8 --epochs 1")
+    done = subprocess.run(["bash", SBATCH], cwd=HERE, env=repo_env(**variables, SLURM_ARRAY_TASK_ID="1"),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert os.listdir(tmp_path / "root") == ["Pendulum-v1__ppo__0"]
+    assert {"config.json", "progress.csv", "checkpoint.npz"} <= set(os.listdir(tmp_path / "root" / "Pendulum-v1__ppo__0"))
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "submitted"}\n')
+    (bin_dir / "sbatch").chmod(0o755)
+    env = repo_env(**{**variables, "ENVS": "Pendulum-v1 Humanoid-v5"})
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
+    done = subprocess.run(["bash", "docs/sweep.sbatch"], cwd=HERE, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "submitted").read_text().splitlines() == [
+        "--array=0-1 --time=60 --export=ALL,ENVS=Pendulum-v1 docs/sweep.sbatch",
+        "--array=0-1 --time=42 --export=ALL,ENVS=Humanoid-v5 docs/sweep.sbatch"]
