@@ -455,8 +455,34 @@ def main(argv=None):
     return learn_in(cfg, out, lock)
 
 
+class Console:
+    """sys.stdout for the command: a console that closes (`geppo.py ... | head -2`) is no
+    failure of the run, which goes on (its files are what matter) and writes the rest of
+    its lines to nowhere, as the closed pipe would have dropped them."""
+    def __init__(self, stream):
+        self.stream = stream
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
+
+    def closed_pipe(self, call, *args):
+        try:
+            return call(*args)
+        except BrokenPipeError:       # from now on the console's descriptor writes to /dev/null
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self.stream.fileno())
+            return len(args[0]) if args else None
+
+    def write(self, text):
+        return self.closed_pipe(self.stream.write, text)
+
+    def flush(self):
+        return self.closed_pipe(self.stream.flush)
+
+
 def run(argv=None):
     """main, with the exit status and the message a user should see for each way a run ends."""
+    if not isinstance(sys.stdout, Console) and hasattr(sys.stdout, "fileno"):
+        sys.stdout = Console(sys.stdout)
     try:
         main(argv)
         sys.exit(130 if Interrupt.stopped_early else 0)     # a stopped run is not a finished one

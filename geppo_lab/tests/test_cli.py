@@ -534,3 +534,19 @@ def test_a_setting_without_its_help_comment_still_makes_its_flag(monkeypatch, ca
     err = capsys.readouterr().err
     assert "it has no 'window_scale': if that setting was added to geppo.Settings after the run was made, give " \
         "geppo.ADDED the value" in " ".join(err.split())
+
+
+def test_a_closed_console_is_no_failure_of_the_run(tmp_path):
+    """`geppo.py ... | head -2`: the console's pipe closes after two lines; the run trains to
+    its end and writes its last checkpoint, exit 0, and --report | head -1 exits 0 too
+    (never "cannot write a file of the run", the advice for a full disk)."""
+    out = tmp_path / "bp"
+    cmd = [sys.executable, os.path.join(HERE, "geppo.py"), "--env", "Pendulum-v1", "--total-steps", "6144", "--n", "512",
+           "--minibatches", "4", "--epochs", "1", "--checkpoint-every", "4096", "--out", str(out)]
+    for argv in (cmd, [sys.executable, os.path.join(HERE, "geppo.py"), "--report", str(out)]):
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc.stdout.readline()
+        proc.stdout.close()                      # the reader is gone, as `| head -1` leaves it
+        err = proc.stderr.read()
+        assert proc.wait(timeout=300) == 0 and "cannot write" not in err, err
+        assert int(load(str(out))["steps"]) == 6144
