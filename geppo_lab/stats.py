@@ -1,7 +1,7 @@
 """The statistics: pure functions of arrays of returns (a run's logged steps and returns,
 its binned curves, per-seed values, and the run and group dicts of them that
 tables.summarise makes), from a run's binned curve to the bootstrap intervals; what each
-number means is in plot.py's docstring (plot.py --help). No file read and no text made
+number means is in plot.py's docstring (python -m geppo_lab.plot --help). No file read and no text made
 (tables.py), no figure drawn (plot.py).
 """
 import inspect

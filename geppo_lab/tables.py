@@ -1,6 +1,6 @@
 """The results as text: the runs under a root read and summarised (load_run, summarise),
-the Markdown tables of a summary (section, table: plot.py --table) and the results blocks
-of README.md and docs/results.md that plot.py --readme refills (readme_blocks). The
+the Markdown tables of a summary (section, table: python -m geppo_lab.plot --table) and the results blocks
+of README.md and docs/results.md that python -m geppo_lab.plot --readme refills (readme_blocks). The
 statistics are stats.py's, the figures and the command line plot.py's: no matplotlib.
 """
 import csv
