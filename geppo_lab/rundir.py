@@ -483,11 +483,10 @@ def package_versions():
     return out
 
 
-def blas_kernels():
-    """{library: kernel} of each OpenBLAS this process has loaded (numpy's, scipy's): the
-    kernel OpenBLAS picks for the CPU (Haswell, Zen, ...) sets the round-off of every matrix
-    product, so the same seed and package versions repeat a run only on the same kernel. {}
-    where it cannot tell (no /proc/self/maps, another BLAS)."""
+def openblas(query, restype):
+    """{library: query()} of each OpenBLAS this process has loaded (numpy's, scipy's), by the
+    function's name in each build (scipy_openblas_QUERY64_, ..., openblas_QUERY); {} where it
+    cannot tell (no /proc/self/maps, another BLAS)."""
     import ctypes
     try:
         paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
@@ -495,41 +494,31 @@ def blas_kernels():
         return {}
     out = {}
     for path in sorted(p for p in paths if ".so" in p):
-        for symbol in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
-                       "openblas_get_corename"):
+        for symbol in (f"scipy_openblas_{query}64_", f"scipy_openblas_{query}", f"openblas_{query}64_", f"openblas_{query}"):
             try:
                 f = getattr(ctypes.CDLL(path), symbol)
             except (OSError, AttributeError):
                 continue
-            f.restype = ctypes.c_char_p
-            lib = os.path.basename(os.path.dirname(path)).removesuffix(".libs")    # numpy.libs/...: numpy
-            out[lib] = f().decode()
+            f.restype = restype
+            out[os.path.basename(os.path.dirname(path)).removesuffix(".libs")] = f()     # numpy.libs/...: numpy
             break
     return out
+
+
+def blas_kernels():
+    """{library: kernel} of each OpenBLAS loaded: the kernel OpenBLAS picks for the CPU (Haswell,
+    Zen, ...) sets the round-off of every matrix product, so the same seed and package versions
+    repeat a run only on the same kernel."""
+    import ctypes
+    return {lib: name.decode() for lib, name in openblas("get_corename", ctypes.c_char_p).items()}
 
 
 def blas_threads():
-    """{library: threads} of each OpenBLAS this process has loaded, as blas_kernels: the
-    thread count splits a matrix product's sums, so it sets the round-off as the kernel
-    does (geppo.py asks for one thread, but only where the environment sets none). {}
-    where it cannot tell."""
+    """{library: threads} of each OpenBLAS loaded: the thread count splits a matrix product's
+    sums, so it sets the round-off as the kernel does (geppo.py asks for one thread, but only
+    where the environment sets none)."""
     import ctypes
-    try:
-        paths = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
-    except OSError:
-        return {}
-    out = {}
-    for path in sorted(p for p in paths if ".so" in p):
-        for symbol in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
-                       "openblas_get_num_threads64_", "openblas_get_num_threads"):
-            try:
-                f = getattr(ctypes.CDLL(path), symbol)
-            except (OSError, AttributeError):
-                continue
-            f.restype = ctypes.c_int
-            out[os.path.basename(os.path.dirname(path)).removesuffix(".libs")] = int(f())
-            break
-    return out
+    return openblas("get_num_threads", ctypes.c_int)
 
 
 def session_differs(before, now):
