@@ -321,7 +321,8 @@ def rollout(env, S, buf, n, net, gamma, reset_every_batch=False):
     if reset_every_batch and not buf["done"][-1]:
         # The authors' protocol: the batch's last step is cut as a time limit cuts (V-trace
         # bootstraps from V(s2) there), the cut episode never counts as finished, and the
-        # next batch starts from a new episode
+        # next batch starts from a new episode. An episode that truly ends on the batch's last
+        # step counts here; the authors' runner, which checks the batch's end first, drops it
         buf["done"][-1] = True
         ep.update(ret=0.0, G=0.0)
         o, _ = env.reset()
