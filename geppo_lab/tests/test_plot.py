@@ -59,7 +59,7 @@ def test_plot_draws_both_figures_and_names_a_wide_policy(tmp_path, monkeypatch):
     assert drawn[str(tmp_path / "Hopper-v4_tv.png")][0][1][-1] == pytest.approx((0.05 + 0.06) / 2)
     fake_run(str(tmp_path / "own"), "mymodule:My/Env-v0", "geppo", 0, [1.0] * 6)     # a file name, not a path
     plot.plot(tables.summarise(str(tmp_path / "own")), str(tmp_path))
-    assert str(tmp_path / "mymodule_My_Env-v0_tv.png") in drawn
+    assert str(tmp_path / "mymodule+My~Env-v0_tv.png") in drawn     # rundir.file_name: one to one
     titles.clear()
     for seed in (0, 1):
         d = fake_run(str(tmp_path / "wide"), "Hopper-v4", "ppo", seed, [1.0] * 6)
