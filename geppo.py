@@ -66,8 +66,7 @@ import numpy as np
 
 if __name__ == "__main__":      # python geppo.py: its directory on sys.path even in safe-path mode (python -P)
     import sys
-    if os.path.dirname(os.path.abspath(__file__)) not in map(os.path.abspath, sys.path):
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import nets
 import vtrace

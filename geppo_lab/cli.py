@@ -40,7 +40,6 @@ DERIVED = ("nu", "M", "adaptive_lr")                 # geppo.Settings that confi
 PER_TASK = ("n", "lr_actor", "std_mult", "hidden_pi", "hidden_v")   # their defaults depend on the algorithm or the env
 CHOICES = {"algo": ALGOS, "weights": weights.SCHEMES, "dtype": ("float32", "float64")}
 # each setting's help: the comment after its field in geppo.Settings
-BOOL_FLAGS = [f.name for f in dataclasses.fields(geppo.Settings) if f.type is bool and f.name not in DERIVED]
 SETTING_HELP = {m[1]: m[2] for m in re.finditer(r"^    (\w+): \w+ = .*?  # (.*)$", inspect.getsource(geppo.Settings), re.M)}
 
 
@@ -268,7 +267,8 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     SystemExit, which a thread swallows and `except Exception` misses). Returns the run
     directory; config.json's command is the command line that makes the same run."""
     given = {"env": env, "total_steps": total_steps, "out": out, "seed": seed, **hyperparameters}
-    names = [k for k in vars(parse_args([])[1]) if k not in ("resume", "evaluate", "report", "video")]
+    defaults = vars(parse_args([])[1])
+    names = [k for k in defaults if k not in ("resume", "evaluate", "report", "video")]
     unknown = sorted(set(given) - set(names))
     if unknown:
         raise TypeError(f"train() has no setting {unknown[0]!r}; the settings are {', '.join(names)}")
@@ -282,7 +282,7 @@ def train(env="HalfCheetah-v4", total_steps=None, out=None, seed=0, **hyperparam
     argv = [GEPPO_PY]
     try:
         for k, v in given.items():
-            if isinstance(v, bool) and k in BOOL_FLAGS:      # a switch: its flag, or nothing
+            if isinstance(v, bool) and isinstance(defaults[k], bool):    # a switch (off by default): its flag, or nothing
                 argv += ["--" + k.replace("_", "-")] if v else []
             elif v is not None:
                 argv += ["--" + k.replace("_", "-"), *(map(str, v) if isinstance(v, (list, tuple)) else
