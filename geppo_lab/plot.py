@@ -10,6 +10,7 @@ and the results tables, from the run directories under ROOT (any depth).
     python -m geppo_lab.plot runs/sweep --out figs --window 100000 --partial
     python -m geppo_lab.plot --readme README.md              # refill the README's results tables from the shipped logs
     python -m geppo_lab.plot results/runs runs/theorem3 --seeds 0-4 --table --no-plots --base geppo   # a variant vs GePPO
+    python -m geppo_lab.plot results/runs results/runs_protocol --table --no-plots   # also: the lead without and with a setting
 
 Runs are grouped by (env, variant) from config.json, a group's runs its seeds; a variant is
 the algorithm and the settings it changes ("geppo weights=uniform-2b-1", tables.summarise).
@@ -32,7 +33,9 @@ over seeds, with a 95 % percentile bootstrap interval over seeds beside it
 kind headline, draws, reach, robust) adds the mean over envs with its interval,
 five-seed experiments drawn from more seeds against the paper's number (draws),
 the samples GePPO needs to reach PPO's final return, and IQM and probability of
-improvement (robust).
+improvement (robust). Roots that hold GePPO and a baseline both without and with one
+setting (results/runs and results/runs_protocol: reset_every_batch) add GePPO's lead
+in each arm and its change in points, with its interval (section setting).
 Runs short of their total_steps are listed as partial and left out unless
 --partial is given. The tables are Markdown, to paste as they are. Only
 drawing needs matplotlib (pip install matplotlib).

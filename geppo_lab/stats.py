@@ -152,10 +152,29 @@ def bootstrap_mean_improvement(pairs, resamples=RESAMPLES, level=LEVEL, seed=0):
     pairs = [(np.asarray(g, float), np.asarray(b, float)) for g, b in pairs]
     if not pairs or min(min(len(g), len(b)) for g, b in pairs) < 2:
         return None
-    def mean_improvement(drawn):
-        gs, bs = drawn[0::2], drawn[1::2]
-        return np.mean([100 * (g.mean(1) - b.mean(1)) / np.abs(b.mean(1)) for g, b in zip(gs, bs)], 0)
-    return bootstrap([x for pair in pairs for x in pair], mean_improvement, resamples, level, seed)
+    return bootstrap([x for pair in pairs for x in pair], _mean_improvement, resamples, level, seed)
+
+
+def _mean_improvement(drawn):
+    """Per resample, the mean over envs of improvement(g_e, b_e): drawn is [g_1, b_1, g_2, b_2,
+    ...], each a (resamples, seeds) array."""
+    gs, bs = drawn[0::2], drawn[1::2]
+    return np.mean([100 * (g.mean(1) - b.mean(1)) / np.abs(b.mean(1)) for g, b in zip(gs, bs)], 0)
+
+
+def bootstrap_lead_change(without, with_, resamples=RESAMPLES, level=LEVEL, seed=0):
+    """The percentile bootstrap interval (lo, hi), in points, of what a setting does to GePPO's
+    lead: the mean over envs of improvement(g_e, b_e) with it (with_, pairs [(g_e, b_e), ...] of
+    per-seed values) minus the same without it (without; the same envs in the same order). Every
+    (env, algorithm, arm)'s seeds resampled independently (bootstrap(), in the order of without's
+    g_1, b_1, ..., then with_'s), as four sets of runs per env, none paired with another. None if
+    any side of any env has fewer than 2 seeds."""
+    arms = [[(np.asarray(g, float), np.asarray(b, float)) for g, b in pairs] for pairs in (without, with_)]
+    if not arms[0] or len(arms[0]) != len(arms[1]) or min(len(x) for arm in arms for p in arm for x in p) < 2:
+        return None
+    E = 2 * len(arms[0])
+    change = lambda drawn: _mean_improvement(drawn[E:]) - _mean_improvement(drawn[:E])
+    return bootstrap([x for arm in arms for p in arm for x in p], change, resamples, level, seed)
 
 
 def mean_se(x):

@@ -16,13 +16,14 @@ from geppo import ALGOS
 from geppo_lab.rundir import upgrade_config, rounded, setting_text, variant, NOT_SETTINGS
 from geppo_lab.stats import (BIN, WINDOW, RESAMPLES, LEVEL, EDGE, DEFAULT_WINDOWS, READ_EVERY, DRAWS, binned_curve,
                    authors_average, window_bins, run_windows, group_curve, reach_step, improvement, bootstrap,
-                   bootstrap_improvement, bootstrap_mean_improvement, mean_se, iqm, improvement_probability,
-                   normalised_scores, draw_means)
+                   bootstrap_improvement, bootstrap_mean_improvement, bootstrap_lead_change, mean_se, iqm,
+                   improvement_probability, normalised_scores, draw_means)
 
 LOOK = dict(zip(ALGOS, [("GePPO", "tab:blue"), ("PPO", "tab:orange"), ("PPO-Adapt", "tab:green")]))   # label, colour
 BASELINES = ("ppo", "ppo-adapt")
 KINDS = ("average", "final", "tv", "trend")       # table()'s sections, in order: README block kinds
 EXTRA = ("headline", "draws", "reach", "robust")    # sections that README blocks and table(extra=True) (--extra) add after those
+PAIRED = ("setting",)    # the section that table() adds when its runs hold a setting's two arms (setting_of), a README block kind
 PAPER_SEEDS = 5          # seeds per algorithm and task in the paper's experiments
 # GePPO's mean improvement over the paper's six tasks in average performance throughout training (its
 # Appendix E), by policy: Figure 4's 64-64 and Figure 6's 400-300
@@ -328,7 +329,85 @@ def section(s, kind):
                         "return", robust)}
     if kind in extra:
         return extra[kind][0], extra[kind][1](s)
-    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA)}")
+    if kind == "setting":
+        c = setting_of(s)
+        return f"## {label(s['subject'])}'s lead without and with {c or 'a setting'}", lead_change(s)
+    raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA + PAIRED)}")
+
+
+def setting_of(s):
+    """The setting (the change a variant's name adds, e.g. 'reset_every_batch=True') that the
+    subject and at least one of its bases are tabled both without and with, or None if there is
+    no such setting or more than one: the two arms that lead_change sets side by side."""
+    algos, me = set(algorithms(s["groups"])), s["subject"]
+    changes = {a[len(me) + 1:] for a in algos if a.startswith(me + " ")}
+    found = [c for c in sorted(changes) if bases_of(s, c)]
+    return found[0] if len(found) == 1 else None
+
+
+def bases_of(s, c):
+    """The bases tabled both without and with setting c, if the subject is too."""
+    algos, me = set(algorithms(s["groups"])), s["subject"]
+    both = lambda x: x in algos and f"{x} {c}" in algos
+    return [b for b in s["bases"] if both(b)] if both(me) else []
+
+
+def lead_change(s):
+    """What a setting (setting_of) does to GePPO's lead: per env and as the mean over envs,
+    GePPO's improvement over each baseline without the setting, with it (each with its bootstrap
+    interval: bootstrap_improvement, bootstrap_mean_improvement) and the change in points, with
+    it minus without (bootstrap_lead_change: every (env, algorithm, arm)'s seeds resampled
+    independently), in average return throughout training and read off the authors' smoothed
+    curves; then each algorithm with the setting against itself without (improvement), which
+    says whose return the setting moves. Over the envs that have all the runs."""
+    c = setting_of(s)
+    if c is None:
+        return ["No setting is tabled both without and with it for GePPO and for a baseline."]
+    groups, me, bases = s["groups"], s["subject"], bases_of(s, c)
+    on = lambda x: f"{x} {c}"
+    names = [e for e in envs(groups) if all((e, x) in groups and (e, on(x)) in groups for x in [me, *bases])]
+    pair = lambda e, a, b, metric: (groups[e, a][metric], groups[e, b][metric])
+    lead = lambda value, ci, unit="%": (f"{value:+.1f}{' %' if unit == '%' else ''} "
+                                        + (fmt_interval(ci) if ci else "(a side with one seed: no interval)"))
+    count = lambda e, arm: "/".join(sorted({str(len(groups[e, arm(x)]["runs"])) for x in [me, *bases]}))
+    out = []
+    for metric, what in (("average", "Average return throughout training (the paper's metric)"),
+                         ("authors", "Average return throughout training read off the authors' smoothed curves")):
+        out += [f"{what}:", "", "| env | seeds without / with | "
+                + " | ".join(f"{label(me)} vs {label(b)} without | with | change, points" for b in bases) + " |",
+                "|---" * (2 + 3 * len(bases)) + "|"]
+        for e in names:
+            cells = [e, f"{count(e, lambda x: x)} / {count(e, on)}"]
+            for b in bases:
+                off_, on_ = pair(e, me, b, metric), pair(e, on(me), on(b), metric)
+                l0, l1 = improvement(*off_), improvement(*on_)
+                cells += [lead(l0, bootstrap_improvement(*off_)), lead(l1, bootstrap_improvement(*on_)),
+                          lead(l1 - l0, bootstrap_lead_change([off_], [on_]), "points")]
+            out.append("| " + " | ".join(cells) + " |")
+        cells = []
+        for b in bases:
+            off_, on_ = ([pair(e, a, x, metric) for e in names] for a, x in ((me, b), (on(me), on(b))))
+            l0, l1 = (float(np.mean([improvement(*p) for p in arm])) for arm in (off_, on_))
+            cells += [lead(l0, bootstrap_mean_improvement(off_)), lead(l1, bootstrap_mean_improvement(on_)),
+                      lead(l1 - l0, bootstrap_lead_change(off_, on_), "points")]
+        out += [f"| **mean over envs** ({len(names)}) | | " + " | ".join(f"**{x}**" for x in cells) + " |", ""]
+    algos = [me, *bases]
+    out += [f"Each algorithm with {c} against itself without, average return throughout training:", "",
+            "| env | " + " | ".join(f"{label(on(a))} vs {label(a)}" for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
+    for e in names:
+        out.append(f"| {e} | " + " | ".join(lead(improvement(*pair(e, on(a), a, "average")),
+                                                  bootstrap_improvement(*pair(e, on(a), a, "average"))) for a in algos) + " |")
+    means = [[pair(e, on(a), a, "average") for e in names] for a in algos]
+    out += [f"| **mean over envs** ({len(names)}) | " + " | ".join(
+                f"**{lead(float(np.mean([improvement(*p) for p in m])), bootstrap_mean_improvement(m))}**" for m in means) + " |",
+            "", f"Without: the runs that leave the setting at its default; with: those that set {c}. The change is "
+            f"the lead with it minus the lead without, in percentage points, and in brackets its {100 * LEVEL:g} % "
+            f"bootstrap interval: {RESAMPLES:,} resamples, each (env, algorithm, arm)'s seeds drawn independently "
+            "(four sets of runs per env; percentile interval), as are the leads' own. The authors' smoothed curves: "
+            f"the headline's second row (its return per update averaged over the trailing {s['windows']['trend']:,} "
+            f"steps, read every {READ_EVERY:,} steps). The last table says whose return the setting moves: "
+            f"({label(on(me))} - {label(me)}) / |{label(me)}| and the same for each baseline."]
+    return out
 
 
 def robust(s):
@@ -531,7 +610,7 @@ def table(s, title=None, extra=False):
               f"{DEFAULT_WINDOWS['trend']:,}." if cut else "")
            + (f" Seeds {seeds_text(s['seeds'])} only (--seeds)." if s["seeds"] is not None else "")
            + (f" Every run here has {', '.join(s['shared'])}, which the names leave out." if s.get("shared") else ""), ""]
-    for kind in KINDS + EXTRA * extra:
+    for kind in KINDS + EXTRA * extra + PAIRED * (setting_of(s) is not None):
         heading, lines = section(s, kind)
         out += [heading, ""] + lines + [""]
     out += ["## Per env and seed", ""]
@@ -563,7 +642,8 @@ def table(s, title=None, extra=False):
     return markdown(out).rstrip("\n") + "\n"
 
 
-README_BLOCK = re.compile(r"(<!-- geppo_lab\.plot (\S+)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : (" + "|".join(KINDS + EXTRA) + ") -->\n)"
+README_BLOCK = re.compile(r"(<!-- geppo_lab\.plot (\S+(?: (?!--|: )\S+)*)((?: --(?:envs|seeds)(?: (?!--)[^ :]+)+)*) : ("
+                          + "|".join(KINDS + EXTRA + PAIRED) + ") -->\n)"
                          r"(.*?)(<!-- end -->)", re.S)
 
 
@@ -584,12 +664,14 @@ def block_options(text):
 
 
 def readme_blocks(text):
-    """text with every block `<!-- geppo_lab.plot ROOT [--envs ENV ...] [--seeds 0-4 ...] : KIND -->` (KIND: one of KINDS + EXTRA)
-    ... `<!-- end -->` (README.md's results) refilled with that section of table() for those runs (those
-    envs, in that order; those seeds, see parse_seeds; without --envs or --seeds, every one), read from
-    the logs under ROOT: so the README's numbers are the shipped logs', never typed by hand. Blocks of
-    the same runs (ROOT, --envs and --seeds) share one summarise(). A block without its end
-    marker (or a header it does not parse) is refused, naming its line, before anything is refilled."""
+    """text with every block `<!-- geppo_lab.plot ROOT [ROOT ...] [--envs ENV ...] [--seeds 0-4 ...] : KIND -->`
+    (KIND: one of KINDS + EXTRA + PAIRED) ... `<!-- end -->` (README.md's results) refilled with that
+    section of table() for those runs (those envs, in that order; those seeds, see parse_seeds;
+    without --envs or --seeds, every one), read from the logs under the ROOTs, tabled together as
+    plot's ROOT ROOT ... tables them: so the README's numbers are the shipped logs', never typed by
+    hand. Blocks of the same runs (ROOTs, --envs and --seeds) share one summarise(). A block without
+    its end marker (or a header it does not parse) is refused, naming its line, before anything is
+    refilled."""
     blocks = list(README_BLOCK.finditer(text))
     heads = [h.start() for h in re.finditer(r"<!-- geppo_lab\.plot ", text)]
     whole = {m.start() for m in blocks if "<!-- geppo_lab.plot " not in m.group(5)}
@@ -604,7 +686,7 @@ def readme_blocks(text):
         options = block_options(m.group(3))
         key = (m.group(2), tuple(options["envs"] or ()), tuple(options["seeds"] or ()))
         if key not in summaries:
-            summaries[key] = summarise(m.group(2), only=options["envs"], seeds=options["seeds"])
+            summaries[key] = summarise(m.group(2).split(), only=options["envs"], seeds=options["seeds"])
         _, lines = section(summaries[key], m.group(4))
         return m.group(1) + markdown(lines).strip("\n") + "\n" + m.group(6)
     return README_BLOCK.sub(fill, text)

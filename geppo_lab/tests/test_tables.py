@@ -548,3 +548,73 @@ def test_variants_shared_by_every_run_name_none_and_per_task_settings_split_grou
     json.dump({**json.load(open(cfg)), "n": 5000}, open(cfg, "w"))
     assert set(tables.summarise(str(tmp_path / "n"))["groups"]) == {("Hopper-v4", "geppo n=10000"),
                                                                     ("Hopper-v4", "geppo n=5000")}
+
+
+def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
+    """Runs of GePPO and a baseline without a setting (one root) and with it (another): the
+    'setting' section gives the lead in each arm, the change in points with its bootstrap interval
+    (each (env, algorithm, arm)'s seeds resampled independently), and each algorithm against
+    itself, against an enumeration by hand; plot ROOT ROOT --table adds it, a README block of two
+    roots refills it, and a setting only GePPO has (an ablation) makes no such section."""
+    without, with_ = str(tmp_path / "main"), str(tmp_path / "protocol")
+    # Hopper without: GePPO [100, 200] vs PPO [100, 100], +50 % (a resample +0, +50, +100 % with chance 1/4, 1/2,
+    # 1/4); with: [120, 120] vs [100, 100], +20 % in every resample. Walker2d: +0 % without, +100 % with, always
+    for root, env, gs, bs in ((without, "Hopper-v4", (100, 200), (100, 100)), (with_, "Hopper-v4", (120, 120), (100, 100)),
+                              (without, "Walker2d-v4", (100, 100), (100, 100)), (with_, "Walker2d-v4", (100, 100), (50, 50))):
+        for seed, (x, y) in enumerate(zip(gs, bs)):
+            for algo, value, eps in (("geppo", x, 0.1), ("ppo", y, 0.2)):
+                d = fake_run(root, env, algo, seed, [value] * 6, eps=eps)
+                if root == with_:
+                    cfg = os.path.join(d, "config.json")
+                    json.dump({**json.load(open(cfg)), "reset_every_batch": True}, open(cfg, "w"))
+    s = tables.summarise([without, with_])
+    assert tables.setting_of(s) == "reset_every_batch=True"
+    heading, lines = tables.section(s, "setting")
+    assert heading == "## GePPO's lead without and with reset_every_batch=True"
+    # Hopper's change: 20 - (0, 50, 100) = +20, -30, -80, the ends at chance 1/4; the mean over the two envs
+    # changes from 25 to 60, a resample (Hopper's change + 100) / 2 = 60, 35 or 10
+    assert lines[:7] == [
+        "Average return throughout training (the paper's metric):", "",
+        "| env | seeds without / with | GePPO vs PPO without | with | change, points |", "|---|---|---|---|---|",
+        "| Hopper-v4 | 2 / 2 | +50.0 % [+0.0, +100.0] | +20.0 % [+20.0, +20.0] | -30.0 [-80.0, +20.0] |",
+        "| Walker2d-v4 | 2 / 2 | +0.0 % [+0.0, +0.0] | +100.0 % [+100.0, +100.0] | +100.0 [+100.0, +100.0] |",
+        "| **mean over envs** (2) | | **+25.0 % [+0.0, +50.0]** | **+60.0 % [+60.0, +60.0]** | **+35.0 [+10.0, +60.0]** |"]
+    assert lines[10:15] == lines[2:7]       # flat runs: the smoothed curves' leads are the same
+    # GePPO with it against without on Hopper: 120 against 100, 150 or 200 -> +20, -20, -40 %
+    i = lines.index("Each algorithm with reset_every_batch=True against itself without, average return throughout training:")
+    assert lines[i + 2:i + 7] == [
+        "| env | GePPO reset_every_batch=True vs GePPO | PPO reset_every_batch=True vs PPO |", "|---|---|---|",
+        "| Hopper-v4 | -20.0 % [-40.0, +20.0] | +0.0 % [+0.0, +0.0] |",
+        "| Walker2d-v4 | +0.0 % [+0.0, +0.0] | -50.0 % [-50.0, -50.0] |",
+        "| **mean over envs** (2) | **-10.0 % [-20.0, +10.0]** | **-25.0 % [-25.0, -25.0]** |"]
+    plot.main([without, with_, "--table", "--no-plots"])
+    assert heading in capsys.readouterr().out
+    plot.main([without, "--table", "--no-plots", "--extra"])            # one arm only: no such section
+    assert "lead without and with" not in capsys.readouterr().out
+    readme = tmp_path / "R.md"
+    readme.write_text(f"<!-- geppo_lab.plot {without} {with_} --envs Hopper-v4 : setting -->\n<!-- end -->\n")
+    plot.main(["--readme", str(readme)])
+    assert "| Hopper-v4 | 2 / 2 | +50.0 % [+0.0, +100.0] |" in readme.read_text() and "Walker2d" not in readme.read_text()
+    assert tables.readme_blocks(readme.read_text()) == readme.read_text()
+    # a setting GePPO alone has (Theorem 3's weights): no baseline in both arms, no section
+    d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", 0, [1] * 6)
+    json.dump({**json.load(open(os.path.join(d, "config.json"))), "weights": "uniform-2b-1"}, open(os.path.join(d, "config.json"), "w"))
+    s = tables.summarise([without, str(tmp_path / "theorem3")])
+    assert tables.setting_of(s) is None and "lead without and with" not in tables.table(s, extra=True)
+    assert tables.section(s, "setting")[1] == ["No setting is tabled both without and with it for GePPO and for a baseline."]
+
+
+def test_bootstrap_lead_change_is_the_difference_of_the_arms(tmp_path):
+    """bootstrap_lead_change's interval, with an arm whose seeds are all equal (it resamples to itself),
+    is the other arm's bootstrap_mean_improvement interval shifted by the first's lead, to the Monte
+    Carlo error of 10,000 resamples; with a single seed on a side there is none."""
+    rng = np.random.default_rng(3)
+    spread = [(rng.normal(120, 15, 5), rng.normal(100, 10, 6)), (rng.normal(90, 5, 4), rng.normal(80, 20, 5))]
+    flat = [(np.full(3, 110.0), np.full(4, 100.0)), (np.full(5, 60.0), np.full(2, 80.0))]   # +10 % and -25 %
+    lo, hi = stats.bootstrap_mean_improvement(spread)
+    for without, with_, sign in ((flat, spread, 1), (spread, flat, -1)):
+        a, b = stats.bootstrap_lead_change(without, with_)
+        expect = sorted((sign * (lo + 7.5), sign * (hi + 7.5)))      # with minus without; the flat arm's mean -7.5 %
+        assert abs(a - expect[0]) < 1.0 and abs(b - expect[1]) < 1.0, (a, b, expect)
+    assert stats.bootstrap_lead_change(flat, flat) == (0.0, 0.0)
+    assert stats.bootstrap_lead_change([(np.ones(1), np.ones(3))] + flat[1:], flat) is None
