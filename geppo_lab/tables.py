@@ -533,7 +533,7 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
     mean improvement over envs in average return throughout training and in the same read off
     the authors' smoothed curves (the headline's first two rows), each from k of every (env,
     algorithm)'s seeds (draw_means), drawn without replacement (k distinct runs, as an
-    experiment has) and, apart, with replacement; against the paper's mean improvement for the
+    experiment has; from more than k seeds only) and, apart, with replacement; against the paper's mean improvement for the
     runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and the middle 95 % of
     the draws of the first. So it says how often this code, run as the paper ran it, would have
     given the paper's number."""
@@ -544,16 +544,16 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
     pairs = lambda b, metric: [(groups[e, me][metric], groups[e, b][metric]) for e in names
                                if (e, me) in groups and (e, b) in groups]
     sizes = sorted({len(x) for b in bases for pair in pairs(b, "average") for x in pair})
-    if sizes[0] <= k:
-        return [f"Drawing {k} seeds (the paper's count) needs more than {k} seeds of every algorithm in every env; "
-                f"the fewest here are {sizes[0]}."]
+    if sizes[0] < k:
+        return [f"Drawing {k} seeds (the paper's count) needs at least {k} seeds of every algorithm in every env "
+                f"(more than {k} to draw them without replacement); the fewest here are {sizes[0]}."]
     policies = {tuple(r["hidden_pi"]) for g in groups.values() for r in g["runs"]}
     policy = policies.pop() if len(policies) == 1 else None
     paper = PAPER_IMPROVEMENT.get(policy) if me == "geppo" else None       # the paper's are GePPO's over PPO's
     paper = paper if paper and all(b in paper for b in bases) else None
     seeds = f"{sizes[0]}" if len(sizes) == 1 else f"{sizes[0]} to {sizes[-1]}"
     row = lambda name, cell: f"| {name} | " + " | ".join(cell(b) for b in bases) + " |"
-    hows = ((False, "without replacement"), (True, "with replacement"))
+    hows = ((False, "without replacement"), (True, "with replacement"))[sizes[0] == k:]   # k of k: the runs themselves
     means = {(metric, replace): {b: draw_means(pairs(b, metric), k, count, replace=replace) for b in bases}
              for metric in ("average", "authors") for replace, _ in hows}
     out = [row(f"{k} of each env's and algorithm's {seeds} seeds, drawn {count:,} times", lambda b: f"{label(me)} vs {label(b)}"),
@@ -571,12 +571,16 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
     out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
             f"and computes {label(me)}'s mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
             "training and read off the authors' smoothed curves (the headline's first two rows): the result of a "
-            f"{k}-seed experiment made with this code. Drawn without replacement, {k} distinct runs as in an "
-            f"experiment, the draws share runs and spread less than independent {k}-seed experiments would (a "
-            f"standard deviation about {np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); "
-            f"drawn with replacement, about {np.sqrt((sizes[0] - 1) / sizes[0]):.2f}"
-            + (": the first share understates their chance of reaching the paper's number, the second is nearer "
-               f"it. A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
+            f"{k}-seed experiment made with this code. "
+            + (f"Drawn without replacement, {k} distinct runs as in an experiment, the draws share runs and spread "
+               f"less than independent {k}-seed experiments would (a standard deviation about "
+               f"{np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); drawn with replacement, about "
+               f"{np.sqrt((sizes[0] - 1) / sizes[0]):.2f}" if sizes[0] > k else
+               f"From {k} seeds, {k} drawn without replacement are those runs themselves, so the draws are with "
+               f"replacement only (the bootstrap): they spread about {np.sqrt((k - 1) / k):.2f} of independent {k}-seed "
+               "experiments")
+            + ((": the first share understates their chance of reaching the paper's number, the second is nearer it. "
+                if sizes[0] > k else ": the share understates their chance of reaching the paper's number. ") + f"A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
                f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."
                if paper else ". The paper reports no mean improvement for this policy.")]
     return out

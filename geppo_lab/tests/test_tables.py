@@ -469,9 +469,23 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
         assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), abs=0.6)
     assert "the 2 envs in average return throughout training" in lines[-1] and "64-64 policy" in lines[-1]
     assert "about 0.71 of theirs, from 4 seeds" in lines[-1] and "about 0.87:" in lines[-1]   # sqrt(2/4), sqrt(3/4)
-    assert tables.draws(s) == ["Drawing 5 seeds (the paper's count) needs more than 5 seeds of every algorithm in "
-                             "every env; the fewest here are 4."]
+    assert tables.draws(s) == ["Drawing 5 seeds (the paper's count) needs at least 5 seeds of every algorithm in "
+                             "every env (more than 5 to draw them without replacement); the fewest here are 4."]
     assert tables.section(s, "draws")[0] == "## Experiments of the paper's 5 seeds, drawn from these"
+    # k of k seeds: without replacement that is the runs themselves, so with replacement only (the bootstrap)
+    two = [(g[:2], b[:2]) for g, b in PAIRS]
+    for e, (g, b) in zip(("Hopper-v4", "Walker2d-v4"), two):
+        for seed, (x, y) in enumerate(zip(g, b)):
+            write_run(str(tmp_path / "two"), e, "geppo", seed, [x] * 6)
+            write_run(str(tmp_path / "two"), e, "ppo", seed, [y] * 6)
+    lines = tables.draws(tables.summarise(str(tmp_path / "two")), k=2)
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1].rstrip(" |") for line in lines if line.startswith("| ")}
+    assert not [r for r in rows if "without replacement" in r] and len(rows) == 5
+    exact = brute_force_draws(two, 2, True)
+    assert float(rows["draws that reach it: with replacement"].rstrip(" %")) == pytest.approx(100 * np.mean(exact >= 31), abs=0.6)
+    lo, hi = (float(v.rstrip(" %")) for v in rows["middle 95 % of the draws' means: with replacement"].split(" to "))
+    assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), abs=0.6)       # -2.4 to +14.9
+    assert "with replacement only (the bootstrap): they spread about 0.71 of independent 2-seed" in lines[-1]
     # the wide policy: the paper's 63 %; another policy: no number to reach
     for policy, expect in (([400, 300], "+63 %"), ([32, 32], None)):
         other = str(tmp_path / "-".join(map(str, policy)))
@@ -485,7 +499,7 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
     readme = tmp_path / "R.md"
     readme.write_text(f"<!-- geppo_lab.plot {root} : draws -->\n<!-- end -->\n")
     plot.main(["--readme", str(readme)])
-    assert "needs more than 5 seeds" in readme.read_text() and tables.readme_blocks(readme.read_text()) == readme.read_text()
+    assert "needs at least 5 seeds" in readme.read_text() and tables.readme_blocks(readme.read_text()) == readme.read_text()
 
 
 def test_a_variant_is_named_by_the_settings_it_changes_and_tabled_against_any_other(tmp_path, capsys):
