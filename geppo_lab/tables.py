@@ -582,7 +582,8 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
             + ((": the first share understates their chance of reaching the paper's number, the second is nearer it. "
                 if sizes[0] > k else ": the share understates their chance of reaching the paper's number. ") + f"A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
                f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."
-               if paper else ". The paper reports no mean improvement for this policy.")]
+               if paper else ". The paper reports no mean improvement for this policy." if me == "geppo" else
+               f". The paper reports no number for {label(me)} to reach.")]
     return out
 
 

@@ -174,10 +174,11 @@ def test_readme_results_are_the_shipped_logs():
     there is typed by hand. The README opens with the main experiment's ten-seed tables (the
     average return and the headline, whose rows include the average read off the authors'
     smoothed curves), then its five-seed headline and the wide policy's; docs/results.md has
-    every table, the README's among them, the main experiment's at ten seeds and at five, and
-    the five-seed experiments drawn from the ten against the paper's number."""
+    every table, the README's among them, the main experiment's at ten seeds and at five, the
+    five-seed experiments drawn from the ten against the paper's number, and the reset
+    protocol's lead against the main experiment's (two roots) with its own five-seed draws."""
     blocks = {page: tables.README_BLOCK.findall(read_doc(page)) for page in doc_files()}
-    kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (root, --envs, kind)
+    kinds = lambda page: {(m[1], m[2], m[3]) for m in blocks[page]}          # (roots, --envs, kind)
     envs = " --envs HalfCheetah-v4 Hopper-v4 Walker2d-v4 Swimmer-v4 Ant-v5 Humanoid-v5"
     five, ten = envs + " --seeds 0-4", envs + " --seeds 0-9"        # the main experiment's five and ten seeds
     readme = [(m[1], m[2], m[3]) for m in blocks["README.md"]]
@@ -186,7 +187,10 @@ def test_readme_results_are_the_shipped_logs():
     assert "the authors' smoothed curves |" in read_doc("README.md")
     assert set(readme) <= kinds("docs/results.md") and len(blocks["docs/results.md"]) >= 21
     assert {kind for _, _, kind in kinds("docs/results.md")} == {"average", "final", "tv", "trend", "headline",
-                                                                  "draws", "reach", "robust"}
+                                                                  "draws", "reach", "robust", "setting"}
+    protocol = [m for m in blocks["docs/results.md"] if "results/runs_protocol" in m[1].split()]
+    assert [(m[1], m[3]) for m in protocol] == [("results/runs results/runs_protocol", "setting"),   # the lead in each arm
+                                                ("results/runs_protocol", "draws")]
     assert {("results/runs", seeds, kind) for seeds in (five, ten)
             for kind in ("average", "headline", "robust", "final", "reach", "tv")} <= kinds("docs/results.md")
     assert ("results/runs", ten, "draws") in kinds("docs/results.md")
@@ -205,14 +209,16 @@ def test_readme_results_are_the_shipped_logs():
 
 
 def test_shipped_results_md_files_are_what_the_readme_commands_make(tmp_path, monkeypatch, capsys):
-    """results/results.md, results/results_ten_seeds.md, results/results_wide.md and the ablation's
-    results/results_theorem3.md (two roots: a variant against GePPO) are, byte for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
+    """results/results.md, results/results_ten_seeds.md, results/results_wide.md, the reset
+    protocol's results/results_protocol.md and the ablation's results/results_theorem3.md (two
+    roots: a variant against GePPO) are, byte for byte, what the `python -m geppo_lab.plot ... --table ... --md FILE` commands of README.md and
     docs/ make of the shipped logs now."""
     commands = [c for page in doc_files()
                 for c in re.findall(r"^python -m geppo_lab\.plot ((?:\S+ )+?--table .*--md (\S+))$", read_doc(page), re.M)
                 if c[1].startswith("results/")]             # a table of the shipped logs, not of the user's runs/
-    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_ten_seeds.md",
-                                                "results/results_theorem3.md", "results/results_wide.md"]
+    assert sorted(md for _, md in commands) == ["results/results.md", "results/results_protocol.md",
+                                                "results/results_ten_seeds.md", "results/results_theorem3.md",
+                                                "results/results_wide.md"]
     monkeypatch.chdir(HERE)                        # the commands name their roots relative to the repository
     for line, md in commands:
         argv = shlex.split(line)
