@@ -369,7 +369,9 @@ def lead_change(s):
     pair = lambda e, a, b, metric: (groups[e, a][metric], groups[e, b][metric])
     lead = lambda value, ci, unit="%": (f"{value:+.1f}{' %' if unit == '%' else ''} "
                                         + (fmt_interval(ci) if ci else "(a side with one seed: no interval)"))
-    count = lambda e, arm: "/".join(sorted({str(len(groups[e, arm(x)]["runs"])) for x in [me, *bases]}))
+    def count(e, arm):       # the seeds of an arm's runs in env e, a range where its algorithms differ
+        n = sorted({len(groups[e, arm(x)]["runs"]) for x in [me, *bases]})
+        return f"{n[0]}" + (f"-{n[-1]}" if n[-1] > n[0] else "")
     out = []
     for metric, what in (("average", "Average return throughout training (the paper's metric)"),
                          ("authors", "Average return throughout training read off the authors' smoothed curves")):
