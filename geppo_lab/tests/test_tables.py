@@ -612,7 +612,7 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
     assert tables.readme_blocks(readme.read_text()) == readme.read_text()
     d = fake_run(with_, "Walker2d-v4", "ppo", 2, [50] * 6, eps=0.2)        # a third seed of one algorithm: a range
     json.dump({**json.load(open(os.path.join(d, "config.json"))), "reset_every_batch": True}, open(os.path.join(d, "config.json"), "w"))
-    assert "| Walker2d-v4 | 2 / 2-3 | +0.0 % " in tables.section(tables.summarise([without, with_]), "setting")[1]
+    assert "| Walker2d-v4 | 2 / 2-3 | +0.0 % " in "\n".join(tables.section(tables.summarise([without, with_]), "setting")[1])
     # a setting GePPO alone has (Theorem 3's weights): no baseline in both arms, no section
     d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", 0, [1] * 6)
     json.dump({**json.load(open(os.path.join(d, "config.json"))), "weights": "uniform-2b-1"}, open(os.path.join(d, "config.json"), "w"))
