@@ -330,19 +330,22 @@ def section(s, kind):
     if kind in extra:
         return extra[kind][0], extra[kind][1](s)
     if kind == "setting":
-        c = setting_of(s)
-        return f"## {label(s['subject'])}'s lead without and with {c or 'a setting'}", lead_change(s)
+        return f"## {label(s['subject'])}'s lead without and with {setting_of(s) or 'a setting'}", lead_change(s)
     raise ValueError(f"no section {kind!r}; the sections are {', '.join(KINDS + EXTRA + PAIRED)}")
 
 
 def setting_of(s):
     """The setting (the change a variant's name adds, e.g. 'reset_every_batch=True') that the
     subject and at least one of its bases are tabled both without and with, or None if there is
-    no such setting or more than one: the two arms that lead_change sets side by side."""
-    algos, me = set(algorithms(s["groups"])), s["subject"]
-    changes = {a[len(me) + 1:] for a in algos if a.startswith(me + " ")}
-    found = [c for c in sorted(changes) if bases_of(s, c)]
+    no such setting or more than one (settings_of): the two arms that lead_change sets side by side."""
+    found = settings_of(s)
     return found[0] if len(found) == 1 else None
+
+
+def settings_of(s):
+    """Every setting the subject and at least one of its bases are tabled both without and with."""
+    algos, me = set(algorithms(s["groups"])), s["subject"]
+    return [c for c in sorted({a[len(me) + 1:] for a in algos if a.startswith(me + " ")}) if bases_of(s, c)]
 
 
 def bases_of(s, c):
@@ -360,14 +363,21 @@ def lead_change(s):
     independently), in average return throughout training and read off the authors' smoothed
     curves; then each algorithm with the setting against itself without (improvement), which
     says whose return the setting moves. Over the envs that have all the runs."""
-    c = setting_of(s)
+    c, found = setting_of(s), settings_of(s)
     if c is None:
-        return ["No setting is tabled both without and with it for GePPO and for a baseline."]
+        return ([f"More than one setting is tabled both without and with it ({', '.join(found)}): table the roots "
+                 "of one setting at a time."] if found else
+                [f"No setting is tabled both without and with it for {label(s['subject'])} and for a baseline."])
     groups, me, bases = s["groups"], s["subject"], bases_of(s, c)
     on = lambda x: f"{x} {c}"
     names = [e for e in envs(groups) if all((e, x) in groups and (e, on(x)) in groups for x in [me, *bases])]
+    if not names:
+        return [f"No env has runs of {', '.join(label(x) for x in [me, *bases])} both without and with {c}."]
+    left_out = [e for e in envs(groups) if e not in names]
+    fewest = min(len(groups[e, arm]["runs"]) for e in names for x in [me, *bases] for arm in (x, on(x)))
     pair = lambda e, a, b, metric: (groups[e, a][metric], groups[e, b][metric])
-    lead = lambda value, ci, unit="%": (f"{value:+.1f}{' %' if unit == '%' else ''} "
+    lead = lambda value, ci, unit="%": ("a baseline mean of 0: no improvement" if not np.isfinite(value) else
+                                        f"{value:+.1f}{' %' if unit == '%' else ''} "
                                         + (fmt_interval(ci) if ci else "(a side with one seed: no interval)"))
     def count(e, arm):       # the seeds of an arm's runs in env e, a range where its algorithms differ
         n = sorted({len(groups[e, arm(x)]["runs"]) for x in [me, *bases]})
@@ -405,10 +415,14 @@ def lead_change(s):
             "", f"Without: the runs that leave the setting at its default; with: those that set {c}. The change is "
             f"the lead with it minus the lead without, in percentage points, and in brackets its {100 * LEVEL:g} % "
             f"bootstrap interval: {RESAMPLES:,} resamples, each (env, algorithm, arm)'s seeds drawn independently "
-            "(four sets of runs per env; percentile interval), as are the leads' own. The authors' smoothed curves: "
+            "(four sets of runs per env; percentile interval), as are the leads' own"
+            + (f"; with as few as {fewest} seeds on a side such an interval is too narrow (a side of two seeds "
+               "resamples to three values), a sign rather than a bound" if 1 < fewest < PAPER_SEEDS else "")
+            + ". The authors' smoothed curves: "
             f"the headline's second row (its return per update averaged over the trailing {s['windows']['trend']:,} "
             f"steps, read every {READ_EVERY:,} steps). The last table says whose return the setting moves: "
-            f"({label(on(me))} - {label(me)}) / |{label(me)}| and the same for each baseline."]
+            f"({label(on(me))} - {label(me)}) / |{label(me)}| and the same for each baseline."
+            + (f" Left out, as not every algorithm has runs in both arms there: {', '.join(left_out)}." if left_out else "")]
     return out
 
 
@@ -531,14 +545,14 @@ def headline(s):
 
 
 def draws(s, k=PAPER_SEEDS, count=DRAWS):
-    """Experiments of the paper's k seeds, drawn from more: per baseline, `count` draws of GePPO's
-    mean improvement over envs in average return throughout training and in the same read off
-    the authors' smoothed curves (the headline's first two rows), each from k of every (env,
-    algorithm)'s seeds (draw_means), drawn without replacement (k distinct runs, as an
-    experiment has; from more than k seeds only) and, apart, with replacement; against the paper's mean improvement for the
-    runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and the middle 95 % of
-    the draws of the first. So it says how often this code, run as the paper ran it, would have
-    given the paper's number."""
+    """Experiments of the paper's k seeds, drawn from at least k: per baseline, `count` draws of
+    GePPO's mean improvement over envs in average return throughout training and in the same read
+    off the authors' smoothed curves (the headline's first two rows), each from k of every (env,
+    algorithm)'s seeds (draw_means), drawn without replacement (k distinct runs, as an experiment
+    has; from more than k seeds only) and, apart, with replacement; against the paper's mean
+    improvement for the runs' policy (PAPER_IMPROVEMENT): the share of draws that reach it, and
+    the middle 95 % of the draws of the first metric. So it says how often this code, run as the
+    paper ran it, would have given the paper's number."""
     groups, names, me = s["groups"], envs(s["groups"]), s["subject"]
     bases = [b for b in s["bases"] if any((e, me) in groups and (e, b) in groups for e in names)]
     if not bases:
@@ -570,22 +584,34 @@ def draws(s, k=PAPER_SEEDS, count=DRAWS):
         out.append(row(f"middle {100 * LEVEL:g} % of the draws' means: {how}", lambda b: "{:+.1f} % to {:+.1f} %".format(
             *np.percentile(means["average", replace][b], [50 * (1 - LEVEL), 50 * (1 + LEVEL)]))))
     E = len(pairs(bases[0], "average"))
+    n = sizes[0]
+    if n > k:
+        spread = (f"Drawn without replacement, {k} distinct runs as in an experiment, the draws share runs and spread "
+                  f"less than independent {k}-seed experiments would (a standard deviation about "
+                  f"{np.sqrt((n - k) / n):.2f} of theirs, from {n} seeds); drawn with replacement, about "
+                  f"{np.sqrt((n - 1) / n):.2f}")
+    else:
+        spread = (f"From {k} seeds, {k} drawn without replacement are those runs themselves, so the draws are with "
+                  f"replacement only: resamples of these runs (the bootstrap), centred on their own mean, that spread "
+                  f"about {np.sqrt((k - 1) / k):.2f} of independent {k}-seed experiments")
+    if paper:       # draws that spread too little reach a number beyond their centre too rarely, one short of it too often
+        below = [np.median(means["average", True][b]) < paper[b] for b in bases]
+        errs = "understates" if all(below) else "overstates" if not any(below) else "misstates"
+        which = "the first share" if n > k else "the share"
+        spread += (f": {which} {errs} their chance of reaching the paper's number"
+                   + (" (the draws' centre lies " + ("below" if all(below) else "above" if not any(below) else
+                      "below it for some baselines and above it for others") + " it)")
+                   + (", the second is nearer it" if n > k else "") + ". A share's Monte Carlo error at "
+                   f"{count:,} draws is under {50 / np.sqrt(count):.1f} points (one standard error). The paper's numbers: "
+                   f"its Appendix E, for the {'-'.join(map(str, policy))} policy.")
+    else:
+        spread += (". The paper reports no mean improvement for this policy." if me == "geppo" else
+                   f". The paper reports no number for {label(me)} to reach.")
     out += ["", f"Each draw takes {k} of the seeds of every env and algorithm, each (env, algorithm) independently, "
             f"and computes {label(me)}'s mean improvement over the {E} env{'s' * (E != 1)} in average return throughout "
-            "training and read off the authors' smoothed curves (the headline's first two rows): the result of a "
-            f"{k}-seed experiment made with this code. "
-            + (f"Drawn without replacement, {k} distinct runs as in an experiment, the draws share runs and spread "
-               f"less than independent {k}-seed experiments would (a standard deviation about "
-               f"{np.sqrt((sizes[0] - k) / sizes[0]):.2f} of theirs, from {sizes[0]} seeds); drawn with replacement, about "
-               f"{np.sqrt((sizes[0] - 1) / sizes[0]):.2f}" if sizes[0] > k else
-               f"From {k} seeds, {k} drawn without replacement are those runs themselves, so the draws are with "
-               f"replacement only (the bootstrap): they spread about {np.sqrt((k - 1) / k):.2f} of independent {k}-seed "
-               "experiments")
-            + ((": the first share understates their chance of reaching the paper's number, the second is nearer it. "
-                if sizes[0] > k else ": the share understates their chance of reaching the paper's number. ") + f"A share's Monte Carlo error at {count:,} draws is under {50 / np.sqrt(count):.1f} points (one "
-               f"standard error). The paper's numbers: its Appendix E, for the {'-'.join(map(str, policy))} policy."
-               if paper else ". The paper reports no mean improvement for this policy." if me == "geppo" else
-               f". The paper reports no number for {label(me)} to reach.")]
+            "training and read off the authors' smoothed curves (the headline's first two rows): "
+            + (f"the result of a {k}-seed experiment made with this code. " if n > k else
+               f"what a {k}-seed experiment made with this code might give. ") + spread]
     return out
 
 
@@ -674,8 +700,8 @@ def readme_blocks(text):
     """text with every block `<!-- geppo_lab.plot ROOT [ROOT ...] [--envs ENV ...] [--seeds 0-4 ...] : KIND -->`
     (KIND: one of KINDS + EXTRA + PAIRED) ... `<!-- end -->` (README.md's results) refilled with that
     section of table() for those runs (those envs, in that order; those seeds, see parse_seeds;
-    without --envs or --seeds, every one), read from the logs under the ROOTs, tabled together as
-    plot's ROOT ROOT ... tables them: so the README's numbers are the shipped logs', never typed by
+    without --envs or --seeds, every one), read from the logs under the ROOTs (split at spaces: a
+    root's path holds none), tabled together as plot's ROOT ROOT ... tables them: so the README's numbers are the shipped logs', never typed by
     hand. Blocks of the same runs (ROOTs, --envs and --seeds) share one summarise(). A block without
     its end marker (or a header it does not parse) is refused, naming its line, before anything is
     refilled."""

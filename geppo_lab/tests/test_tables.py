@@ -485,7 +485,8 @@ def test_draws_section_shares_against_the_papers_number(tmp_path, monkeypatch):
     assert float(rows["draws that reach it: with replacement"].rstrip(" %")) == pytest.approx(100 * np.mean(exact >= 31), abs=0.6)
     lo, hi = (float(v.rstrip(" %")) for v in rows["middle 95 % of the draws' means: with replacement"].split(" to "))
     assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), abs=0.6)       # -2.4 to +14.9
-    assert "with replacement only (the bootstrap): they spread about 0.71 of independent 2-seed" in lines[-1]
+    assert "with replacement only: resamples of these runs (the bootstrap), centred on their own mean, that spread " \
+           "about 0.71 of independent 2-seed experiments: the share understates" in lines[-1]
     # the wide policy: the paper's 63 %; another policy: no number to reach
     for policy, expect in (([400, 300], "+63 %"), ([32, 32], None)):
         other = str(tmp_path / "-".join(map(str, policy)))
@@ -613,6 +614,23 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
     d = fake_run(with_, "Walker2d-v4", "ppo", 2, [50] * 6, eps=0.2)        # a third seed of one algorithm: a range
     json.dump({**json.load(open(os.path.join(d, "config.json"))), "reset_every_batch": True}, open(os.path.join(d, "config.json"), "w"))
     assert "| Walker2d-v4 | 2 / 2-3 | +0.0 % " in "\n".join(tables.section(tables.summarise([without, with_]), "setting")[1])
+    fake_run(without, "Swimmer-v4", "geppo", 0, [1] * 6)                 # one arm only: named as left out
+    note = tables.section(tables.summarise([without, with_]), "setting")[1][-1]
+    assert note.endswith("Left out, as not every algorithm has runs in both arms there: Swimmer-v4.")
+    assert "with as few as 2 seeds on a side such an interval is too narrow" in note
+    # the arms in different envs: no env to table; two settings at once: one at a time
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    for root, env, extra in ((a, "Hopper-v4", {}), (b, "Walker2d-v4", {"reset_every_batch": True}),
+                             (b, "Hopper-v4", {"dtype": "float64"})):
+        for algo in ("geppo", "ppo"):
+            d = fake_run(root, env, algo, 0, [1] * 6)
+            json.dump({**json.load(open(os.path.join(d, "config.json"))), **extra}, open(os.path.join(d, "config.json"), "w"))
+    assert tables.section(tables.summarise([a, b], only=["Hopper-v4", "Walker2d-v4"]), "setting")[1] == [
+        "More than one setting is tabled both without and with it (dtype=float64, reset_every_batch=True): table the "
+        "roots of one setting at a time."]
+    s = tables.summarise([a, b], only=["Walker2d-v4", "Hopper-v4"], variants=["geppo", "ppo", "geppo reset_every_batch=True",
+                                                                           "ppo reset_every_batch=True"])
+    assert tables.section(s, "setting")[1] == ["No env has runs of GePPO, PPO both without and with reset_every_batch=True."]
     # a setting GePPO alone has (Theorem 3's weights): no baseline in both arms, no section
     d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", 0, [1] * 6)
     json.dump({**json.load(open(os.path.join(d, "config.json"))), "weights": "uniform-2b-1"}, open(os.path.join(d, "config.json"), "w"))
@@ -634,4 +652,12 @@ def test_bootstrap_lead_change_is_the_difference_of_the_arms(tmp_path):
         expect = sorted((sign * (lo + 7.5), sign * (hi + 7.5)))      # with minus without; the flat arm's mean -7.5 %
         assert abs(a - expect[0]) < 1.0 and abs(b - expect[1]) < 1.0, (a, b, expect)
     assert stats.bootstrap_lead_change(flat, flat) == (0.0, 0.0)
+    # two spread arms, resampled independently: the change's interval is about as wide as the root of the sum of
+    # the squares of the arms' own (their widths add in quadrature), centred near the change itself
+    other = [(rng.normal(100, 12, 8), rng.normal(90, 9, 8)), (rng.normal(70, 6, 8), rng.normal(75, 12, 8))]
+    spread = [(rng.normal(120, 15, 8), rng.normal(100, 10, 8)), (rng.normal(90, 5, 8), rng.normal(80, 20, 8))]
+    w = [np.subtract(*reversed(stats.bootstrap_mean_improvement(arm))) for arm in (other, spread)]
+    lo, hi = stats.bootstrap_lead_change(other, spread)
+    change = np.mean([stats.improvement(*p) for p in spread]) - np.mean([stats.improvement(*p) for p in other])
+    assert hi - lo == pytest.approx(np.hypot(*w), rel=0.15) and lo < change < hi and hi - lo > max(w)
     assert stats.bootstrap_lead_change([(np.ones(1), np.ones(3))] + flat[1:], flat) is None
