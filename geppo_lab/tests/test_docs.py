@@ -288,3 +288,21 @@ def test_the_extending_page_s_weight_scheme_works(monkeypatch):
     run_test()
     cfg = cli.configure(*cli.parse_args(["--weights", "halving"]))
     assert cfg.M == 4 and cfg.eps == pytest.approx(0.2 * 15 / 26) and f"{cfg.eps:.3f}" in section
+
+
+def test_the_reset_protocols_prose_quotes_its_tables():
+    """The numbers the reset protocol's prose types (in docs/results.md, and the README's sentence
+    on it) are its refilled tables': every interval and every signed number of the prose is in
+    one of the section's results blocks, so shipping more protocol runs and refilling the blocks
+    fails this test until the prose is written again from the new numbers."""
+    text = read_doc("docs/results.md")
+    part = text[text.index("**The reset protocol.**"):text.index("**The tasks and the simulator.**")]
+    blocks = "".join(m.group(5) for m in tables.README_BLOCK.finditer(part))
+    prose = tables.README_BLOCK.sub("", part)
+    readme = read_doc("README.md")
+    sentence = [p for p in readme.split("\n\n") if "reset protocol" in p and "results.md#" in p]
+    assert len(sentence) == 1, "the README's headline says what the reset protocol does, once, with its link"
+    quoted = lambda t: re.findall(r"\[[+-]\d+\.\d, [+-]\d+\.\d\]|[+-]\d+\.\d(?= %| points)", t)
+    numbers = quoted(prose) + quoted(sentence[0])
+    assert numbers and not [x for x in numbers if x not in blocks], \
+        "the reset protocol's prose quotes numbers its tables no longer hold: write it again from them"
