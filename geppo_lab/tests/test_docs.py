@@ -296,13 +296,19 @@ def test_the_reset_protocols_prose_quotes_its_tables():
     one of the section's results blocks, so shipping more protocol runs and refilling the blocks
     fails this test until the prose is written again from the new numbers."""
     text = read_doc("docs/results.md")
-    part = text[text.index("**The reset protocol.**"):text.index("**The tasks and the simulator.**")]
+    start = text.index("**The reset protocol.**")
+    part = text[start:text.index("\n### ", start)]          # to the section's end: its summary too
     blocks = "".join(m.group(5) for m in tables.README_BLOCK.finditer(part))
     prose = tables.README_BLOCK.sub("", part)
     readme = read_doc("README.md")
     sentence = [p for p in readme.split("\n\n") if "reset protocol" in p and "results.md#" in p]
     assert len(sentence) == 1, "the README's headline says what the reset protocol does, once, with its link"
-    quoted = lambda t: re.findall(r"\[[+-]\d+\.\d, [+-]\d+\.\d\]|[+-]\d+\.\d(?= %| points)", t)
-    numbers = quoted(prose) + quoted(sentence[0])
-    assert numbers and not [x for x in numbers if x not in blocks], \
-        "the reset protocol's prose quotes numbers its tables no longer hold: write it again from them"
+    words = " ".join((prose + " " + sentence[0]).split())
+    # a number with its interval is the tables' pair (the change column gives it without "points"); a number
+    # alone is one of the tables' numbers
+    pairs = re.findall(r"([+-]\d+\.\d)( %| points) (\[[+-]\d+\.\d, [+-]\d+\.\d\])", words)
+    alone = re.findall(r"([+-]\d+\.\d)(?= %| points)(?! %? ?(?:points )?\[)", words)
+    stale = [f"{v}{unit} {ci}" for v, unit, ci in pairs if f"{v}{' %' if unit == ' %' else ''} {ci}" not in blocks]
+    stale += [v for v in alone if v not in re.findall(r"[+-]\d+\.\d", blocks)]
+    assert len(pairs) >= 5 and alone and not stale, \
+        f"the reset protocol's prose quotes numbers its tables no longer hold ({stale}): write it again from them"
