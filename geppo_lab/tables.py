@@ -129,8 +129,8 @@ def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases
     training over each of bases and its bootstrap interval. A variant is rundir.variant's name but
     the settings every run tabled changes (float64 runs alone are 'geppo', 'ppo'), and runs of one
     that differ in a setting (n, total_steps, ...) get its value added: runs of different settings
-    are never averaged together. variants: the variants to keep (default all). only: a list of envs to keep, in the order to table them (default
-    every env under root, sorted); an env in it with no run under root is an error. seeds: the
+    are never averaged together. variants: the variants to keep (default all). only: a list of
+    envs to keep, in the order to table them (default every env under root, sorted); an env in it with no run under root is an error. seeds: the
     seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
     more seeds are added beside them; a seed with no run is no error (each row says how many
     seeds it has), but seeds none of which has a run are."""
@@ -355,6 +355,13 @@ def bases_of(s, c):
     return [b for b in s["bases"] if both(b)] if both(me) else []
 
 
+def mean_lead(pairs):
+    """The mean over envs of the improvement, (1/E) sum_e improvement(g_e, b_e), for pairs [(g_e, b_e), ...]
+    of per-seed values, and its bootstrap interval (bootstrap_mean_improvement; for one env the env's own,
+    bootstrap_improvement)."""
+    return float(np.mean([improvement(g, b) for g, b in pairs])), bootstrap_mean_improvement(pairs)
+
+
 def lead_change(s):
     """What a setting (setting_of) does to GePPO's lead: per env and as the mean over envs,
     GePPO's improvement over each baseline without the setting, with it (each with its bootstrap
@@ -363,11 +370,12 @@ def lead_change(s):
     independently), in average return throughout training and read off the authors' smoothed
     curves; then each algorithm with the setting against itself without (improvement), which
     says whose return the setting moves. Over the envs that have all the runs."""
-    c, found = setting_of(s), settings_of(s)
-    if c is None:
+    found = settings_of(s)
+    if len(found) != 1:
         return ([f"More than one setting is tabled both without and with it ({', '.join(found)}): table the roots "
                  "of one setting at a time."] if found else
                 [f"No setting is tabled both without and with it for {label(s['subject'])} and for a baseline."])
+    c = found[0]
     groups, me, bases = s["groups"], s["subject"], bases_of(s, c)
     on = lambda x: f"{x} {c}"
     names = [e for e in envs(groups) if all((e, x) in groups and (e, on(x)) in groups for x in [me, *bases])]
@@ -375,44 +383,38 @@ def lead_change(s):
         return [f"No env has runs of {', '.join(label(x) for x in [me, *bases])} both without and with {c}."]
     left_out = [e for e in envs(groups) if e not in names]
     fewest = min(len(groups[e, arm]["runs"]) for e in names for x in [me, *bases] for arm in (x, on(x)))
-    pair = lambda e, a, b, metric: (groups[e, a][metric], groups[e, b][metric])
-    lead = lambda value, ci, unit="%": ("a baseline mean of 0: no improvement" if not np.isfinite(value) else
-                                        f"{value:+.1f}{' %' if unit == '%' else ''} "
-                                        + (fmt_interval(ci) if ci else "(a side with one seed: no interval)"))
+    pairs = lambda es, a, b, metric: [(groups[e, a][metric], groups[e, b][metric]) for e in es]
+    def lead(value, ci, unit=" %"):
+        return ("a baseline mean of 0: no improvement" if not np.isfinite(value) else
+                f"{value:+.1f}{unit} " + (fmt_interval(ci) if ci else "(a side with one seed: no interval)"))
     def count(e, arm):       # the seeds of an arm's runs in env e, a range where its algorithms differ
         n = sorted({len(groups[e, arm(x)]["runs"]) for x in [me, *bases]})
         return f"{n[0]}" + (f"-{n[-1]}" if n[-1] > n[0] else "")
+    # each env's row, then the mean over them: the same numbers of one env's pairs or of all envs' pairs
+    rows = [(e, [e], f"{count(e, lambda x: x)} / {count(e, on)}") for e in names]
+    rows.append((f"**mean over envs** ({len(names)})", names, ""))
+    bold = lambda es, cell: f"**{cell}**" if es is names else cell
     out = []
     for metric, what in (("average", "Average return throughout training (the paper's metric)"),
                          ("authors", "Average return throughout training read off the authors' smoothed curves")):
         out += [f"{what}:", "", "| env | seeds without / with | "
                 + " | ".join(f"{label(me)} vs {label(b)} without | with | change, points" for b in bases) + " |",
                 "|---" * (2 + 3 * len(bases)) + "|"]
-        for e in names:
-            cells = [e, f"{count(e, lambda x: x)} / {count(e, on)}"]
+        for name, es, seeds in rows:
+            cells = []
             for b in bases:
-                off_, on_ = pair(e, me, b, metric), pair(e, on(me), on(b), metric)
-                l0, l1 = improvement(*off_), improvement(*on_)
-                cells += [lead(l0, bootstrap_improvement(*off_)), lead(l1, bootstrap_improvement(*on_)),
-                          lead(l1 - l0, bootstrap_lead_change([off_], [on_]), "points")]
-            out.append("| " + " | ".join(cells) + " |")
-        cells = []
-        for b in bases:
-            off_, on_ = ([pair(e, a, x, metric) for e in names] for a, x in ((me, b), (on(me), on(b))))
-            l0, l1 = (float(np.mean([improvement(*p) for p in arm])) for arm in (off_, on_))
-            cells += [lead(l0, bootstrap_mean_improvement(off_)), lead(l1, bootstrap_mean_improvement(on_)),
-                      lead(l1 - l0, bootstrap_lead_change(off_, on_), "points")]
-        out += [f"| **mean over envs** ({len(names)}) | | " + " | ".join(f"**{x}**" for x in cells) + " |", ""]
+                off_, on_ = pairs(es, me, b, metric), pairs(es, on(me), on(b), metric)
+                (l0, ci0), (l1, ci1) = mean_lead(off_), mean_lead(on_)
+                cells += [bold(es, x) for x in (lead(l0, ci0), lead(l1, ci1),
+                                                  lead(l1 - l0, bootstrap_lead_change(off_, on_), ""))]
+            out.append(f"| {name} | {seeds + ' ' if seeds else ''}| " + " | ".join(cells) + " |")   # the mean's seeds: "| |"
+        out.append("")
     algos = [me, *bases]
     out += [f"Each algorithm with {c} against itself without, average return throughout training:", "",
             "| env | " + " | ".join(f"{label(on(a))} vs {label(a)}" for a in algos) + " |", "|---" * (1 + len(algos)) + "|"]
-    for e in names:
-        out.append(f"| {e} | " + " | ".join(lead(improvement(*pair(e, on(a), a, "average")),
-                                                  bootstrap_improvement(*pair(e, on(a), a, "average"))) for a in algos) + " |")
-    means = [[pair(e, on(a), a, "average") for e in names] for a in algos]
-    out += [f"| **mean over envs** ({len(names)}) | " + " | ".join(
-                f"**{lead(float(np.mean([improvement(*p) for p in m])), bootstrap_mean_improvement(m))}**" for m in means) + " |",
-            "", f"Without: the runs that leave the setting at its default; with: those that set {c}. The change is "
+    out += ["| " + " | ".join([name] + [bold(es, lead(*mean_lead(pairs(es, on(a), a, "average")))) for a in algos]) + " |"
+            for name, es, _ in rows]
+    out += ["", f"Without: the runs that leave the setting at its default; with: those that set {c}. The change is "
             f"the lead with it minus the lead without, in percentage points, and in brackets its {100 * LEVEL:g} % "
             f"bootstrap interval: {RESAMPLES:,} resamples, each (env, algorithm, arm)'s seeds drawn independently "
             "(four sets of runs per env; percentile interval), as are the leads' own"
@@ -530,8 +532,7 @@ def headline(s):
                 if not pairs:
                     cells.append("")
                     continue
-                ci = bootstrap_mean_improvement(pairs)
-                m = float(np.mean([improvement(g, x) for g, x in pairs]))
+                m, ci = mean_lead(pairs)
                 cells.append(f"{m:+.1f} % " + (fmt_interval(ci) if ci else "(a side with one seed: no interval)")
                              + f" ({len(pairs)} env{'s' * (len(pairs) != 1)})")
             out.append(f"| {name}{suffix} | " + " | ".join(cells) + " |")
@@ -701,8 +702,8 @@ def readme_blocks(text):
     (KIND: one of KINDS + EXTRA + PAIRED) ... `<!-- end -->` (README.md's results) refilled with that
     section of table() for those runs (those envs, in that order; those seeds, see parse_seeds;
     without --envs or --seeds, every one), read from the logs under the ROOTs (split at spaces: a
-    root's path holds none), tabled together as plot's ROOT ROOT ... tables them: so the README's numbers are the shipped logs', never typed by
-    hand. Blocks of the same runs (ROOTs, --envs and --seeds) share one summarise(). A block without
+    root's path holds none), tabled together as plot's ROOT ROOT ... tables them: so the README's
+    numbers are the shipped logs', never typed by hand. Blocks of the same runs (ROOTs, --envs and --seeds) share one summarise(). A block without
     its end marker (or a header it does not parse) is refused, naming its line, before anything is
     refilled."""
     blocks = list(README_BLOCK.finditer(text))
