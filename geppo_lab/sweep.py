@@ -15,9 +15,9 @@ balanced. A lock (sweep.lock, held by the run's process) keeps sweeps apart.
 
 A variant is a setting swept under a root of its own: the flags after -- (e.g. --weights
 uniform-2b-1 with --algos geppo: Theorem 3's weights), which --dry-run names as the tables
-will ("geppo weights=uniform-2b-1"); plot.py --base geppo tables it against GePPO. On a
-cluster, each task of a job array runs one --index of the queue: geppo_lab/slurm/sweep.sbatch
-(docs/cluster.md).
+will ("geppo weights=uniform-2b-1"); python -m geppo_lab.plot --base geppo tables it against
+GePPO. On a cluster, each task of a job array runs one --index of the queue:
+docs/sweep.sbatch (docs/cluster.md).
 """
 import argparse
 import glob
