@@ -193,6 +193,12 @@ def fake_run(root, env, algo, seed, returns, minutes=1.0, total=60000, eps=0.1):
                      lambda i: 0.01 * (i + 1), lambda i: minutes * 60 * (i + 1) / len(returns))
 
 
+def set_config(d, **settings):
+    """Run directory d's config.json with these keys set, as a run made with other settings would have it."""
+    path = os.path.join(d, "config.json")
+    json.dump({**json.load(open(path)), **settings}, open(path, "w"))
+
+
 def write_run(root, env, algo, seed, returns, n=10_000, total=None, hidden_pi=None):
     """A run directory as geppo.py writes it: one progress row per update of n steps, whose
     return_mean is the next of `returns` (NaN: no episode ended, an empty cell)."""

@@ -14,7 +14,7 @@ from geppo_lab import tables
 from geppo_lab import cli
 from geppo_lab import rundir
 
-from geppo_lab.tests.helpers import NAN, PAIRS, brute_force_draws, fake_run, make_fake_sweep, write_run
+from geppo_lab.tests.helpers import NAN, PAIRS, brute_force_draws, fake_run, make_fake_sweep, set_config, write_run
 
 
 def test_summarise_and_table_by_hand(tmp_path):
@@ -515,8 +515,7 @@ def test_a_variant_is_named_by_the_settings_it_changes_and_tabled_against_any_ot
     make_fake_sweep(str(tmp_path / "main"))
     for seed, returns in ((0, [20] * 6), (1, [40] * 6)):                 # Hopper's GePPO averages 100 and 200
         d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", seed, returns)
-        cfg = os.path.join(d, "config.json")
-        json.dump({**json.load(open(cfg)), "weights": "uniform-2b-1"}, open(cfg, "w"))
+        set_config(d, weights="uniform-2b-1")
     s = tables.summarise([str(tmp_path / "main"), str(tmp_path / "theorem3")])
     assert ("Hopper-v4", "geppo weights=uniform-2b-1") in s["groups"] and ("Hopper-v4", "geppo") in s["groups"]
     assert s["root"] == f"{tmp_path / 'main'}, {tmp_path / 'theorem3'}"
@@ -530,7 +529,7 @@ def test_a_variant_is_named_by_the_settings_it_changes_and_tabled_against_any_ot
     assert "## Samples to reach GePPO's final return" in text
     # without --variant, the one variant that changes a setting; a name that is not there is an error
     d = fake_run(str(tmp_path / "f"), "Hopper-v4", "geppo", 0, [1] * 6)
-    json.dump({**json.load(open(os.path.join(d, "config.json"))), "dtype": "float64"}, open(os.path.join(d, "config.json"), "w"))
+    set_config(d, dtype="float64")
     for argv, message in ((["--base", "geppo", "ppo", "ppo-adapt"], None),
                           (["--base", "geppo", "--variant", "geppo B=4"], "no variant 'geppo B=4' under"),
                           (["--base", "gepo"], "no variant 'gepo' under")):
@@ -552,15 +551,13 @@ def test_variants_shared_by_every_run_name_none_and_per_task_settings_split_grou
     each named by its value."""
     for algo in ("geppo", "ppo"):
         d = fake_run(str(tmp_path / "f64"), "Hopper-v4", algo, 0, [10] * 6)
-        cfg = os.path.join(d, "config.json")
-        json.dump({**json.load(open(cfg)), "dtype": "float64"}, open(cfg, "w"))
+        set_config(d, dtype="float64")
     s = tables.summarise(str(tmp_path / "f64"))
     assert set(s["groups"]) == {("Hopper-v4", "geppo"), ("Hopper-v4", "ppo")}
     assert "Every run here has dtype=float64, which the names leave out." in tables.table(s)
     fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 0, [10] * 6)
     d = fake_run(str(tmp_path / "n"), "Hopper-v4", "geppo", 1, [10] * 6)
-    cfg = os.path.join(d, "config.json")
-    json.dump({**json.load(open(cfg)), "n": 5000}, open(cfg, "w"))
+    set_config(d, n=5000)
     assert set(tables.summarise(str(tmp_path / "n"))["groups"]) == {("Hopper-v4", "geppo n=10000"),
                                                                     ("Hopper-v4", "geppo n=5000")}
 
@@ -580,8 +577,7 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
             for algo, value, eps in (("geppo", x, 0.1), ("ppo", y, 0.2)):
                 d = fake_run(root, env, algo, seed, [value] * 6, eps=eps)
                 if root == with_:
-                    cfg = os.path.join(d, "config.json")
-                    json.dump({**json.load(open(cfg)), "reset_every_batch": True}, open(cfg, "w"))
+                    set_config(d, reset_every_batch=True)
     s = tables.summarise([without, with_])
     assert tables.setting_of(s) == "reset_every_batch=True"
     heading, lines = tables.section(s, "setting")
@@ -612,7 +608,7 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
     assert "| Hopper-v4 | 2 / 2 | +50.0 % [+0.0, +100.0] |" in readme.read_text() and "Walker2d" not in readme.read_text()
     assert tables.readme_blocks(readme.read_text()) == readme.read_text()
     d = fake_run(with_, "Walker2d-v4", "ppo", 2, [50] * 6, eps=0.2)        # a third seed of one algorithm: a range
-    json.dump({**json.load(open(os.path.join(d, "config.json"))), "reset_every_batch": True}, open(os.path.join(d, "config.json"), "w"))
+    set_config(d, reset_every_batch=True)
     assert "| Walker2d-v4 | 2 / 2-3 | +0.0 % " in "\n".join(tables.section(tables.summarise([without, with_]), "setting")[1])
     fake_run(without, "Swimmer-v4", "geppo", 0, [1] * 6)                 # one arm only: named as left out
     note = tables.section(tables.summarise([without, with_]), "setting")[1][-1]
@@ -624,7 +620,7 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
                              (b, "Hopper-v4", {"dtype": "float64"})):
         for algo in ("geppo", "ppo"):
             d = fake_run(root, env, algo, 0, [1] * 6)
-            json.dump({**json.load(open(os.path.join(d, "config.json"))), **extra}, open(os.path.join(d, "config.json"), "w"))
+            set_config(d, **extra)
     assert tables.section(tables.summarise([a, b], only=["Hopper-v4", "Walker2d-v4"]), "setting")[1] == [
         "More than one setting is tabled both without and with it (dtype=float64, reset_every_batch=True): table the "
         "roots of one setting at a time."]
@@ -633,7 +629,7 @@ def test_a_settings_effect_on_the_lead_by_hand(tmp_path, capsys):
     assert tables.section(s, "setting")[1] == ["No env has runs of GePPO, PPO both without and with reset_every_batch=True."]
     # a setting GePPO alone has (Theorem 3's weights): no baseline in both arms, no section
     d = fake_run(str(tmp_path / "theorem3"), "Hopper-v4", "geppo", 0, [1] * 6)
-    json.dump({**json.load(open(os.path.join(d, "config.json"))), "weights": "uniform-2b-1"}, open(os.path.join(d, "config.json"), "w"))
+    set_config(d, weights="uniform-2b-1")
     s = tables.summarise([without, str(tmp_path / "theorem3")])
     assert tables.setting_of(s) is None and "lead without and with" not in tables.table(s, extra=True)
     assert tables.section(s, "setting")[1] == ["No setting is tabled both without and with it for GePPO and for a baseline."]
