@@ -181,7 +181,8 @@ def main(argv=None):
                    "--base, the one variant under the roots that is not a base, or the one that changes a setting)")
     p.add_argument("--title", help="the tables' heading (default 'Results: ROOT')")
     p.add_argument("--no-plots", action="store_true", help="no PNGs (no matplotlib needed)")
-    p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps (a group's curves are then cut to its shortest run, and final return mixes horizons)")
+    p.add_argument("--partial", action="store_true", help="include runs that have not reached their total steps "
+                   "(a group's curves are then cut to its shortest run, and final return mixes horizons)")
     p.add_argument("--readme", metavar="FILE", help="refill FILE's results blocks (see readme_blocks) from the "
                    "runs they name, and exit")
     args = p.parse_args(argv)

@@ -557,7 +557,8 @@ def new_run_dir(parser, cfg, argv):
     or runs/ENV__ALGO__SEED__TIME. The env is made, reset, stepped and closed once first
     (checked: a CheckedEnv), so that an unknown env or one that cannot step fails before
     anything is written. A default directory is one no other run has (default_run_dir).
-    Returns the directory and its lock (a descriptor: closing it releases the directory). parser.error(message) reports a problem (and does not return)."""
+    Returns the directory and its lock (a descriptor: closing it releases the directory).
+    parser.error(message) reports a problem (and does not return)."""
     env = CheckedEnv(make_env(cfg.env, cfg.env_kwargs), cfg.env,
                      lambda: "nothing was written: fix the env or its --env-kwargs, then run the command again")
     env.reset(seed=0)

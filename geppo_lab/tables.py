@@ -130,10 +130,10 @@ def summarise(root, partial=False, only=None, seeds=None, subject="geppo", bases
     the settings every run tabled changes (float64 runs alone are 'geppo', 'ppo'), and runs of one
     that differ in a setting (n, total_steps, ...) get its value added: runs of different settings
     are never averaged together. variants: the variants to keep (default all). only: a list of
-    envs to keep, in the order to table them (default every env under root, sorted); an env in it with no run under root is an error. seeds: the
-    seeds to keep (parse_seeds; default every seed), so a table of seeds 0-4 stays one while
-    more seeds are added beside them; a seed with no run is no error (each row says how many
-    seeds it has), but seeds none of which has a run are."""
+    envs to keep, in the order to table them (default every env under root, sorted); an env in it
+    with no run under root is an error. seeds: the seeds to keep (parse_seeds; default every seed),
+    so a table of seeds 0-4 stays one while more seeds are added beside them; a seed with no run is
+    no error (each row says how many seeds it has), but seeds none of which has a run are."""
     roots = [root] if isinstance(root, str) else list(root)
     root = ", ".join(roots)
     if missing := [r for r in roots if not os.path.isdir(r)]:
@@ -703,9 +703,9 @@ def readme_blocks(text):
     section of table() for those runs (those envs, in that order; those seeds, see parse_seeds;
     without --envs or --seeds, every one), read from the logs under the ROOTs (split at spaces: a
     root's path holds none), tabled together as plot's ROOT ROOT ... tables them: so the README's
-    numbers are the shipped logs', never typed by hand. Blocks of the same runs (ROOTs, --envs and --seeds) share one summarise(). A block without
-    its end marker (or a header it does not parse) is refused, naming its line, before anything is
-    refilled."""
+    numbers are the shipped logs', never typed by hand. Blocks of the same runs (ROOTs, --envs and
+    --seeds) share one summarise(). A block without its end marker (or a header it does not parse)
+    is refused, naming its line, before anything is refilled."""
     blocks = list(README_BLOCK.finditer(text))
     heads = [h.start() for h in re.finditer(r"<!-- geppo_lab\.plot ", text)]
     whole = {m.start() for m in blocks if "<!-- geppo_lab.plot " not in m.group(5)}
